@@ -1,0 +1,70 @@
+"""The `scfusion` console script. Each subcommand lives in its own module and registers here."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # before anything imports pyrender
+
+import typer
+
+from scfusion_ti import __version__
+from scfusion_ti.errors import UserError
+
+app = typer.Typer(
+    name="scfusion",
+    help=(
+        "Real-time incremental 3D reconstruction with semantic scene completion.\n\n"
+        "Examples:\n\n"
+        "  scfusion inspect ../shared/data/redwood_livingroom_5frames\n\n"
+        "  scfusion config dump > my.yaml\n\n"
+        "  scfusion run sim:0 --out runs/room0 --set submap.tau_t=60"
+    ),
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+def _version_callback(value: bool) -> None:
+    if value:
+        typer.echo(f"scfusion-ti {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_version_callback, is_eager=True, help="Print the version and exit."
+    ),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging."),
+) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def _register() -> None:
+    from runners import config_cmd
+
+    config_cmd.register(app)
+
+
+_register()
+
+
+def main() -> None:
+    """Run the CLI; a user's mistake is one line on stderr and exit status 2, never a traceback."""
+    try:
+        app()
+    except UserError as error:
+        typer.echo(f"error: {error}", err=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

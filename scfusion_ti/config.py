@@ -1,0 +1,272 @@
+"""The one typed configuration: every constant of DESIGN.md sections 2, 4 and 5.
+
+Loaded from YAML (`--config FILE`) and overridden with `--set section.key=value`.
+Every error names the offending key, e.g. ``config: map.voxel_size: must be > 0 (got -0.05)``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from scfusion_ti.errors import ConfigError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+class MapConfig(_Section):
+    """The sparse occupancy map and its placement (DESIGN.md sections 2 and 4)."""
+
+    voxel_size: float = Field(0.05, gt=0, description="metres")
+    block_size: int = Field(8, gt=0, description="voxels per block side")
+    extent: tuple[float, float, float] = Field(
+        (25.6, 6.4, 25.6), description="map extent in metres along map x, y (up), z"
+    )
+    below_camera: float = Field(
+        3.2, ge=0, description="the extent starts this far below the first camera (map y)"
+    )
+    floor_height: float | None = Field(
+        None,
+        description="map-frame floor height; null: 0 for ScanNet and the simulator, estimated otherwise",
+    )
+
+    @model_validator(mode="after")
+    def _check_extent(self) -> "MapConfig":
+        for axis, length in zip("xyz", self.extent):
+            if length <= 0:
+                raise ValueError(f"extent.{axis} must be > 0 (got {length})")
+        if self.below_camera > self.extent[1]:
+            raise ValueError(
+                f"below_camera ({self.below_camera}) must not exceed the extent's height ({self.extent[1]})"
+            )
+        return self
+
+    @property
+    def block_metres(self) -> float:
+        return self.voxel_size * self.block_size
+
+    @property
+    def grid_blocks(self) -> tuple[int, int, int]:
+        """Number of blocks along each map axis (the extent rounded up to whole blocks)."""
+        return tuple(max(1, int(round(e / self.block_metres + 0.4999))) for e in self.extent)  # type: ignore[return-value]
+
+
+class InputConfig(_Section):
+    """Input processing: which depth values count as measurements."""
+
+    depth_min: float = Field(0.1, ge=0, description="closer depth becomes a hole (m)")
+    depth_max: float = Field(5.0, gt=0, description="farther depth becomes a hole (m)")
+
+    @model_validator(mode="after")
+    def _check_range(self) -> "InputConfig":
+        if self.depth_min >= self.depth_max:
+            raise ValueError(f"depth_min ({self.depth_min}) must be below depth_max ({self.depth_max})")
+        return self
+
+
+class SensorModelConfig(_Section):
+    """The quadratic B-spline occupancy update (DESIGN.md section 4)."""
+
+    mu: float = Field(0.15, gt=0, description="truncation band; rays allocate up to d + mu (m)")
+    ray_start: float = Field(0.1, ge=0, description="rays allocate blocks from this distance (m)")
+    allocation_stride: int = Field(2, ge=1, description="every k-th pixel in u and v casts an allocation ray")
+    sigma_min_voxels: float = Field(0.4, gt=0, description="sigma clamp, lower, in voxels")
+    sigma_max_voxels: float = Field(0.7, gt=0, description="sigma clamp, upper, in voxels")
+    p_min: float = Field(0.03, gt=0, lt=0.5, description="probability clamp, lower")
+    p_max: float = Field(0.97, gt=0.5, lt=1, description="probability clamp, upper")
+    weight_increment: float = Field(2.0, gt=0, description="depth weight added per observation")
+    weight_max: float = Field(100.0, gt=0, description="depth weight cap")
+    log_odds_min: float = Field(-100.0, lt=0, description="log-odds clamp, lower (ours)")
+    log_odds_max: float = Field(100.0, gt=0, description="log-odds clamp, upper (ours)")
+    observed_weight: float = Field(2.0, gt=0, description="depth weight from which a voxel counts as observed")
+
+    @model_validator(mode="after")
+    def _check_sigma(self) -> "SensorModelConfig":
+        if self.sigma_min_voxels > self.sigma_max_voxels:
+            raise ValueError("sigma_min_voxels must not exceed sigma_max_voxels")
+        if self.weight_max > 255:
+            raise ValueError(f"weight_max must fit the map's uint8 depth weight (got {self.weight_max})")
+        return self
+
+
+class SubmapConfig(_Section):
+    """Sub-map covering, staleness and the completion queue (DESIGN.md section 5)."""
+
+    size: int = Field(64, gt=0, description="sub-map side in voxels")
+    frustum_near: float = Field(0.01, ge=0, description="m")
+    frustum_far: float = Field(5.0, gt=0, description="m")
+    covering: Literal["frustum", "grid"] = "frustum"
+    tau_s: float = Field(0.3, ge=0, le=1, description="stale fraction from which a sub-map is due")
+    tau_t: int = Field(30, ge=0, description="frames after which a completed voxel is stale again")
+    queue_size: int = Field(8, ge=1, description="due sub-maps waiting for completion")
+
+
+class FusionConfig(_Section):
+    """State-gated sub-map fusion (paper section 3.2.3)."""
+
+    mode: Literal["gated", "naive"] = "gated"
+    completion_probability: float = Field(0.51, gt=0.5, lt=1, description="p of a predicted-occupied voxel")
+    completion_weight: float = Field(1.0, gt=0, description="depth weight given to a completed unknown voxel")
+    label_weight_max: float = Field(10.0, gt=0, description="W_max")
+
+
+class CRFConfig(_Section):
+    """Dense CRF regularisation (paper section 3.2.4)."""
+
+    enabled: bool = True
+    p_min: float = Field(0.1, gt=0, lt=1)
+    unary_max: float = Field(0.999, gt=0, lt=1)
+    sigma: float = Field(2.0, gt=0, description="Gaussian kernel, voxels")
+    weight: float = Field(3.0, ge=0)
+    iterations: int = Field(5, ge=0)
+    truncate: float = Field(3.0, gt=0, description="kernel truncation in sigmas")
+
+
+class NetworkConfig(_Section):
+    """The completion network."""
+
+    variant: Literal["base", "gated", "full"] = "full"
+    width: float = Field(0.5, gt=0, le=4, description="channel multiplier of the authors' network")
+    checkpoint: str | None = Field(None, description="null: the shipped weights")
+
+
+class PipelineConfig(_Section):
+    """What runs, and how the stages share the machine."""
+
+    completion: bool = True
+    sync_completion: bool = False
+    arch: Literal["cpu", "cuda"] = "cpu"
+    taichi_threads: int = Field(0, ge=0, description="0: all cores")
+    torch_threads: int = Field(1, ge=0, description="0: torch's default")
+    input_queue_size: int = Field(4, ge=1, description="frames buffered by sensor playback")
+
+
+class Config(_Section):
+    map: MapConfig = MapConfig()
+    input: InputConfig = InputConfig()
+    sensor_model: SensorModelConfig = SensorModelConfig()
+    submap: SubmapConfig = SubmapConfig()
+    fusion: FusionConfig = FusionConfig()
+    crf: CRFConfig = CRFConfig()
+    network: NetworkConfig = NetworkConfig()
+    pipeline: PipelineConfig = PipelineConfig()
+
+    @model_validator(mode="after")
+    def _check_cross_section(self) -> "Config":
+        if self.submap.size % self.map.block_size != 0:
+            raise ValueError(
+                f"submap.size ({self.submap.size}) must be a multiple of map.block_size ({self.map.block_size})"
+            )
+        return self
+
+    @property
+    def submap_metres(self) -> float:
+        return self.submap.size * self.map.voxel_size
+
+
+def _format_validation_error(error: ValidationError) -> str:
+    first = error.errors()[0]
+    key = ".".join(str(part) for part in first["loc"])
+    message = first["msg"].removeprefix("Value error, ")
+    if first["type"] == "extra_forbidden":
+        return f"config: unknown key '{key}'"
+    got = first.get("input")
+    shown = "" if isinstance(got, dict) else f" (got {got!r})"
+    if not key:
+        return f"config: {message}"
+    return f"config: {key}: {message}{shown}"
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    try:
+        return Config.model_validate(data)
+    except ValidationError as error:
+        raise ConfigError(_format_validation_error(error)) from None
+
+
+def config_to_dict(config: Config) -> dict[str, Any]:
+    return config.model_dump(mode="json")
+
+
+def config_to_yaml(config: Config) -> str:
+    return yaml.safe_dump(config_to_dict(config), sort_keys=False)
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML ({str(error).splitlines()[0]})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of sections at the top level")
+    return data
+
+
+def apply_override(data: dict[str, Any], assignment: str) -> None:
+    """Apply one ``section.key=value`` to a config dict; the value is parsed as YAML."""
+    if "=" not in assignment:
+        raise ConfigError(f"config: --set expects section.key=value (got '{assignment}')")
+    dotted, raw_value = assignment.split("=", 1)
+    parts = [part for part in dotted.strip().split(".") if part]
+    if len(parts) < 2:
+        raise ConfigError(f"config: --set expects section.key=value (got '{assignment}')")
+    try:
+        value = yaml.safe_load(raw_value) if raw_value.strip() else None
+    except yaml.YAMLError:
+        value = raw_value
+    node = data
+    schema: type[BaseModel] = Config
+    for depth, part in enumerate(parts[:-1]):
+        field = schema.model_fields.get(part)
+        if field is None or not isinstance(field.annotation, type) or not issubclass(field.annotation, BaseModel):
+            raise ConfigError(f"config: unknown key '{'.'.join(parts[: depth + 1])}'")
+        schema = field.annotation
+        node = node.setdefault(part, {})
+    if parts[-1] not in schema.model_fields:
+        raise ConfigError(f"config: unknown key '{dotted.strip()}'")
+    node[parts[-1]] = value
+
+
+def load_config(path: Path | str | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """The defaults, updated by the YAML file (if any), then by each ``section.key=value``."""
+    data: dict[str, Any] = config_to_dict(Config())
+    if path is not None:
+        _merge(data, _read_yaml(Path(path)), prefix="")
+    for assignment in overrides:
+        apply_override(data, assignment)
+    return config_from_dict(data)
+
+
+def _merge(base: dict[str, Any], update: dict[str, Any], prefix: str) -> None:
+    for key, value in update.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            _merge(base[key], value, prefix=f"{dotted}.")
+        else:
+            if key not in base:
+                raise ConfigError(f"config: unknown key '{dotted}'")
+            base[key] = value
+
+
+def replace(config: Config, **sections: dict[str, Any]) -> Config:
+    """A copy of ``config`` with some keys of some sections changed, validated again."""
+    data = config_to_dict(config)
+    for section, values in sections.items():
+        for key, value in values.items():
+            apply_override_value(data, section, key, value)
+    return config_from_dict(data)
+
+
+def apply_override_value(data: dict[str, Any], section: str, key: str, value: Any) -> None:
+    if section not in data or not isinstance(data[section], dict) or key not in data[section]:
+        raise ConfigError(f"config: unknown key '{section}.{key}'")
+    data[section][key] = value

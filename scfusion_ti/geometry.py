@@ -1,0 +1,106 @@
+"""Frames and transforms (DESIGN.md section 2).
+
+Camera: OpenCV pinhole (x right, y down, z forward). Pose: 4x4 camera-to-world.
+Map frame: gravity aligned, y up; ``world_to_map`` is a pure rotation taking the world's up axis to +y.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
+UP_CHOICES = UP_AXES + ("auto",)
+
+# Rotations taking each signed world axis to +y (proper rotations, det = +1).
+_TO_Y_UP = {
+    "y": np.eye(3),
+    "-y": np.array([[1, 0, 0], [0, -1, 0], [0, 0, -1]], dtype=np.float64),
+    "z": np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=np.float64),  # (x, y, z) -> (x, z, -y)
+    "-z": np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], dtype=np.float64),
+    "x": np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype=np.float64),
+    "-x": np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1]], dtype=np.float64),
+}
+
+
+def world_to_map_for_up(up: str) -> np.ndarray:
+    """The 4x4 rotation taking world axis ``up`` (one of UP_AXES) to map +y."""
+    if up not in _TO_Y_UP:
+        raise ValueError(f"unknown up axis '{up}' (expected one of {', '.join(UP_AXES)})")
+    transform = np.eye(4)
+    transform[:3, :3] = _TO_Y_UP[up]
+    return transform
+
+
+def snap_to_axis(direction: np.ndarray) -> str:
+    """The signed world axis nearest to a direction vector, e.g. (0.1, -0.9, 0.2) -> '-y'."""
+    direction = np.asarray(direction, dtype=np.float64)
+    axis = int(np.argmax(np.abs(direction)))
+    sign = "-" if direction[axis] < 0 else ""
+    return f"{sign}{'xyz'[axis]}"
+
+
+def auto_up_axis(first_pose: np.ndarray) -> str:
+    """Minus the first camera's y axis (OpenCV y points down), snapped to the nearest world axis."""
+    return snap_to_axis(-np.asarray(first_pose)[:3, 1])
+
+
+def is_rigid(pose: np.ndarray, tolerance: float = 1e-3) -> bool:
+    """A finite 4x4 with an orthonormal, right-handed rotation and a last row of (0, 0, 0, 1)."""
+    pose = np.asarray(pose)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        return False
+    rotation = pose[:3, :3]
+    if not np.allclose(rotation.T @ rotation, np.eye(3), atol=tolerance):
+        return False
+    if abs(np.linalg.det(rotation) - 1.0) > tolerance:
+        return False
+    return bool(np.allclose(pose[3], (0, 0, 0, 1), atol=tolerance))
+
+
+def pose_problem(pose: np.ndarray) -> str | None:
+    """Why a pose cannot be used, or None if it can."""
+    pose = np.asarray(pose)
+    if pose.shape != (4, 4):
+        return f"pose has shape {pose.shape}, expected (4, 4)"
+    if np.isneginf(pose).any() or np.isposinf(pose).any():
+        return "pose is infinite (invalid tracking)"
+    if np.isnan(pose).any():
+        return "pose contains NaN"
+    if not is_rigid(pose):
+        return "pose is not a rigid transform"
+    return None
+
+
+def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to (N, 3) points."""
+    points = np.asarray(points, dtype=np.float64)
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def intrinsics_problem(intrinsics: np.ndarray) -> str | None:
+    """Why a 3x3 intrinsics matrix cannot be used, or None if it can."""
+    intrinsics = np.asarray(intrinsics)
+    if intrinsics.shape != (3, 3):
+        return f"intrinsics have shape {intrinsics.shape}, expected (3, 3)"
+    if not np.all(np.isfinite(intrinsics)):
+        return "intrinsics are not finite"
+    if intrinsics[0, 0] <= 0 or intrinsics[1, 1] <= 0:
+        return "focal lengths must be positive"
+    return None
+
+
+def camera_rays(intrinsics: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W, 3) camera-frame ray directions with z = 1 through pixel centres (u + 0, v + 0)."""
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    return np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)
+
+
+def backproject(depth: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """(H, W, 3) camera-frame points of a depth image (zeros where depth is 0)."""
+    height, width = depth.shape
+    return camera_rays(intrinsics, width, height) * depth[..., None]

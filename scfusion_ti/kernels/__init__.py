@@ -1,0 +1,1 @@
+"""Taichi kernels, grouped by pipeline stage (input processing, mapping, sub-maps, fusion, rendering)."""

@@ -1,0 +1,54 @@
+"""The one place that calls `ti.init`.
+
+Taichi compiles each kernel once per process; the offline cache (on by default) keeps
+compiled kernels on disk so later processes start quickly.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import taichi as ti
+
+from scfusion_ti.errors import UserError
+
+_ARCHES = {"cpu": ti.cpu, "cuda": ti.cuda}
+_current: tuple[str, int] | None = None
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("TI_OFFLINE_CACHE_FILE_PATH", Path.home() / ".cache" / "scfusion_ti" / "taichi"))
+
+
+def init_taichi(arch: str = "cpu", threads: int = 0) -> None:
+    """Initialise Taichi once per process; a second call with the same settings does nothing.
+
+    threads: CPU threads for Taichi's parallel loops (0: all cores).
+    """
+    global _current
+    if arch not in _ARCHES:
+        raise UserError(f"pipeline.arch: unknown Taichi arch '{arch}' (expected cpu or cuda)")
+    wanted = (arch, threads)
+    if _current == wanted:
+        return
+    if _current is not None:
+        ti.reset()
+    options: dict = dict(
+        arch=_ARCHES[arch],
+        offline_cache=True,
+        offline_cache_file_path=str(default_cache_dir()),
+        log_level=ti.WARN,
+        default_fp=ti.f32,
+        default_ip=ti.i32,
+    )
+    if arch == "cpu" and threads > 0:
+        options["cpu_max_num_threads"] = threads
+    ti.init(**options)
+    if arch == "cuda" and ti.lang.impl.current_cfg().arch != ti.cuda:
+        raise UserError("pipeline.arch: cuda was asked for but Taichi found no CUDA device")
+    _current = wanted
+
+
+def current_arch() -> str | None:
+    return None if _current is None else _current[0]

@@ -1,0 +1,1 @@
+"""Sensor input: recorded-sequence readers behind an explicit registry, and sensor playback."""

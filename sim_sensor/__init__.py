@@ -1,0 +1,1 @@
+"""Synthetic labelled rooms, trajectories and a pyrender depth camera."""
