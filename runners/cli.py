@@ -49,9 +49,10 @@ def _root(
 
 
 def _register() -> None:
-    from runners import config_cmd
+    from runners import bench_cmd, config_cmd
 
     config_cmd.register(app)
+    bench_cmd.register(app)
 
 
 _register()
