@@ -49,10 +49,11 @@ def _root(
 
 
 def _register() -> None:
-    from runners import bench_cmd, config_cmd
+    from runners import bench_cmd, config_cmd, inspect_cmd
 
     config_cmd.register(app)
     bench_cmd.register(app)
+    inspect_cmd.register(app)
 
 
 _register()

@@ -3,6 +3,7 @@
 A reader lists candidate frames cheaply (`_list_entries`), and loads and checks each one
 only when iterated, so `--every K` and `--frames N` touch only the frames asked for.
 A bad frame is skipped with one warning line naming its file, and counted by reason.
+What makes the whole run impossible (no folder, no intrinsics, no usable frame) is a UserError.
 """
 
 from __future__ import annotations
@@ -14,14 +15,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar, Iterator
 
-import cv2
 import numpy as np
 
 from scfusion_ti.errors import UserError
-from scfusion_ti.geometry import UP_CHOICES, auto_up_axis, pose_problem, world_to_map_for_up
+from scfusion_ti.geometry import (
+    UP_CHOICES,
+    auto_up_axis,
+    intrinsics_matrix,
+    intrinsics_problem,
+    pose_problem,
+    world_to_map_for_up,
+)
+from scfusion_ti.sensor.depth_png import png_size, read_depth_png
 from scfusion_ti.sensor.frame import Frame
+from scfusion_ti.sensor.pose_text import read_pose_file
+from scfusion_ti.sensor.skips import FrameSkip, SkipReason
 
 log = logging.getLogger("scfusion")
+
+SIZE_VOTES = 5  # depth images whose size decides the sequence's image size
 
 
 @dataclass(frozen=True)
@@ -39,60 +51,89 @@ class ReaderOptions:
             raise UserError(f"--every must be at least 1 (got {self.every})")
         if self.frames is not None and self.frames < 1:
             raise UserError(f"--frames must be at least 1 (got {self.frames})")
+        if self.intrinsics is not None:
+            if len(self.intrinsics) != 4:
+                raise UserError(f"--intrinsics: expected fx,fy,cx,cy (got {self.intrinsics})")
+            problem = intrinsics_problem(intrinsics_matrix(*self.intrinsics))
+            if problem is not None:
+                raise UserError(f"--intrinsics: {problem} (got {self.intrinsics})")
 
 
 @dataclass
 class Entry:
-    """One candidate frame: where its depth is, and its pose or why it has none."""
+    """One candidate frame: where its depth is, and its pose (or where to read it, or why it has none).
+
+    Formats with one trajectory file (TUM, Redwood) know `pose` when listing; ScanNet keeps one
+    file per pose, read only when the frame is loaded (`pose_path`).
+    """
 
     index: int
     timestamp: float
     depth_path: Path
-    pose: np.ndarray | None
-    pose_problem: str | None = None  # set when the pose is missing or unusable
+    pose: np.ndarray | None = None
+    pose_path: Path | None = None
+    pose_origin: str = ""  # where the pose came from, for warnings, e.g. "trajectory.log record 3"
+    missing_pose: str | None = None  # why no pose was found for this depth image
+    bad_pose: str | None = None  # why the pose found for it could not be parsed
 
 
 @dataclass
 class SkipCounter:
-    """Frames skipped, by reason (e.g. 'invalid pose', 'corrupt depth')."""
+    """Frames skipped, by reason (the `SkipReason` values)."""
 
     reasons: Counter = field(default_factory=Counter)
 
-    def add(self, reason: str, path: Path | str, detail: str) -> None:
-        self.reasons[reason] += 1
-        log.warning("skipping %s: %s", path, detail)
+    def add(self, skip: FrameSkip) -> None:
+        self.reasons[skip.reason] += 1
+        log.warning("skipping %s: %s", skip.path, skip.detail)
 
     @property
     def total(self) -> int:
         return sum(self.reasons.values())
 
+    def summary(self) -> str:
+        """e.g. '2 lost tracking (-inf pose), 1 unreadable depth'."""
+        return ", ".join(f"{count} {reason}" for reason, count in sorted(self.reasons.items()))
+
 
 class SequenceReader(abc.ABC):
+    """A recorded sequence: iterate for `Frame`s (depth in metres, holes 0; 3x3 intrinsics; 4x4
+    camera-to-world pose), with `len()`, `.intrinsics`, `.image_size()`, `.up_axis`, `.world_to_map`,
+    `.floor_height` and `.skipped` (the last pass's skipped frames, by reason). No Taichi here:
+    any thread may read frames."""
+
     format_name: ClassVar[str]
     default_up: ClassVar[str]
     floor_at_world_zero: ClassVar[bool] = False  # ScanNet and our simulator put the floor at height 0
     depth_scale: ClassVar[float]  # raw depth units per metre
+    nominal_rate_hz: ClassVar[float] = 30.0  # gives timestamps to formats that have none
+    pose_source: Path | str = ""  # the trajectory file, or the pattern of per-frame pose files
 
     def __init__(self, root: Path, options: ReaderOptions = ReaderOptions()) -> None:
         self.root = Path(root)
         self.options = options
         self.skipped = SkipCounter()
-        self.intrinsics = self._load_intrinsics()
+        if options.intrinsics is not None:
+            self.intrinsics = intrinsics_matrix(*options.intrinsics)
+            self.intrinsics_source = "--intrinsics"
+        else:
+            self.intrinsics, self.intrinsics_source = self._load_intrinsics()
         self._all_entries = self._list_entries()
         if not self._all_entries:
             raise UserError(f"{self.root}: no depth frames found ({self.format_name} layout)")
         self.entries = self._select(self._all_entries)
         self._up_axis: str | None = None
+        self._image_size: tuple[int, int] | None = None
 
     # --- what a format provides -------------------------------------------------------------
     @classmethod
     @abc.abstractmethod
-    def detect(cls, root: Path) -> bool:
+    def detect(cls, root: Path, options: ReaderOptions) -> bool:
         """Whether this folder has this format's layout."""
 
     @abc.abstractmethod
-    def _load_intrinsics(self) -> np.ndarray:
-        """The 3x3 depth intrinsics, or a UserError naming the file."""
+    def _load_intrinsics(self) -> tuple[np.ndarray, str]:
+        """The 3x3 depth intrinsics and where they came from, or a UserError naming the file."""
 
     @abc.abstractmethod
     def _list_entries(self) -> list[Entry]:
@@ -106,16 +147,24 @@ class SequenceReader(abc.ABC):
         return chosen
 
     def __len__(self) -> int:
+        """The number of selected entries (frames that may still be skipped when read)."""
         return len(self.entries)
 
     @property
+    def total_entries(self) -> int:
+        """Every depth frame the folder lists, before --every and --frames."""
+        return len(self._all_entries)
+
+    @property
     def up_axis(self) -> str:
-        """The world up axis: the option, else the format's default; `auto` resolved on the first valid pose."""
+        """The world up axis: the option, else the format's default; `auto` from the first valid pose."""
         if self._up_axis is None:
             choice = self.options.up or self.default_up
             if choice == "auto":
                 first = self.first_valid_pose()
-                choice = auto_up_axis(first) if first is not None else "y"
+                if first is None:
+                    raise UserError(f"{self.root}: no valid pose to choose the up axis from (pass --up)")
+                choice = auto_up_axis(first)
             self._up_axis = choice
         return self._up_axis
 
@@ -129,66 +178,86 @@ class SequenceReader(abc.ABC):
         return 0.0 if self.floor_at_world_zero and self.up_axis == self.default_up else None
 
     def first_valid_pose(self) -> np.ndarray | None:
-        for entry in self._all_entries:
-            if entry.pose is not None and pose_problem(entry.pose) is None:
-                return entry.pose
+        """The first selected frame's usable pose (reads pose files only, no images)."""
+        for entry in self.entries:
+            try:
+                return self._pose_of(entry)
+            except FrameSkip:
+                continue
         return None
 
     def image_size(self) -> tuple[int, int] | None:
-        """(width, height) of the first readable depth image."""
-        for entry in self.entries:
-            depth = self._read_raw_depth(entry.depth_path)
-            if isinstance(depth, np.ndarray):
-                return int(depth.shape[1]), int(depth.shape[0])
-        return None
+        """(width, height) of the sequence: the most common size among the first few selected depth
+        images (PNG headers only), so one odd image at the start does not condemn all the others."""
+        if self._image_size is None:
+            sizes = [png_size(entry.depth_path) for entry in self.entries[:SIZE_VOTES]]
+            votes = Counter(size for size in sizes if size is not None)
+            self._image_size = votes.most_common(1)[0][0] if votes else None
+        return self._image_size
 
     def __iter__(self) -> Iterator[Frame]:
-        expected_size: tuple[int, int] | None = None
-        for entry in self.entries:
-            frame = self._load_frame(entry, expected_size)
-            if frame is not None:
-                expected_size = expected_size or (frame.height, frame.width)
-                yield frame
+        """The usable selected frames in order; skips are counted afresh on each pass.
 
-    def _load_frame(self, entry: Entry, expected_size: tuple[int, int] | None) -> Frame | None:
-        if entry.pose_problem is not None or entry.pose is None:
-            self.skipped.add("invalid pose", entry.depth_path, entry.pose_problem or "no pose")
-            return None
-        problem = pose_problem(entry.pose)
-        if problem is not None:
-            self.skipped.add("invalid pose", entry.depth_path, problem)
-            return None
-        raw = self._read_raw_depth(entry.depth_path)
-        if isinstance(raw, str):
-            self.skipped.add("unreadable depth", entry.depth_path, raw)
-            return None
-        if expected_size is not None and raw.shape != expected_size:
-            self.skipped.add(
-                "wrong depth size",
-                entry.depth_path,
-                f"depth is {raw.shape[1]}x{raw.shape[0]}, the sequence is {expected_size[1]}x{expected_size[0]}",
+        Raises UserError at the end of a full pass that yielded nothing, naming the reasons.
+        """
+        self.skipped = SkipCounter()
+        yielded = 0
+        for entry in self.entries:
+            try:
+                frame = self._load_frame(entry)
+            except FrameSkip as skip:
+                self.skipped.add(skip)
+                continue
+            yielded += 1
+            yield frame
+        if yielded == 0:
+            raise UserError(
+                f"{self.root}: no usable frame among {len(self.entries)} selected ({self.skipped.summary()})"
             )
-            return None
+
+    def _load_frame(self, entry: Entry) -> Frame:
+        pose = self._pose_of(entry)
+        raw = read_depth_png(entry.depth_path)
+        size = self.image_size()
+        if size is not None and (raw.shape[1], raw.shape[0]) != size:
+            raise FrameSkip(
+                SkipReason.WRONG_DEPTH_SIZE,
+                entry.depth_path,
+                f"depth is {raw.shape[1]}x{raw.shape[0]}, the sequence is {size[0]}x{size[1]}",
+            )
         depth = raw.astype(np.float32) / np.float32(self.depth_scale)
         return Frame(
             index=entry.index,
             timestamp=entry.timestamp,
             depth=depth,
-            intrinsics=self.intrinsics,
-            pose=np.asarray(entry.pose, dtype=np.float64),
+            intrinsics=self.intrinsics.copy(),
+            pose=pose,
             source=str(entry.depth_path),
         )
 
-    @staticmethod
-    def _read_raw_depth(path: Path) -> np.ndarray | str:
-        """A single-channel uint16 depth image, or why it cannot be used."""
-        if not path.is_file():
-            return "file not found"
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if raw is None or raw.size == 0:
-            return "not a readable image (corrupt or truncated)"
-        if raw.ndim != 2:
-            return f"depth has {raw.shape[2]} channels, expected 1"
-        if raw.dtype != np.uint16:
-            return f"depth is {raw.dtype}, expected uint16"
-        return raw
+    def _pose_of(self, entry: Entry) -> np.ndarray:
+        """The entry's camera-to-world pose, or FrameSkip saying why it has no usable one."""
+        if entry.missing_pose is not None:
+            raise FrameSkip(SkipReason.NO_POSE, entry.depth_path, entry.missing_pose)
+        if entry.bad_pose is not None:
+            raise FrameSkip(SkipReason.BAD_POSE, entry.depth_path, f"{entry.bad_pose} ({entry.pose_origin})")
+        if entry.pose is not None:
+            pose = entry.pose
+        elif entry.pose_path is not None:
+            pose = read_pose_file(entry.pose_path)
+        else:
+            raise FrameSkip(SkipReason.NO_POSE, entry.depth_path, "no pose")
+        problem = pose_problem(pose)
+        if problem is None:
+            return np.array(pose, dtype=np.float64)
+        reason = SkipReason.LOST_TRACKING if np.isinf(pose).any() else SkipReason.BAD_POSE
+        if entry.pose_path is not None:
+            raise FrameSkip(reason, entry.pose_path, problem)
+        raise FrameSkip(reason, entry.depth_path, f"{problem} ({entry.pose_origin})" if entry.pose_origin else problem)
+
+
+def numbered_files(folder: Path, suffix: str) -> list[tuple[int, Path]]:
+    """(number, path) of the files `<number><suffix>` (`12.png`, `00012.png`) in a folder, sorted
+    numerically: ScanNet names are not zero-padded, so `10.png` sorts after `2.png`."""
+    found = [(int(path.stem), path) for path in folder.iterdir() if path.suffix == suffix and path.stem.isdigit()]
+    return sorted(found)

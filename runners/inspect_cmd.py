@@ -1,0 +1,123 @@
+"""`scfusion inspect SOURCE`: what a recorded sequence holds, read the way `scfusion run` reads it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Optional
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from runners.options import Every, Frames, Intrinsics, Trajectory, UpAxis, reader_options
+from scfusion_ti.sensor.base import SequenceReader
+from scfusion_ti.sensor.frame import Frame
+from scfusion_ti.sensor.registry import open_source
+
+
+@dataclass
+class DepthStats:
+    """Valid-depth range and hole fraction over the frames read."""
+
+    frames: int = 0
+    pixels: int = 0
+    holes: int = 0
+    depth_min: float = float("inf")
+    depth_max: float = float("-inf")
+
+    def add(self, frame: Frame) -> None:
+        valid = np.isfinite(frame.depth) & (frame.depth > 0)
+        self.frames += 1
+        self.pixels += frame.depth.size
+        self.holes += int(frame.depth.size - np.count_nonzero(valid))
+        if valid.any():
+            self.depth_min = min(self.depth_min, float(frame.depth[valid].min()))
+            self.depth_max = max(self.depth_max, float(frame.depth[valid].max()))
+
+    @property
+    def hole_fraction(self) -> float:
+        return self.holes / self.pixels if self.pixels else 0.0
+
+
+def depth_stats(frames: Iterable[Frame]) -> DepthStats:
+    stats = DepthStats()
+    for frame in frames:
+        stats.add(frame)
+    return stats
+
+
+def _up_axis_note(reader: SequenceReader) -> str:
+    if reader.options.up not in (None, "auto"):
+        return "--up"
+    if (reader.options.up or reader.default_up) == "auto":
+        return "auto: minus the first valid camera's y axis, snapped to a world axis"
+    return f"{reader.format_name} default"
+
+
+def _matrix_text(matrix: np.ndarray) -> str:
+    return "\n".join("[" + " ".join(f"{value + 0.0:5.1f}" for value in row) + "]" for row in matrix)  # no -0.0
+
+
+def summary_table(source: str, reader: SequenceReader, stats: DepthStats) -> Table:
+    (fx, _, cx), (_, fy, cy) = reader.intrinsics[:2]
+    size = reader.image_size()
+    floor = reader.floor_height
+    table = Table(title=f"scfusion inspect {source}", show_header=False, title_justify="left")
+    table.add_column("what", style="bold")
+    table.add_column("value")
+    table.add_row("folder", str(reader.root))
+    table.add_row("format", reader.format_name)
+    table.add_row(
+        "frames",
+        f"{reader.total_entries} listed, {len(reader)} selected, {stats.frames} usable, {reader.skipped.total} skipped",
+    )
+    table.add_row("poses", str(reader.pose_source))
+    table.add_row("intrinsics", f"fx {fx:g}  fy {fy:g}  cx {cx:g}  cy {cy:g}  ({reader.intrinsics_source})")
+    table.add_row("image size", f"{size[0]} x {size[1]}" if size else "unknown")
+    table.add_row("depth scale", f"{reader.depth_scale:g} units per metre")
+    if stats.depth_max > 0:
+        table.add_row("depth range", f"{stats.depth_min:.3f} to {stats.depth_max:.3f} m (valid pixels)")
+    else:
+        table.add_row("depth range", "no valid depth")
+    table.add_row("holes", f"{100 * stats.hole_fraction:.1f} % of the pixels read")
+    for reason, count in sorted(reader.skipped.reasons.items()):
+        table.add_row("skipped", f"{count} {reason}")
+    if not reader.skipped.reasons:
+        table.add_row("skipped", "none")
+    table.add_row("up axis", f"{reader.up_axis}  ({_up_axis_note(reader)})")
+    table.add_row("world_to_map", _matrix_text(reader.world_to_map))
+    table.add_row("floor height", f"{floor:g} m (map frame)" if floor is not None else "not given by the format (map.floor_height, else estimated)")
+    return table
+
+
+def inspect(
+    source: str = typer.Argument(..., help="A ScanNet, TUM or Redwood folder, or sim:SEED."),
+    up: Optional[str] = UpAxis,
+    every: int = Every,
+    frames: Optional[int] = Frames,
+    intrinsics: Optional[str] = Intrinsics,
+    trajectory: Optional[Path] = Trajectory,
+) -> None:
+    """Summarise a recorded sequence: format, frames, intrinsics, depth, invalid frames, up axis.
+
+    Reads every selected frame, as `scfusion run` would, and lists what it would skip and why.
+
+    Examples:
+
+      scfusion inspect ../shared/data/redwood_livingroom_5frames
+
+      scfusion inspect ../shared/data/redwood_livingroom_5frames --trajectory odometry.log
+
+      scfusion inspect scans/scene0000_00 --every 10 --frames 50
+
+      scfusion inspect rgbd_dataset_freiburg1_xyz --up -y
+    """
+    reader = open_source(source, reader_options(up, every, frames, intrinsics, trajectory))
+    stats = depth_stats(reader)  # a UserError if no frame is usable
+    Console(highlight=False, soft_wrap=True).print(summary_table(source, reader, stats))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("inspect")(inspect)

@@ -1,0 +1,146 @@
+"""TUM RGB-D (DESIGN.md section 7): `depth.txt` lists "timestamp file", depth PNG / 5000 = metres,
+`groundtruth.txt` holds "t tx ty tz qx qy qz qw" camera-to-world, matched to depth by timestamp.
+The folder has no intrinsics: they come from the sequence name (freiburg1/2/3) or --intrinsics."""
+
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from scfusion_ti.errors import UserError
+from scfusion_ti.geometry import intrinsics_matrix
+from scfusion_ti.sensor.base import Entry, ReaderOptions, SequenceReader
+
+log = logging.getLogger("scfusion")
+
+# TUM's own associate.py matches within 20 ms; its depth and pose streams run at 30 and 100 Hz.
+MAX_TIME_DIFFERENCE_S = 0.02
+
+# fx, fy, cx, cy of the TUM benchmark's three cameras.
+FREIBURG_INTRINSICS = {
+    "1": (517.3, 516.5, 318.6, 255.3),
+    "2": (520.9, 521.0, 325.1, 249.7),
+    "3": (535.4, 539.2, 320.1, 247.6),
+}
+_SEQUENCE_CAMERA = re.compile(r"(?:freiburg|fr)([123])", re.IGNORECASE)
+
+
+@dataclass(frozen=True)
+class TimedPose:
+    timestamp: float
+    pose: np.ndarray | None
+    problem: str | None  # why the line's values are not a pose
+    line: int
+
+
+def pose_from_tum(values: list[float]) -> np.ndarray:
+    """4x4 camera-to-world from "tx ty tz qx qy qz qw" (a garbage quaternion gives a non-rigid matrix)."""
+    tx, ty, tz, qx, qy, qz, qw = values
+    norm = float(np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw))
+    if abs(norm - 1.0) < 1e-2:  # printed to 4 decimals: renormalise, but do not hide a wrong one
+        qx, qy, qz, qw = qx / norm, qy / norm, qz / norm, qw / norm
+    pose = np.eye(4)
+    pose[:3, :3] = [
+        [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+        [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+        [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
+    ]
+    pose[:3, 3] = (tx, ty, tz)
+    return pose
+
+
+def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
+    """(1-based line number, fields) of the lines that are neither blank nor comments."""
+    lines = path.read_text(errors="replace").splitlines()
+    return [(n, line.split()) for n, line in enumerate(lines, 1) if line.strip() and not line.startswith("#")]
+
+
+def _floats(fields: list[str]) -> list[float] | None:
+    try:
+        return [float(field) for field in fields]
+    except ValueError:
+        return None
+
+
+def read_groundtruth(path: Path) -> list[TimedPose]:
+    """The poses of groundtruth.txt sorted by time; a line whose values do not parse keeps its problem."""
+    poses = []
+    for number, fields in _data_lines(path):
+        try:
+            timestamp = float(fields[0])
+        except ValueError:
+            log.warning("ignoring %s line %d: no timestamp", path, number)
+            continue
+        values = _floats(fields[1:])
+        if len(fields) != 8:
+            problem = f"unreadable pose: expected 7 values after the timestamp, found {len(fields) - 1}"
+            poses.append(TimedPose(timestamp, None, problem, number))
+        elif values is None:
+            poses.append(TimedPose(timestamp, None, "unreadable pose: a value is not a number", number))
+        else:
+            poses.append(TimedPose(timestamp, pose_from_tum(values), None, number))
+    return sorted(poses, key=lambda timed: timed.timestamp)
+
+
+def nearest(times: np.ndarray, timestamp: float) -> int:
+    """Index of the value in sorted `times` nearest to `timestamp`."""
+    right = int(np.searchsorted(times, timestamp))
+    candidates = [i for i in (right - 1, right) if 0 <= i < len(times)]
+    return min(candidates, key=lambda i: abs(times[i] - timestamp))
+
+
+class TumReader(SequenceReader):
+    format_name = "tum"
+    default_up = "auto"
+    depth_scale = 5000.0
+
+    @classmethod
+    def detect(cls, root: Path, options: ReaderOptions) -> bool:
+        return (root / "depth.txt").is_file()
+
+    def _load_intrinsics(self) -> tuple[np.ndarray, str]:
+        match = _SEQUENCE_CAMERA.search(self.root.resolve().name)
+        if match is None:
+            raise UserError(
+                f"{self.root}: TUM intrinsics unknown (the folder name says no freiburg1/2/3): "
+                "pass --intrinsics fx,fy,cx,cy"
+            )
+        camera = match.group(1)
+        return intrinsics_matrix(*FREIBURG_INTRINSICS[camera]), f"TUM freiburg{camera} (from the folder name)"
+
+    def _list_entries(self) -> list[Entry]:
+        groundtruth = self.root / "groundtruth.txt"
+        if not groundtruth.is_file():
+            raise UserError(f"{groundtruth}: not found (TUM poses come from groundtruth.txt)")
+        self.pose_source = groundtruth
+        poses = read_groundtruth(groundtruth)
+        times = np.array([timed.timestamp for timed in poses], dtype=np.float64)
+        entries = []
+        for number, fields in _data_lines(self.root / "depth.txt"):
+            try:
+                timestamp, name = float(fields[0]), fields[1]
+            except (ValueError, IndexError):
+                log.warning("ignoring %s line %d: expected 'timestamp file'", self.root / "depth.txt", number)
+                continue
+            entry = Entry(index=len(entries), timestamp=timestamp, depth_path=self.root / name)
+            self._associate(entry, poses, times)
+            entries.append(entry)
+        return entries
+
+    @staticmethod
+    def _associate(entry: Entry, poses: list[TimedPose], times: np.ndarray) -> None:
+        if len(poses) == 0:
+            entry.missing_pose = "groundtruth.txt has no poses"
+            return
+        match = poses[nearest(times, entry.timestamp)]
+        gap = abs(match.timestamp - entry.timestamp)
+        if gap > MAX_TIME_DIFFERENCE_S:
+            limit_ms, gap_ms = MAX_TIME_DIFFERENCE_S * 1000, gap * 1000
+            entry.missing_pose = f"no pose within {limit_ms:.0f} ms (the nearest is {gap_ms:.0f} ms away)"
+            return
+        entry.pose, entry.bad_pose = match.pose, match.problem
+        entry.pose_origin = f"groundtruth.txt line {match.line}"
