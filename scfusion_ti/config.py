@@ -74,7 +74,12 @@ class SensorModelConfig(_Section):
 
     mu: float = Field(0.15, gt=0, description="truncation band; rays allocate up to d + mu (m)")
     ray_start: float = Field(0.1, ge=0, description="rays allocate blocks from this distance (m)")
-    allocation_stride: int = Field(2, ge=1, description="every k-th pixel in u and v casts an allocation ray")
+    allocation_stride: int = Field(
+        2, ge=1, description="every k-th pixel in u and v allocates its surface band, d - mu to d + mu"
+    )
+    free_space_stride: int = Field(
+        8, ge=1, description="every k-th pixel allocates the free space before d - mu (at least allocation_stride)"
+    )
     sigma_min_voxels: float = Field(0.4, gt=0, description="sigma clamp, lower, in voxels")
     sigma_max_voxels: float = Field(0.7, gt=0, description="sigma clamp, upper, in voxels")
     p_min: float = Field(0.03, gt=0, lt=0.5, description="probability clamp, lower")

@@ -1,0 +1,110 @@
+"""Pictures of the occupied space: a surface mesh (marching cubes on the occupied indicator) with
+per-vertex class colours, and a point cloud of occupied voxel centres with labels. Both are in the
+map frame (y up, metres), written as PLY."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from skimage.measure import marching_cubes
+
+from scfusion_ti.labels import colorize
+from scfusion_ti.mapping.export import STATE_OCCUPIED, STATE_UNKNOWN
+from scfusion_ti.mapping.ply import write_ply
+
+UNLABELLED_COLOR = np.array([128, 128, 128], dtype=np.uint8)
+FRAME_COMMENT = "scfusion-ti map frame: y up, metres (world = inverse(world_to_map) * map)"
+
+
+@dataclass(frozen=True)
+class SurfaceMesh:
+    vertices: np.ndarray  # (V, 3) float64, map frame
+    faces: np.ndarray  # (F, 3) int32
+    labels: np.ndarray  # (V,) uint8: label of the occupied voxel each vertex belongs to
+
+    @property
+    def colors(self) -> np.ndarray:
+        return label_colors(self.labels)
+
+
+def label_colors(labels: np.ndarray) -> np.ndarray:
+    """Class colours, grey for occupied voxels without a label (0)."""
+    colors = colorize(labels).copy()
+    colors[labels == 0] = UNLABELLED_COLOR
+    return colors
+
+
+def occupied_surface_mesh(exported: dict[str, np.ndarray]) -> SurfaceMesh:
+    """The visible surface of the occupied voxels of a map.npz dict: marching cubes at 0.5 on the
+    occupied indicator, keeping only the triangles between occupied and observed-empty voxels. So the
+    occupied band's far side and sides (where it meets unknown space, up to 6 sigma behind the
+    surface) are left out. Vertices lie between an occupied and an empty voxel centre."""
+    state = exported["state"]
+    occupied = state == STATE_OCCUPIED
+    if not occupied.any():
+        return _empty_mesh()
+    # Crop to the occupied voxels and their neighbours; one unknown layer around closes the volume.
+    cells = np.argwhere(occupied)
+    low = np.maximum(cells.min(axis=0) - 1, 0)
+    high = np.minimum(cells.max(axis=0) + 2, state.shape)
+    region = np.pad(state[tuple(slice(a, b) for a, b in zip(low, high))], 1, constant_values=STATE_UNKNOWN)
+    inside = region == STATE_OCCUPIED
+    vertices, faces, _, _ = marching_cubes(inside.astype(np.float32), level=0.5, allow_degenerate=False)
+    keep = ~_next_to(region == STATE_UNKNOWN, vertices)[faces].any(axis=1)
+    used, faces = np.unique(faces[keep], return_inverse=True)
+    if len(used) == 0:
+        return _empty_mesh()
+    vertices = vertices[used]
+    cell = _nearest(inside, vertices) - 1 + low
+    labels = exported["label"][tuple(cell.T)]
+    positions = exported["origin"] + (vertices - 1 + low + 0.5) * float(exported["voxel_size"])
+    return SurfaceMesh(positions, faces.reshape(-1, 3).astype(np.int32), labels.astype(np.uint8))
+
+
+def _empty_mesh() -> SurfaceMesh:
+    return SurfaceMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros(0, np.uint8))
+
+
+def _cube_corners(vertices: np.ndarray, shape: tuple[int, ...]):
+    """The corners of each vertex's marching cube that the vertex was interpolated from: the two ends
+    of its edge (distance 0.5), or all 8 for a vertex at the cube's centre (distance 0.87)."""
+    base = np.floor(vertices).astype(np.int64)
+    for offset in np.ndindex(2, 2, 2):
+        corner = np.minimum(base + offset, np.array(shape) - 1)
+        distance = np.linalg.norm(vertices - corner, axis=1)
+        yield corner, distance, distance < 0.9
+
+
+def _next_to(voxels: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """Whether one of the voxels a vertex was interpolated from is set."""
+    touching = np.zeros(len(vertices), bool)
+    for corner, _, near in _cube_corners(vertices, voxels.shape):
+        touching |= near & voxels[tuple(corner.T)]
+    return touching
+
+
+def _nearest(voxels: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """For each vertex, the nearest set voxel among those it was interpolated from."""
+    best = np.zeros((len(vertices), 3), np.int64)
+    best_distance = np.full(len(vertices), np.inf)
+    for corner, distance, near in _cube_corners(vertices, voxels.shape):
+        better = near & voxels[tuple(corner.T)] & (distance < best_distance)
+        best[better], best_distance[better] = corner[better], distance[better]
+    return best
+
+
+def occupied_points(exported: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) map-frame centres of the occupied voxels and their (N,) labels."""
+    cells = np.argwhere(exported["state"] == STATE_OCCUPIED)
+    centres = exported["origin"] + (cells + 0.5) * float(exported["voxel_size"])
+    return centres, exported["label"][tuple(cells.T)].astype(np.uint8)
+
+
+def write_mesh_ply(path: Path | str, mesh: SurfaceMesh) -> None:
+    write_ply(path, mesh.vertices, mesh.colors, faces=mesh.faces, comments=(FRAME_COMMENT,))
+
+
+def write_points_ply(path: Path | str, points: np.ndarray, labels: np.ndarray) -> None:
+    write_ply(path, points, label_colors(labels), extra_uchar={"label": labels}, comments=(FRAME_COMMENT,))
