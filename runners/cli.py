@@ -54,6 +54,7 @@ def _register() -> None:
     config_cmd.register(app)
     bench_cmd.register(app)
     inspect_cmd.register(app)
+    from runners import sim_cmd; sim_cmd.register(app)  # noqa: E702
 
 
 _register()

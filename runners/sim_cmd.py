@@ -1,0 +1,107 @@
+"""`scfusion sim SEED --out DIR`: record a procedural room as a ScanNet export with complete ground truth."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import typer
+
+from scfusion_ti.errors import UserError
+
+# What a recording consists of; --overwrite removes exactly these, nothing else in the folder.
+_RECORDING_PARTS = ("depth", "pose", "intrinsic", "label", "gt_voxels.npz", "gt_mesh.ply", "preview.png", "room.json")
+
+
+def sim(
+    seed: int = typer.Argument(..., help="Room seed (>= 0); the same seed always gives the same room."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to write the recording into."),
+    frames: int = typer.Option(900, "--frames", help="Trajectory length in frames at 30 Hz (900 = 30 s)."),
+    noise: bool = typer.Option(True, "--noise/--no-noise", help="Kinect-style depth noise."),
+    width: int = typer.Option(640, "--width", help="Depth image width (intrinsics scale with it)."),
+    height: int = typer.Option(480, "--height", help="Depth image height."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a recording already in --out."),
+) -> None:
+    """Render room SEED along a hand-held trajectory into a ScanNet export, plus gt_voxels.npz,
+    gt_mesh.ply, preview.png, label/<i>.png and room.json.
+
+    Example: scfusion sim 0 --out /tmp/room0 --frames 300
+    """
+    if seed < 0:
+        raise UserError(f"sim: SEED must be >= 0 (got {seed})")
+    if frames < 1:
+        raise UserError(f"--frames must be at least 1 (got {frames})")
+    if width < 16 or height < 16:
+        raise UserError(f"--width and --height must be at least 16 (got {width}x{height})")
+    _prepare(out, overwrite)
+    from sim_sensor.record import record  # pyrender loads only for this command
+
+    summary = record(seed, out, frames=frames, noise=noise, width=width, height=height)
+    typer.echo(f"rendered and wrote {summary.frames} frames in {summary.render_seconds:.1f} s ({summary.fps:.1f} frames/s)")
+    typer.echo(f"wrote {out} (look at {out / 'preview.png'})")
+
+
+def _prepare(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
+    existing = [part for part in _RECORDING_PARTS if (out / part).exists()]
+    if existing and not overwrite:
+        raise UserError(f"{out}: already holds a recording ({existing[0]}); pass --overwrite to replace it")
+    for part in existing:
+        path = out / part
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise UserError(f"{out}: cannot create the folder ({error.strerror})") from None
+
+
+def bench_sim(
+    seed: int = typer.Option(0, "--seed", help="Room seed."),
+    frames: int = typer.Option(150, "--frames", help="Frames to render."),
+    width: int = typer.Option(640, "--width"),
+    height: int = typer.Option(480, "--height"),
+) -> None:
+    """Simulator speed: room building, trajectory planning, rendering (frames/s), noise, and
+    semantic voxelization of 64^3 map-frame sub-maps (ms each)."""
+    import time
+
+    import numpy as np
+
+    from scfusion_ti.geometry import world_to_map_for_up
+    from sim_sensor.camera import DepthCamera, scannet_intrinsics
+    from sim_sensor.noise import KinectNoise
+    from sim_sensor.scene import build_scene
+    from sim_sensor.trajectory import plan_trajectory
+    from sim_sensor.voxelize import voxelize
+
+    def timed(work):  # seconds, result
+        start = time.perf_counter()
+        result = work()
+        return time.perf_counter() - start, result
+
+    build_s, scene = timed(lambda: build_scene(seed))
+    plan_s, trajectory = timed(lambda: plan_trajectory(scene, frames))
+    camera = DepthCamera(scannet_intrinsics(width, height), width, height, scene)
+    first_s, (depth, _) = timed(lambda: camera.render(trajectory.poses[0]))
+    render_s, _ = timed(lambda: [camera.render(pose) for pose in trajectory.poses])
+    camera.close()
+    noise, rng = KinectNoise(), np.random.default_rng(0)
+    noise_s, _ = timed(lambda: [noise.apply(depth, rng) for _ in range(20)])
+    world_to_map = world_to_map_for_up("z")
+    centres = trajectory.positions[:: max(1, frames // 20)] @ world_to_map[:3, :3].T
+    origins = [np.array([c[0] - 1.6, 0.0, c[2] - 1.6]) for c in centres]
+    voxel_s, _ = timed(lambda: [voxelize(scene, o, (64, 64, 64), 0.05, world_to_map) for o in origins])
+    typer.echo(f"room {seed}: {len(scene.primitives)} solids, built in {build_s * 1000:.0f} ms")
+    typer.echo(f"trajectory of {frames} frames planned in {plan_s * 1000:.0f} ms")
+    typer.echo(f"renderer start and first frame: {first_s * 1000:.0f} ms")
+    typer.echo(f"render {width}x{height}: {frames / render_s:.1f} frames/s (depth + class image)")
+    typer.echo(f"Kinect noise: {noise_s / 20 * 1000:.1f} ms per frame")
+    typer.echo(f"voxelize 64^3 sub-map: {voxel_s / len(origins) * 1000:.1f} ms each ({len(origins)} sub-maps)")
+
+
+def register(app: typer.Typer) -> None:
+    from runners.bench_cmd import bench_app
+
+    app.command("sim")(sim)
+    bench_app.command("sim")(bench_sim)

@@ -1,0 +1,71 @@
+"""Simulated recordings rendered once and kept: `sim:SEED` sources read from here.
+
+A recording is rendered into a temporary folder beside its final place and renamed into
+place only when complete, so an interrupted render never leaves a half recording behind.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from scfusion_ti.errors import UserError
+from sim_sensor.record import SIMULATOR_VERSION, record
+
+log = logging.getLogger("scfusion")
+
+
+def cache_root() -> Path:
+    """`$SCFUSION_CACHE/sim`, or `~/.cache/scfusion_ti/sim`."""
+    base = os.environ.get("SCFUSION_CACHE")
+    return Path(base) / "sim" if base else Path.home() / ".cache" / "scfusion_ti" / "sim"
+
+
+def recording_key(seed: int, frames: int | None, noise: bool, width: int, height: int) -> str:
+    length = "full" if frames is None else f"{frames}f"
+    return f"v{SIMULATOR_VERSION}_room{seed}_{length}_{'noisy' if noise else 'clean'}_{width}x{height}"
+
+
+def recording_for(seed: int, frames: int | None = 900, noise: bool = True, width: int = 640, height: int = 480) -> Path:
+    """The folder of room `seed`'s recording (a ScanNet export with ground truth), rendered on first use.
+
+    frames: trajectory length at 30 Hz (None: a full scan of about two rounds of the room).
+    """
+    if seed < 0:
+        raise UserError(f"sim:{seed}: the room seed must be >= 0")
+    if frames is not None and frames < 1:
+        raise UserError(f"sim:{seed}: a recording needs at least one frame (got {frames})")
+    root = cache_root()
+    final = root / recording_key(seed, frames, noise, width, height)
+    if _complete(final):
+        return final
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise UserError(f"{root}: cannot create the simulator cache ({error.strerror}); set SCFUSION_CACHE") from None
+    log.info("rendering sim:%d once into %s", seed, final)
+    staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=root))
+    try:
+        record(seed, staging, frames=frames, noise=noise, width=width, height=height)
+        _move_into_place(staging, final)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return final
+
+
+def _complete(folder: Path) -> bool:
+    # room.json is written last.
+    return (folder / "room.json").is_file()
+
+
+def _move_into_place(staging: Path, final: Path) -> None:
+    if final.exists() and not _complete(final):  # left by hand, or by an older layout
+        shutil.rmtree(final, ignore_errors=True)
+    try:
+        os.rename(staging, final)
+    except OSError:
+        if not _complete(final):  # not another process finishing first: a real failure
+            raise

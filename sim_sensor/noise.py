@@ -1,0 +1,67 @@
+"""Kinect-style depth noise (Nguyen et al. 2012, DESIGN.md section 6), seeded.
+
+Axial Gaussian noise sigma(z) = 0.0012 + 0.0019 (z - 0.4)^2, dropouts along depth edges,
+small random holes, 1 mm quantisation and the sensor's working range.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class KinectNoise:
+    sigma_base: float = 0.0012  # m
+    sigma_quadratic: float = 0.0019  # m per m^2
+    sigma_offset: float = 0.4  # m
+    edge_jump: float = 0.05  # a neighbour this much nearer or farther (m, or 3% of z) makes an edge
+    edge_dropout: float = 0.7  # share of edge pixels lost
+    hole_seeds: float = 1.5e-4  # hole centres per pixel
+    hole_radius: tuple[int, int] = (1, 3)  # pixels
+    speckle: float = 1e-3  # isolated lost pixels, per pixel
+    quantum: float = 0.001  # m
+    near: float = 0.4  # m, nearer is lost
+    far: float = 6.0  # m, farther is lost
+
+    def sigma(self, depth: np.ndarray | float) -> np.ndarray | float:
+        """Axial standard deviation (m) at depth z (m)."""
+        return self.sigma_base + self.sigma_quadratic * (np.asarray(depth) - self.sigma_offset) ** 2
+
+    def apply(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A noisy copy of a clean float32 depth image (0 = no hit)."""
+        assert depth.ndim == 2 and depth.dtype == np.float32, "depth must be (H, W) float32"
+        valid = depth > 0
+        axial = rng.standard_normal(depth.shape, dtype=np.float32) * self.sigma(depth).astype(np.float32)
+        noisy = depth + axial
+        lost = self._holes(depth.shape, rng)
+        edges = np.flatnonzero(self._edges(depth, valid))
+        lost.flat[edges[rng.random(len(edges)) < self.edge_dropout]] = True
+        specks = rng.poisson(self.speckle * depth.size)
+        lost.flat[rng.integers(0, depth.size, specks)] = True
+        lost |= (noisy < self.near) | (noisy > self.far) | ~valid
+        noisy = np.round(noisy / self.quantum) * self.quantum
+        return np.where(lost, 0.0, noisy).astype(np.float32)
+
+    def _edges(self, depth: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """Pixels next to a depth jump (or to a missing reading), widened by one pixel."""
+        padded = np.pad(depth, 1, mode="edge")
+        height, width = depth.shape
+        jump = np.zeros(depth.shape, dtype=bool)
+        threshold = np.maximum(self.edge_jump, 0.03 * depth)
+        for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+            neighbour = padded[dy : dy + height, dx : dx + width]
+            jump |= (np.abs(neighbour - depth) > threshold) | ((neighbour > 0) != valid)
+        return cv2.dilate(jump.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+
+    def _holes(self, shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+        """Small round holes at random places."""
+        holes = np.zeros(shape, dtype=np.uint8)
+        count = rng.poisson(self.hole_seeds * shape[0] * shape[1])
+        rows, cols = rng.integers(0, shape[0], count), rng.integers(0, shape[1], count)
+        radii = rng.integers(self.hole_radius[0], self.hole_radius[1] + 1, count)
+        for row, col, radius in zip(rows, cols, radii):
+            cv2.circle(holes, (int(col), int(row)), int(radius), 1, -1)
+        return holes.astype(bool)

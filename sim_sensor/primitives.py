@@ -1,0 +1,170 @@
+"""Labelled solid primitives in the world frame (z up): yaw-oriented boxes and vertical cylinders.
+
+Every room surface and every piece of furniture is one of these, which makes exact
+voxelization (point-in-solid tests) and exact clearance (point-to-solid distances) cheap.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Union
+
+import numpy as np
+import trimesh
+
+CYLINDER_SECTIONS = 20
+_CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Box:
+    """A box rotated by `yaw` (radians) about world z; `half_size` along its own axes."""
+
+    center: tuple[float, float, float]
+    half_size: tuple[float, float, float]
+    label: int
+    yaw: float = 0.0
+    group: int = -1  # which furniture piece it belongs to; -1 for the room's shell
+
+    def rotation(self) -> np.ndarray:
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    def to_local(self, points: np.ndarray) -> np.ndarray:
+        """World points (N, 3) in the box's own frame (centre at the origin)."""
+        return (points - np.asarray(self.center)) @ self.rotation()
+
+    def corners(self) -> np.ndarray:
+        return (_CORNER_SIGNS * np.asarray(self.half_size)) @ self.rotation().T + np.asarray(self.center)
+
+    def bounds(self) -> np.ndarray:
+        """World AABB as [[xmin, ymin, zmin], [xmax, ymax, zmax]]."""
+        corners = self.corners()
+        return np.array([corners.min(axis=0), corners.max(axis=0)])
+
+    def contains(self, points: np.ndarray, min_half: float = 0.0) -> np.ndarray:
+        """Which points lie inside; half sizes below `min_half` are widened to it (thin parts)."""
+        half = np.maximum(np.asarray(self.half_size), min_half)
+        return np.all(np.abs(self.to_local(points)) <= half, axis=1)
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Euclidean distance from each point to the solid (0 inside)."""
+        outside = np.maximum(np.abs(self.to_local(points)) - np.asarray(self.half_size), 0.0)
+        return np.linalg.norm(outside, axis=1)
+
+    def footprint_polygon(self) -> np.ndarray:
+        """The (4, 2) xy corners of the box seen from above, counter-clockwise."""
+        hx, hy = self.half_size[0], self.half_size[1]
+        local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+        return local @ self.rotation()[:2, :2].T + np.asarray(self.center[:2])
+
+    def contains_xy(self, xy: np.ndarray) -> np.ndarray:
+        local = (xy - np.asarray(self.center[:2])) @ self.rotation()[:2, :2]
+        return np.all(np.abs(local) <= np.asarray(self.half_size[:2]), axis=1)
+
+    def to_mesh(self) -> trimesh.Trimesh:
+        transform = np.eye(4)
+        transform[:3, :3] = self.rotation()
+        transform[:3, 3] = self.center
+        return trimesh.creation.box(extents=2.0 * np.asarray(self.half_size), transform=transform)
+
+    def moved(self, rotation_yaw: float, offset: np.ndarray) -> "Box":
+        """This box rotated by `rotation_yaw` about the world z axis through the origin, then shifted."""
+        c, s = math.cos(rotation_yaw), math.sin(rotation_yaw)
+        x, y, z = self.center
+        center = (c * x - s * y + offset[0], s * x + c * y + offset[1], z + offset[2])
+        return replace(self, center=tuple(float(v) for v in center), yaw=_wrap(self.yaw + rotation_yaw))
+
+    @property
+    def z_range(self) -> tuple[float, float]:
+        return self.center[2] - self.half_size[2], self.center[2] + self.half_size[2]
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """A vertical cylinder: axis through `center_xy`, from `z_min` to `z_max`."""
+
+    center_xy: tuple[float, float]
+    z_min: float
+    z_max: float
+    radius: float
+    label: int
+    group: int = -1
+
+    def bounds(self) -> np.ndarray:
+        x, y = self.center_xy
+        r = self.radius
+        return np.array([[x - r, y - r, self.z_min], [x + r, y + r, self.z_max]])
+
+    def contains(self, points: np.ndarray, min_half: float = 0.0) -> np.ndarray:
+        # A thin cylinder must still hold a voxel column: any point of a square lattice of
+        # spacing v lies within v / sqrt(2) of a lattice point.
+        radius = max(self.radius, min_half * math.sqrt(2.0))
+        z_mid, z_half = 0.5 * (self.z_min + self.z_max), max(0.5 * (self.z_max - self.z_min), min_half)
+        radial = np.hypot(points[:, 0] - self.center_xy[0], points[:, 1] - self.center_xy[1])
+        return (radial <= radius) & (np.abs(points[:, 2] - z_mid) <= z_half)
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        radial = np.hypot(points[:, 0] - self.center_xy[0], points[:, 1] - self.center_xy[1])
+        d_radial = np.maximum(radial - self.radius, 0.0)
+        d_z = np.maximum(np.maximum(self.z_min - points[:, 2], points[:, 2] - self.z_max), 0.0)
+        return np.hypot(d_radial, d_z)
+
+    def contains_xy(self, xy: np.ndarray) -> np.ndarray:
+        return np.hypot(xy[:, 0] - self.center_xy[0], xy[:, 1] - self.center_xy[1]) <= self.radius
+
+    def to_mesh(self) -> trimesh.Trimesh:
+        transform = np.eye(4)
+        transform[:3, 3] = (*self.center_xy, 0.5 * (self.z_min + self.z_max))
+        return trimesh.creation.cylinder(
+            radius=self.radius, height=self.z_max - self.z_min, sections=CYLINDER_SECTIONS, transform=transform
+        )
+
+    def moved(self, rotation_yaw: float, offset: np.ndarray) -> "Cylinder":
+        c, s = math.cos(rotation_yaw), math.sin(rotation_yaw)
+        x, y = self.center_xy
+        return replace(
+            self,
+            center_xy=(float(c * x - s * y + offset[0]), float(s * x + c * y + offset[1])),
+            z_min=float(self.z_min + offset[2]),
+            z_max=float(self.z_max + offset[2]),
+        )
+
+    @property
+    def z_range(self) -> tuple[float, float]:
+        return self.z_min, self.z_max
+
+
+Primitive = Union[Box, Cylinder]
+
+
+def box_from_bounds(lo: tuple[float, float, float], hi: tuple[float, float, float], label: int) -> Box:
+    """An axis-aligned box between two corners (local furniture coordinates or world)."""
+    assert all(h > l for l, h in zip(lo, hi)), f"empty box {lo} .. {hi}"
+    center = tuple(0.5 * (l + h) for l, h in zip(lo, hi))
+    half = tuple(0.5 * (h - l) for l, h in zip(lo, hi))
+    return Box(center=center, half_size=half, label=label)  # type: ignore[arg-type]
+
+
+def with_group(primitive: Primitive, group: int) -> Primitive:
+    return replace(primitive, group=group)
+
+
+def distance_to_primitives(points: np.ndarray, primitives: list[Primitive] | tuple[Primitive, ...]) -> np.ndarray:
+    """Distance from each point (N, 3) to the nearest solid."""
+    points = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    nearest = np.full(len(points), np.inf)
+    for primitive in primitives:
+        nearest = np.minimum(nearest, primitive.distance(points))
+    return nearest
+
+
+def bounds_of(primitives: list[Primitive] | tuple[Primitive, ...]) -> np.ndarray:
+    """The world AABB [[min], [max]] of several primitives."""
+    all_bounds = np.array([p.bounds() for p in primitives])
+    return np.array([all_bounds[:, 0].min(axis=0), all_bounds[:, 1].max(axis=0)])
+
+
+def _wrap(angle: float) -> float:
+    return float((angle + math.pi) % (2.0 * math.pi) - math.pi)

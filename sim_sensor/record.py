@@ -1,0 +1,107 @@
+"""Record a simulated room as a ScanNet export plus its complete ground truth.
+
+Writes into a folder: `depth/`, `pose/`, `intrinsic/` (ScanNet export, world z up, floor at
+z = 0), `label/<i>.png` (per-frame class images, uint8 ids), `gt_voxels.npz`, `gt_mesh.ply`,
+`preview.png` and `room.json` (docs/FORMATS.md).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from scfusion_ti.config import MapConfig
+from scfusion_ti.sensor.scannet_writer import ScanNetWriter
+from sim_sensor.sequence import SimulatedSequence, simulated_sequence
+from sim_sensor.preview import top_view
+from sim_sensor.scene import Scene, scene_mesh
+from sim_sensor.trajectory import FPS, yaw_of
+from sim_sensor.voxelize import voxelize_room
+
+SIMULATOR_VERSION = 1  # bump when rooms, trajectories or rendering change; it keys the cache
+
+
+@dataclass(frozen=True)
+class RecordingSummary:
+    out_dir: Path
+    frames: int
+    render_seconds: float
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.render_seconds if self.render_seconds > 0 else float("inf")
+
+
+def record(
+    seed: int,
+    out_dir: Path | str,
+    frames: int | None = 900,
+    noise: bool = True,
+    width: int = 640,
+    height: int = 480,
+    progress: bool = True,
+    voxel_size: float | None = None,
+) -> RecordingSummary:
+    """Render room `seed` along a trajectory of `frames` frames (None: a full scan) into `out_dir`."""
+    out_dir = Path(out_dir)
+    voxel_size = voxel_size or MapConfig().voxel_size
+    sequence = simulated_sequence(seed, frames, noise=noise, width=width, height=height)
+    try:
+        seconds = _write_frames(sequence, out_dir, progress)
+    finally:
+        sequence.camera.close()
+    write_ground_truth(sequence.scene, out_dir, voxel_size, sequence)
+    _write_room_json(sequence, out_dir, noise, voxel_size)
+    return RecordingSummary(out_dir=out_dir, frames=len(sequence), render_seconds=seconds)
+
+
+def _write_frames(sequence: SimulatedSequence, out_dir: Path, progress: bool) -> float:
+    writer = ScanNetWriter(out_dir, sequence.intrinsics)
+    start = time.perf_counter()
+    frames = tqdm(
+        sequence.with_labels(), total=len(sequence), desc=f"rendering room {sequence.scene.seed}",
+        unit="frame", disable=not progress, file=sys.stderr,
+    )
+    for frame, classes in frames:
+        writer.write(frame, extra_images={"label": classes})
+    return time.perf_counter() - start
+
+
+def write_ground_truth(scene: Scene, out_dir: Path, voxel_size: float, sequence: SimulatedSequence | None = None) -> None:
+    """`gt_voxels.npz`, `gt_mesh.ply` and `preview.png` (with the camera path if a sequence is given)."""
+    grid, origin = voxelize_room(scene, voxel_size)
+    np.savez_compressed(out_dir / "gt_voxels.npz", label=grid, origin=origin, voxel_size=np.float64(voxel_size))
+    scene_mesh(scene).coloured().export(out_dir / "gt_mesh.ply")
+    path_xy = path_yaw = None
+    if sequence is not None:
+        path_xy = sequence.trajectory.positions[:, :2]
+        path_yaw = yaw_of(sequence.trajectory.poses)
+    image = top_view(grid, origin, voxel_size, path_xy, view_every=int(FPS), path_yaw=path_yaw)
+    cv2.imwrite(str(out_dir / "preview.png"), image[..., ::-1])
+
+
+def _write_room_json(sequence: SimulatedSequence, out_dir: Path, noise: bool, voxel_size: float) -> None:
+    trajectory = sequence.trajectory
+    steps = np.linalg.norm(np.diff(trajectory.positions, axis=0), axis=1)
+    info = {
+        "simulator_version": SIMULATOR_VERSION,
+        "seed": sequence.scene.seed,
+        "frames": len(sequence),
+        "fps": FPS,
+        "noise": noise,
+        "width": sequence.camera.width,
+        "height": sequence.camera.height,
+        "intrinsics": sequence.intrinsics.tolist(),
+        "world_up": "z",
+        "voxel_size": voxel_size,
+        "trajectory": {"length_m": float(steps.sum()), "loop_xy": np.round(trajectory.loop_xy, 4).tolist()},
+        **sequence.scene.to_json(),
+    }
+    (out_dir / "room.json").write_text(json.dumps(info, indent=1))

@@ -1,0 +1,88 @@
+"""A simulated sensor sequence that renders only the frames asked for, when they are asked for."""
+
+from __future__ import annotations
+
+from typing import Iterator
+
+import numpy as np
+
+from scfusion_ti.sensor.frame import Frame
+from sim_sensor.camera import DepthCamera, scannet_intrinsics
+from sim_sensor.noise import KinectNoise
+from sim_sensor.scene import NOISE_STREAM, Scene, build_scene
+from sim_sensor.trajectory import Trajectory, plan_trajectory
+
+
+class SimulatedSequence:
+    """Frames of `trajectory` through `scene` seen by `camera`: one in `every`, at most `frames`
+    of them, each rendered only when it is reached.
+
+    Each frame's noise is drawn from its own seeded stream (room seed, frame index), so a frame
+    looks the same whichever frames are rendered around it.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        trajectory: Trajectory,
+        camera: DepthCamera,
+        every: int = 1,
+        frames: int | None = None,
+        noise: KinectNoise | None = None,
+    ) -> None:
+        assert every >= 1, "every must be at least 1"
+        assert frames is None or frames >= 1, "frames must be at least 1"
+        self.scene, self.trajectory, self.camera, self.noise = scene, trajectory, camera, noise
+        chosen = list(range(0, len(trajectory), every))
+        self.indices: list[int] = chosen if frames is None else chosen[:frames]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        return self.camera.intrinsics
+
+    def render(self, index: int) -> tuple[Frame, np.ndarray]:
+        """Trajectory frame `index` as a Frame, and its class image (of the clean render)."""
+        pose = self.trajectory.poses[index]
+        if self.camera.scene is not self.scene:  # one camera can serve many rooms
+            self.camera.set_scene(self.scene)
+        depth, classes = self.camera.render(pose)
+        if self.noise is not None:
+            depth = self.noise.apply(depth, np.random.default_rng((self.scene.seed, NOISE_STREAM, index)))
+        frame = Frame(
+            index=index,
+            timestamp=float(self.trajectory.timestamps[index]),
+            depth=depth,
+            intrinsics=self.camera.intrinsics.copy(),
+            pose=pose.copy(),
+            source=f"sim:{self.scene.seed}#{index}",
+        )
+        return frame, classes
+
+    def with_labels(self) -> Iterator[tuple[Frame, np.ndarray]]:
+        for index in self.indices:
+            yield self.render(index)
+
+    def __iter__(self) -> Iterator[Frame]:
+        for frame, _ in self.with_labels():
+            yield frame
+
+
+def simulated_sequence(
+    seed: int,
+    trajectory_frames: int | None = None,
+    every: int = 1,
+    noise: bool = True,
+    width: int = 640,
+    height: int = 480,
+    camera: DepthCamera | None = None,
+) -> SimulatedSequence:
+    """Room `seed`, a trajectory of `trajectory_frames` (None: a full scan, two rounds of the room),
+    ScanNet intrinsics scaled to width x height (or `camera`, reused across rooms), Kinect
+    noise if asked; renders nothing yet."""
+    scene = build_scene(seed)
+    trajectory = plan_trajectory(scene, trajectory_frames)
+    camera = camera or DepthCamera(scannet_intrinsics(width, height), width, height)
+    return SimulatedSequence(scene, trajectory, camera, every=every, noise=KinectNoise() if noise else None)

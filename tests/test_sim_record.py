@@ -1,0 +1,105 @@
+"""Recording a simulated room: the ScanNet export the readers load, the ground-truth files, the
+cache that renders once and atomically, and the `scfusion sim` command's errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+from typer.testing import CliRunner
+
+from scfusion_ti import labels
+from scfusion_ti.errors import UserError
+from scfusion_ti.sensor.scannet import ScanNetReader
+from sim_sensor import cache, record
+from sim_sensor.camera import scannet_intrinsics
+from sim_sensor.scene import build_scene
+from sim_sensor.trajectory import plan_trajectory
+from sim_sensor.voxelize import voxelize_room
+
+SEED, FRAMES, WIDTH, HEIGHT = 4, 5, 160, 120
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("room")
+    record.record(SEED, out, frames=FRAMES, noise=False, width=WIDTH, height=HEIGHT, progress=False)
+    return out
+
+
+def test_recording_is_a_scannet_export_the_reader_loads(recording: Path) -> None:
+    reader = ScanNetReader(recording)
+    frames = list(reader)
+    assert [f.index for f in frames] == list(range(FRAMES))
+    np.testing.assert_allclose(reader.intrinsics, scannet_intrinsics(WIDTH, HEIGHT), atol=1e-6)
+    assert reader.up_axis == "z" and reader.floor_height == 0.0
+    poses = plan_trajectory(build_scene(SEED), FRAMES).poses
+    for frame in frames:
+        np.testing.assert_allclose(frame.pose, poses[frame.index], atol=1e-8)
+        assert frame.depth.shape == (HEIGHT, WIDTH) and np.all(frame.depth > 0)  # no noise: no holes
+        classes = cv2.imread(str(recording / "label" / f"{frame.index}.png"), cv2.IMREAD_UNCHANGED)
+        assert classes.shape == (HEIGHT, WIDTH) and classes.dtype == np.uint8
+        assert set(np.unique(classes)) <= set(range(1, labels.NUM_CLASSES))
+
+
+def test_ground_truth_files(recording: Path) -> None:
+    with np.load(recording / "gt_voxels.npz") as saved:
+        grid, origin, voxel = saved["label"], saved["origin"], float(saved["voxel_size"])
+    expected, expected_origin = voxelize_room(build_scene(SEED), 0.05)
+    assert voxel == 0.05 and grid.dtype == np.uint8
+    np.testing.assert_array_equal(grid, expected)
+    np.testing.assert_allclose(origin, expected_origin)
+    mesh = trimesh.load(recording / "gt_mesh.ply", process=False)
+    colours = {tuple(c) for c in np.asarray(mesh.visual.face_colors)[:, :3]}
+    assert colours <= {tuple(c) for c in labels.COLORS} and len(colours) >= 6
+    preview = cv2.imread(str(recording / "preview.png"))
+    assert preview.ndim == 3 and min(preview.shape[:2]) > 200
+    room = json.loads((recording / "room.json").read_text())
+    assert room["seed"] == SEED and room["frames"] == FRAMES and room["noise"] is False
+    assert room["width"] == WIDTH and room["room"]["height"] == pytest.approx(build_scene(SEED).room.height)
+
+
+def test_cache_renders_once_and_atomically(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("SCFUSION_CACHE", str(tmp_path))
+    calls: list[Path] = []
+
+    def fake_record(seed: int, out: Path, **options) -> None:
+        calls.append(Path(out))
+        (Path(out) / "depth").mkdir()
+        if options["frames"] == 13:
+            raise KeyboardInterrupt  # interrupted half way
+        (Path(out) / "room.json").write_text("{}")
+
+    monkeypatch.setattr(cache, "record", fake_record)
+    first = cache.recording_for(3, 20, noise=False, width=WIDTH, height=HEIGHT)
+    again = cache.recording_for(3, 20, noise=False, width=WIDTH, height=HEIGHT)
+    assert first == again and len(calls) == 1
+    assert first.parent == tmp_path / "sim" and (first / "room.json").is_file()
+    assert cache.recording_for(3, 21, noise=False, width=WIDTH, height=HEIGHT) != first  # keyed by length
+    with pytest.raises(KeyboardInterrupt):
+        cache.recording_for(3, 13, noise=False, width=WIDTH, height=HEIGHT)
+    assert sorted(p.name for p in (tmp_path / "sim").iterdir()) == sorted([first.name, cache.recording_key(3, 21, False, WIDTH, HEIGHT)])
+    with pytest.raises(UserError):
+        cache.recording_for(-1)
+
+
+def test_sim_command_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
+    from runners.cli import app
+
+    runner = CliRunner()
+    result = runner.invoke(app, ["sim", "--out", str(tmp_path / "x"), "--", "-3"])
+    assert isinstance(result.exception, UserError) and "SEED" in str(result.exception)
+    result = runner.invoke(app, ["sim", "1", "--out", str(tmp_path / "x"), "--frames", "0"])
+    assert isinstance(result.exception, UserError) and "--frames" in str(result.exception)
+    taken = tmp_path / "taken"
+    (taken / "depth").mkdir(parents=True)
+    result = runner.invoke(app, ["sim", "1", "--out", str(taken)])
+    assert isinstance(result.exception, UserError) and "--overwrite" in str(result.exception)
+    a_file = tmp_path / "file"
+    a_file.write_text("")
+    result = runner.invoke(app, ["sim", "1", "--out", str(a_file)])
+    assert isinstance(result.exception, UserError) and "not a folder" in str(result.exception)
