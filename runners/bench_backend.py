@@ -2,8 +2,13 @@
 
 Each operation is a `BackendCase`: a call timed per 64^3 box, a target, and a reference
 measured in the same run, so the printed ratio does not depend on how loaded the machine is.
-To add an operation (extraction, fusion), write a function `Config -> list[BackendCase]` and
-append it to `CASE_BUILDERS`.
+To add an operation, write a function `(Config, Generator) -> list[BackendCase]` and append it to
+`CASE_BUILDERS`. Cases on the Taichi map (`uses_torch=False`) run once, in their own table: Taichi's
+thread count is fixed per process (pipeline.taichi_threads), torch's is what the command varies.
+
+The map cases run on a box room (floor, walls, ceiling, furniture) integrated from a short sweep of
+ScanNet-sized frames, in the box of the last view's covering with the most allocated voxels; their
+references do the same operation in numpy on the map's dense export.
 """
 
 from __future__ import annotations
@@ -21,8 +26,8 @@ from runners.options import ConfigFile, SetOverrides, resolve_config
 from scfusion_ti.config import Config
 from scfusion_ti.labels import CHAIR, FLOOR, FURNITURE, NUM_SEMANTIC, OBJECTS, SOFA, TABLE, WALL
 
-# torch and what needs it are imported inside the functions: the CLI registers this command at
-# start-up, and importing torch there would slow down every other subcommand.
+# torch, Taichi and what needs them are imported inside the functions: the CLI registers this
+# command at start-up, and importing them there would slow down every other subcommand.
 if TYPE_CHECKING:
     import torch
 
@@ -37,6 +42,7 @@ class BackendCase:
     reference_name: str
     reference: Callable[[], object]
     note: str = ""  # one line printed under the table, e.g. how far the two agree
+    uses_torch: bool = True  # False: timed once, not per torch thread count
 
 
 CaseBuilder = Callable[[Config, np.random.Generator], list[BackendCase]]
@@ -128,7 +134,83 @@ def crf_cases(config: Config, rng: np.random.Generator, occupancy: float = 0.25)
     ]
 
 
-CASE_BUILDERS: list[CaseBuilder] = [crf_cases]
+# --- map operations (Taichi) -----------------------------------------------------------------
+
+
+def map_cases(config: Config, rng: np.random.Generator) -> list[BackendCase]:
+    """Extraction, gated and naive fusion, the CRF's snapshot and write-back, the floor estimate and
+    one frame's covering with its staleness counts, each against numpy on the map's dense export."""
+    from runners import bench_room
+    from scfusion_ti.crf import CRFResult, merge_write_back
+    from scfusion_ti.fusion import fuse_submap, read_crf_snapshot, write_back_crf
+    from scfusion_ti.runtime import init_taichi
+    from scfusion_ti.submap import cover_frustum, estimate_floor_height, extract_submap, measure_staleness
+
+    init_taichi(config.pipeline.arch, config.pipeline.taichi_threads)
+    scan = bench_room.scan_room(config, rng)
+    occupancy_map, anchor, frame = scan.occupancy_map, scan.anchor, scan.occupancy_map.frame_count
+    view = (occupancy_map, scan.last_pose, scan.intrinsics, scan.width, scan.height, 0.0)
+    covering = cover_frustum(*view)
+    observed_weight = config.sensor_model.observed_weight
+    camera_height = float(scan.last_pose[2, 3])  # world z up: the map's y
+    buffer = np.empty((2,) + scan.labels.shape, np.float32)
+    agreement = _map_agreement(scan, covering, buffer)
+    # The first fusion allocates the blocks the prediction fills; the timed runs see the fused box.
+    first_fusion = fuse_submap(occupancy_map, anchor, scan.labels, scan.confidence, frame)
+    dense = bench_room.DenseRegion(occupancy_map, covering)
+    snapshot = read_crf_snapshot(occupancy_map, anchor)
+    # The timed write-back writes the snapshot's own values: every node passes the check and is
+    # written, and the map stays the same for the next run.
+    same_values = CRFResult(snapshot.labels, snapshot.label_weight, snapshot.node_mask)
+
+    def numpy_write_back() -> object:
+        _, box = dense.box(anchor)
+        merged = merge_write_back(snapshot.labels, snapshot.label_weight, box["label"], box["label_weight"],
+                                  same_values)
+        box["label"][...], box["label_weight"][...] = merged.labels, merged.weight
+        return merged
+
+    note = (f"map: {scan.frames} frames of {scan.width}x{scan.height}, {occupancy_map.num_active_blocks()} blocks; "
+            f"box {tuple(int(a) for a in anchor)} of {len(covering)}: first fusion {first_fusion}, "
+            f"{int(snapshot.node_mask.sum())} CRF nodes after it; {agreement}. Timed fusion runs find the blocks "
+            f"allocated; the timed write-back writes every node. The floor estimate runs over the whole map "
+            f"(found {estimate_floor_height(occupancy_map, camera_height)} m), its reference over the covering.")
+    numpy_name = "numpy on the export"
+    cases = [
+        ("extraction", lambda: extract_submap(occupancy_map, anchor, out=buffer), 2.0,
+         numpy_name, lambda: dense.extraction(anchor, observed_weight)),
+        ("fusion, gated", lambda: fuse_submap(occupancy_map, anchor, scan.labels, scan.confidence, frame), 3.0,
+         numpy_name, lambda: dense.fuse_gated(anchor, scan.labels, scan.confidence, frame, config)),
+        ("fusion, naive", lambda: fuse_submap(occupancy_map, anchor, scan.labels, None, frame, "naive"), 3.0,
+         numpy_name, lambda: dense.fuse_naive(anchor, scan.labels, frame)),
+        ("crf snapshot", lambda: read_crf_snapshot(occupancy_map, anchor), None,
+         numpy_name, lambda: dense.crf_snapshot(anchor)),
+        ("crf write-back", lambda: write_back_crf(occupancy_map, snapshot, same_values), None,
+         "crf.merge_write_back", numpy_write_back),
+        ("floor estimate", lambda: estimate_floor_height(occupancy_map, camera_height), None,
+         numpy_name, lambda: dense.upward_surfaces(observed_weight)),
+        (f"cover+stale, {len(covering)} boxes", lambda: measure_staleness(occupancy_map, cover_frustum(*view)), None,
+         numpy_name, lambda: dense.staleness(covering, occupancy_map.frame_count, config.submap.tau_t)),
+    ]
+    return [BackendCase(*case, note=note if n == 0 else "", uses_torch=False) for n, case in enumerate(cases)]
+
+
+def _map_agreement(scan, covering: np.ndarray, buffer: np.ndarray) -> str:
+    """Untimed, before any fusion: how far extraction and staleness agree with numpy."""
+    from runners import bench_room
+    from scfusion_ti.submap import extract_submap, measure_staleness
+
+    occupancy_map, config = scan.occupancy_map, scan.occupancy_map.config
+    dense = bench_room.DenseRegion(occupancy_map, covering)
+    extracted = extract_submap(occupancy_map, scan.anchor, out=buffer).network_input
+    difference = np.abs(extracted - dense.extraction(scan.anchor, config.sensor_model.observed_weight)).max()
+    measured = measure_staleness(occupancy_map, covering)
+    same = np.array_equal(np.c_[measured.allocated, measured.stale],
+                          dense.staleness(covering, occupancy_map.frame_count, config.submap.tau_t))
+    return f"max |extraction - numpy| = {difference:.1e}, staleness counts equal to numpy: {same}"
+
+
+CASE_BUILDERS: list[CaseBuilder] = [map_cases, crf_cases]
 
 
 # --- command ---------------------------------------------------------------------------------
@@ -144,8 +226,8 @@ def _parse_threads(text: str) -> list[int]:
     return threads
 
 
-def _print_table(threads: int, rows: list[tuple[BackendCase, float, float]]) -> None:
-    typer.echo(f"torch threads {threads}")
+def _print_table(title: str, rows: list[tuple[BackendCase, float, float]]) -> None:
+    typer.echo(title)
     typer.echo(f"  {'case':<24} {'ms':>8} {'target':>8}  {'reference':<24} {'ref ms':>9} {'ratio':>7}")
     for case, ms, reference_ms in rows:
         target = f"{case.target_ms:g}" if case.target_ms is not None else "-"
@@ -172,12 +254,22 @@ def backend(
     cases = [case for build in CASE_BUILDERS for case in build(config, np.random.default_rng(seed))]
     typer.echo(f"bench backend: per {config.submap.size}^3 box, median of {runs} runs "
                f"(references: {reference_runs}); targets in ms on this CPU")
+
+    def timed(selected: list[BackendCase]) -> list[tuple[BackendCase, float, float]]:
+        return [(case, median_ms(case.run, runs), median_ms(case.reference, reference_runs, warm_up=False))
+                for case in selected]
+
+    taichi_cases = [case for case in cases if not case.uses_torch]
+    if taichi_cases:
+        from scfusion_ti.runtime import current_arch
+
+        taichi_threads = config.pipeline.taichi_threads or "all cores"
+        _print_table(f"taichi {current_arch()}, threads: {taichi_threads}", timed(taichi_cases))
     previous_threads = torch.get_num_threads()
     try:
         for count in thread_counts:
             torch.set_num_threads(count)
-            rows = [(case, median_ms(case.run, runs), median_ms(case.reference, reference_runs, warm_up=False)) for case in cases]
-            _print_table(torch.get_num_threads(), rows)
+            _print_table(f"torch threads {torch.get_num_threads()}", timed([case for case in cases if case.uses_torch]))
     finally:
         torch.set_num_threads(previous_threads)
     for case in cases:

@@ -1,0 +1,163 @@
+"""Which boxes are due for completion, and the bounded queue they wait in (DESIGN.md section 5).
+
+A voxel is stale if it was never completed (completion_stamp == -1) or last completed more than
+tau_t frames ago (map.frame_count - stamp > tau_t). A box is due when it has allocated voxels (the
+voxels of allocated blocks inside the extent) and at least tau_s of them are stale. Stamps are the
+map's frame_count when the box was extracted (see `extraction.extract_submap`).
+
+Completion is slower than the frame rate, so due boxes wait in a `DueQueue`, most stale first. The
+queue holds descriptors, not voxels: the map owner extracts a box only when the completion worker
+can take it (`pop_still_due` re-measures it first), so the network sees fresh data.
+
+Per frame, on the map owner's thread: anchors = covering.cover_frustum(...);
+queue_due_boxes(queue, measure_staleness(map, anchors), tau_s, map.frame_count); when the worker
+is free: box = pop_still_due(queue, map), then extraction.extract_submap(map, box.anchor).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from scfusion_ti.kernels import submap as kernels
+
+if TYPE_CHECKING:
+    from scfusion_ti.mapping import OccupancyMap
+
+Anchor = tuple[int, int, int]
+
+
+@dataclass(frozen=True)
+class BoxStaleness:
+    """Per box of a covering: anchors (N, 3) int32, allocated and stale voxel counts (N,) int64."""
+
+    anchors: np.ndarray
+    allocated: np.ndarray
+    stale: np.ndarray
+
+    @property
+    def stale_fraction(self) -> np.ndarray:
+        """float64 (N,) stale / allocated, 0 for a box without allocated voxels."""
+        return np.divide(self.stale, self.allocated, out=np.zeros(len(self.allocated)), where=self.allocated > 0)
+
+    def due(self, tau_s: float) -> np.ndarray:
+        """bool (N,): allocated voxels and a stale fraction of at least tau_s."""
+        return (self.allocated > 0) & (self.stale_fraction >= tau_s)
+
+
+def measure_staleness(occupancy_map: OccupancyMap, anchors: np.ndarray) -> BoxStaleness:
+    """Allocated and stale voxel counts of every box, in one kernel pass (settings from
+    config.submap: size, tau_t)."""
+    anchors = np.ascontiguousarray(anchors, dtype=np.int32).reshape(-1, 3)
+    settings = occupancy_map.config.submap
+    counts = np.zeros((len(anchors), 2), np.int32)
+    if len(anchors):
+        kernels.count_stale_voxels(
+            occupancy_map, anchors, settings.size, occupancy_map.frame_count, settings.tau_t, counts
+        )
+    allocated, stale = (counts[:, column].astype(np.int64) for column in (kernels.ALLOCATED, kernels.STALE))
+    return BoxStaleness(anchors, allocated, stale)
+
+
+@dataclass(frozen=True)
+class DueBox:
+    """A box waiting for completion: its stale fraction when last measured, the frame (map
+    frame_count) when it entered the queue, and when it was last measured."""
+
+    anchor: Anchor
+    stale_fraction: float
+    queued_frame: int
+    measured_frame: int
+
+
+class DueQueue:
+    """Bounded priority queue of due boxes, most stale first (ties: the longest waiting first).
+    Offering a box that is already waiting updates it. When full, the least stale box (ties: the
+    latest arrival) is dropped, possibly the one offered, and counted in `dropped`."""
+
+    def __init__(self, capacity: int) -> None:
+        assert capacity >= 1, "capacity must be >= 1"
+        self.capacity = int(capacity)
+        self.dropped = 0
+        self._waiting: dict[Anchor, DueBox] = {}
+        self._arrival: dict[Anchor, int] = {}
+        self._arrivals = 0
+
+    def __len__(self) -> int:
+        return len(self._waiting)
+
+    def __contains__(self, anchor: object) -> bool:
+        return _as_anchor(anchor) in self._waiting
+
+    def offer(self, anchor: np.ndarray | Anchor, stale_fraction: float, frame: int) -> bool:
+        """Queue or update a due box; False if it was dropped because the queue is full."""
+        key = _as_anchor(anchor)
+        waiting = self._waiting.get(key)
+        if waiting is not None:
+            self._waiting[key] = replace(waiting, stale_fraction=float(stale_fraction), measured_frame=int(frame))
+            return True
+        self._waiting[key] = DueBox(key, float(stale_fraction), int(frame), int(frame))
+        self._arrival[key] = self._arrivals
+        self._arrivals += 1
+        if len(self._waiting) > self.capacity:
+            least = min(self._waiting, key=lambda k: (self._waiting[k].stale_fraction, -self._arrival[k]))
+            self.remove(least)
+            self.dropped += 1
+            return least != key
+        return True
+
+    def pop(self) -> DueBox | None:
+        """The most stale waiting box, removed from the queue; None if empty."""
+        if not self._waiting:
+            return None
+        best = max(self._waiting, key=lambda k: (self._waiting[k].stale_fraction, -self._arrival[k]))
+        box = self._waiting[best]
+        self.remove(best)
+        return box
+
+    def remove(self, anchor: np.ndarray | Anchor) -> bool:
+        """Take a box out without counting it as dropped (it is no longer due); False if not waiting."""
+        key = _as_anchor(anchor)
+        self._arrival.pop(key, None)
+        return self._waiting.pop(key, None) is not None
+
+    def waiting(self) -> list[DueBox]:
+        """The waiting boxes in the order `pop` would return them."""
+        order = sorted(self._waiting, key=lambda k: (-self._waiting[k].stale_fraction, self._arrival[k]))
+        return [self._waiting[k] for k in order]
+
+
+def queue_due_boxes(queue: DueQueue, staleness: BoxStaleness, tau_s: float, frame: int) -> int:
+    """Offer every due box of a measurement to the queue and take out waiting boxes that the same
+    measurement shows are no longer due; returns how many boxes were queued or updated."""
+    due = staleness.due(tau_s)
+    offered = 0
+    for anchor, fraction, is_due in zip(staleness.anchors, staleness.stale_fraction, due):
+        if is_due:
+            offered += int(queue.offer(anchor, float(fraction), frame))
+        else:
+            queue.remove(anchor)
+    return offered
+
+
+def pop_still_due(queue: DueQueue, occupancy_map: OccupancyMap) -> DueBox | None:
+    """The most stale waiting box that a fresh measurement still finds due (config.submap.tau_s),
+    with that measurement; boxes no longer due (an overlapping box's fusion stamped them meanwhile)
+    are taken out on the way, uncounted. None when no waiting box is due. For the moment the
+    completion worker can take a box: with the `frustum` rule, consecutive frames queue boxes
+    shifted by a few voxels that are never measured again under the same anchor."""
+    tau_s = occupancy_map.config.submap.tau_s
+    while (box := queue.pop()) is not None:
+        fresh = measure_staleness(occupancy_map, np.array([box.anchor]))
+        if fresh.due(tau_s)[0]:
+            return replace(box, stale_fraction=float(fresh.stale_fraction[0]),
+                           measured_frame=int(occupancy_map.frame_count))
+    return None
+
+
+def _as_anchor(anchor: object) -> Anchor:
+    values = tuple(int(v) for v in np.asarray(anchor).reshape(-1))
+    assert len(values) == 3, f"an anchor is three voxel indices (got {anchor!r})"
+    return values  # type: ignore[return-value]
