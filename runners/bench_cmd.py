@@ -8,6 +8,8 @@ bench_app = typer.Typer(help="Speed benchmarks (not tests).", no_args_is_help=Tr
 
 
 def register(app: typer.Typer) -> None:
-    # Each benchmark module adds its commands to bench_app.
-    from runners import bench_backend; bench_backend.register(bench_app)  # noqa: E702
+    from runners import bench_backend, bench_completion
+
+    for module in (bench_backend, bench_completion):
+        module.register(bench_app)
     app.add_typer(bench_app, name="bench")

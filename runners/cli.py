@@ -49,12 +49,19 @@ def _root(
 
 
 def _register() -> None:
-    from runners import bench_cmd, config_cmd, inspect_cmd
+    # Explicit, in pipeline order; each module adds its own commands.
+    from runners import (
+        bench_cmd,
+        config_cmd,
+        eval_scene_cmd,
+        eval_submaps_cmd,
+        inspect_cmd,
+        sim_cmd,
+        train_cmd,
+    )
 
-    config_cmd.register(app)
-    bench_cmd.register(app)
-    inspect_cmd.register(app)
-    from runners import sim_cmd; sim_cmd.register(app)  # noqa: E702
+    for module in (config_cmd, inspect_cmd, sim_cmd, train_cmd, eval_submaps_cmd, eval_scene_cmd, bench_cmd):
+        module.register(app)
 
 
 _register()

@@ -1,0 +1,81 @@
+"""`scfusion train DATA --out DIR`: train the completion network on a `scfusion gen-data` folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+
+from runners.options import ConfigFile, SetOverrides, resolve_config
+
+
+def train(
+    data: Path = typer.Argument(..., help="Training data folder (manifest.json + shards)."),
+    out: Path = typer.Option(..., "--out", help="Run folder: last.pt, best.pt, train_log.csv, training_curve.png."),
+    variant: Optional[str] = typer.Option(None, "--variant", help="base | gated | full (default: network.variant)."),
+    width: Optional[float] = typer.Option(None, "--width", help="Channel multiplier (default: network.width)."),
+    steps: Optional[int] = typer.Option(None, "--steps", help="Total optimiser steps of the run (across sittings)."),
+    minutes: Optional[float] = typer.Option(None, "--minutes", help="Wall-clock budget of this sitting."),
+    crop: Optional[int] = typer.Option(None, "--crop", help="Training crop side in x and z, voxels (default: 32)."),
+    crop_height: Optional[int] = typer.Option(
+        None, "--crop-height", help="Training crop height (y) in voxels (default: the sub-maps' full height)."
+    ),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of weights and sampling (default: 0)."),
+    optimiser: Optional[str] = typer.Option(
+        None, "--optimiser", help="Adam preset: paper (lr 1e-3) or authors (lr 1e-4, betas 0.5/0.9) (default: paper)."
+    ),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Learning rate (default: the preset's)."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Sub-map crops per micro-batch (default: 4)."),
+    accumulation: Optional[int] = typer.Option(None, "--accumulation", help="Micro-batches per step (default: 4)."),
+    val_every: Optional[int] = typer.Option(None, "--val-every", help="Steps between validations (default: 50)."),
+    val_limit: Optional[int] = typer.Option(None, "--val-limit", help="Validation sub-maps (default: 32)."),
+    augment: Optional[bool] = typer.Option(
+        None, "--augment/--no-augment", help="Horizontal flips and x/z swap (default: on)."
+    ),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out (its step, optimiser, RNG)."),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: cpu); may change on --resume."),
+    threads: int = typer.Option(0, "--threads", help="torch threads (0: torch's default)."),
+    config_file: Optional[Path] = ConfigFile,
+    overrides: Optional[list[str]] = SetOverrides,
+) -> None:
+    """Train the semantic completion network; resume across sittings with --resume.
+
+    Example: scfusion train data/submaps --out runs/train_full --variant full --width 0.5 --minutes 45
+    """
+    import torch
+
+    from scfusion_ti.completion.train import Budget, train_model
+    from scfusion_ti.config import config_to_dict
+
+    if threads < 0:
+        raise typer.BadParameter("must be >= 0", param_hint="--threads")
+    if threads:
+        torch.set_num_threads(threads)
+    budget = Budget(steps=steps, minutes=minutes)
+    more = [f"network.variant={variant}"] if variant is not None else []
+    more += [f"network.width={width}"] if width is not None else []
+    config = resolve_config(config_file, overrides, *more)
+    given: dict[str, Any] = {
+        key: value
+        for key, value in dict(
+            variant=variant, width=width, crop=crop, crop_height=crop_height, seed=seed, optimiser=optimiser, lr=lr,
+            batch_size=batch_size, accumulation=accumulation, val_every=val_every,
+            val_limit=val_limit, augment=augment, device=device,
+        ).items()
+        if value is not None
+    }
+    if not resume:
+        given.setdefault("variant", config.network.variant)
+        given.setdefault("width", config.network.width)
+    try:
+        result = train_model(data, out, given, budget, config_to_dict(config), resume=resume)
+    except KeyboardInterrupt:
+        typer.echo(f"interrupted; {out / 'last.pt'} saved, continue with --resume", err=True)
+        raise typer.Exit(130)
+    best = "n/a" if result.best_val_miou == float("-inf") else f"{result.best_val_miou:.3f}"
+    typer.echo(f"step {result.step}: best val mean IoU {best}; wrote {out}", err=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train)

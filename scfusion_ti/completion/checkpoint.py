@@ -1,0 +1,135 @@
+"""Checkpoints: the generator's weights with what is needed to trust them.
+
+A checkpoint records its architecture (variant, width), the class list, the config it was trained
+with, the SHA-256 of the training data's manifest and the training step. Weights may be stored as
+float16 (half the size; they are widened to float32 on load). A training checkpoint also carries
+`training`: discriminator, optimisers, RNG states and the loop's bookkeeping, for resuming.
+Anything that does not fit is a UserError naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from scfusion_ti.completion.network import VARIANTS, CompletionNet
+from scfusion_ti.errors import UserError
+from scfusion_ti.labels import NAMES
+
+FORMAT = "scfusion-completion"
+VERSION = 1
+_REQUIRED = ("format", "version", "variant", "width", "classes", "config", "data_sha256", "step", "generator")
+
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    variant: str
+    width: float
+    classes: tuple[str, ...]
+    config: dict[str, Any]
+    data_sha256: str
+    step: int
+    dtype: str = "float32"
+    train_options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class LoadedCheckpoint:
+    network: CompletionNet
+    info: CheckpointInfo
+    training: dict[str, Any] | None = field(default=None, repr=False)
+
+
+def save_checkpoint(path: Path | str, network: CompletionNet, *, config: dict[str, Any], data_sha256: str,
+                    step: int, half: bool = False, train_options: dict[str, Any] | None = None,
+                    training: dict[str, Any] | None = None) -> None:
+    """Write atomically (a temporary file, then rename), so an interrupted save never leaves a
+    truncated checkpoint where a good one was."""
+    dtype = torch.float16 if half else torch.float32
+    weights = {name: (tensor.detach().to(dtype) if tensor.is_floating_point() else tensor.detach()).cpu()
+               for name, tensor in network.state_dict().items()}
+    document: dict[str, Any] = {
+        "format": FORMAT,
+        "version": VERSION,
+        "variant": network.variant,
+        "width": float(network.width),
+        "classes": list(NAMES),
+        "config": config,
+        "data_sha256": str(data_sha256),
+        "step": int(step),
+        "dtype": "float16" if half else "float32",
+        "train_options": dict(train_options or {}),
+        "generator": weights,
+    }
+    if training is not None:
+        document["training"] = training
+    path = Path(path)
+    temporary = path.with_name(path.name + ".tmp")
+    torch.save(document, temporary)
+    os.replace(temporary, path)
+
+
+def _read(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise UserError(f"{path}: checkpoint not found")
+    try:
+        document = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError, OSError, ValueError) as error:
+        first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise UserError(f"{path}: not a readable checkpoint ({first_line})") from None
+    if not isinstance(document, dict) or document.get("format") != FORMAT:
+        raise UserError(f"{path}: not a scfusion completion checkpoint")
+    missing = [key for key in _REQUIRED if key not in document]
+    if missing:
+        raise UserError(f"{path}: checkpoint lacks {', '.join(missing)}")
+    if document["version"] != VERSION:
+        raise UserError(f"{path}: checkpoint version {document['version']}, this code reads {VERSION}")
+    return document
+
+
+def load_checkpoint(path: Path | str, variant: str | None = None, width: float | None = None) -> LoadedCheckpoint:
+    """The network (float32, eval mode) and its record; `variant` / `width`, when given, must match."""
+    path = Path(path)
+    document = _read(path)
+    info = CheckpointInfo(
+        variant=str(document["variant"]), width=float(document["width"]),
+        classes=tuple(document["classes"]), config=dict(document["config"]),
+        data_sha256=str(document["data_sha256"]), step=int(document["step"]),
+        dtype=str(document.get("dtype", "float32")),
+        train_options=dict(document.get("train_options") or {}),
+    )
+    if info.classes != NAMES:
+        raise UserError(f"{path}: trained for classes {list(info.classes)}, this code uses {list(NAMES)}")
+    if info.variant not in VARIANTS:
+        raise UserError(f"{path}: unknown variant '{info.variant}'")
+    if variant is not None and info.variant != variant:
+        raise UserError(f"{path}: the checkpoint is variant '{info.variant}', '{variant}' was asked for")
+    if width is not None and abs(info.width - float(width)) > 1e-9:
+        raise UserError(f"{path}: the checkpoint has width {info.width:g}, {float(width):g} was asked for")
+    if not (0 < info.width <= 4):
+        raise UserError(f"{path}: implausible width {info.width}")
+    network = CompletionNet(info.variant, info.width)
+    weights = document["generator"]
+    if not isinstance(weights, dict):
+        raise UserError(f"{path}: the generator's weights are not a state dict")
+    expected = network.state_dict()
+    missing = sorted(set(expected) - set(weights))
+    unexpected = sorted(set(weights) - set(expected))
+    if missing or unexpected:
+        detail = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
+        raise UserError(f"{path}: weights do not fit a '{info.variant}' network of width {info.width:g} ({detail})")
+    for name, tensor in expected.items():
+        if not isinstance(weights[name], torch.Tensor) or weights[name].shape != tensor.shape:
+            got = getattr(weights[name], "shape", type(weights[name]).__name__)
+            raise UserError(f"{path}: weight '{name}' is {tuple(got) if isinstance(got, torch.Size) else got}, "
+                            f"expected {tuple(tensor.shape)}")
+    network.load_state_dict({name: weights[name].to(expected[name].dtype) for name in expected})
+    network.eval()
+    training = document.get("training")
+    return LoadedCheckpoint(network, info, training if isinstance(training, dict) else None)

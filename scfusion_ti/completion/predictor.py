@@ -1,0 +1,89 @@
+"""`Completer`: one sub-map in, labels and confidences out, numpy on both sides.
+
+It runs on the completion worker thread and never touches Taichi. It does not set torch's
+thread count: the caller decides (torch.set_num_threads is process-wide).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from scfusion_ti.completion.checkpoint import CheckpointInfo, load_checkpoint
+from scfusion_ti.completion.network import CompletionNet
+from scfusion_ti.config import NetworkConfig
+from scfusion_ti.errors import UserError
+
+# The weights that ship with the package (network.checkpoint: null).
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "completion.pt"
+
+
+@dataclass(frozen=True)
+class Completion:
+    labels: np.ndarray  # uint8 (X, Y, Z): argmax of the softmax
+    confidence: np.ndarray  # float32 (X, Y, Z): the softmax value of that label
+    softmax: np.ndarray | None = None  # float32 (12, X, Y, Z), only when asked for
+
+
+def check_submap(submap: np.ndarray) -> None:
+    """The input contract: (2, X, Y, Z) float32, channel 0 (occupancy) in [-1, 1], channel 1 (unknown) 0/1."""
+    if not isinstance(submap, np.ndarray) or submap.dtype != np.float32:
+        raise ValueError(f"sub-map must be a float32 numpy array (got {getattr(submap, 'dtype', type(submap))})")
+    if submap.ndim != 4 or submap.shape[0] != 2:
+        raise ValueError(f"sub-map must be (2, X, Y, Z), got {submap.shape}")
+    if any(side % 2 or side == 0 for side in submap.shape[1:]):
+        raise ValueError(f"sub-map sides must be even and positive, got {submap.shape[1:]}")
+    if not (np.abs(submap[0]) <= 1.0).all():  # also false for NaN
+        raise ValueError("occupancy channel must be finite and within [-1, 1]")
+    mask = submap[1]
+    if not ((mask == 0.0) | (mask == 1.0)).all():
+        raise ValueError("unknown-mask channel must hold only 0 and 1")
+
+
+class Completer:
+    def __init__(self, network: CompletionNet, info: CheckpointInfo | None = None) -> None:
+        self.network = network.eval()
+        self.info = info
+
+    @classmethod
+    def from_checkpoint(cls, path: Path | str, variant: str | None = None, width: float | None = None) -> "Completer":
+        loaded = load_checkpoint(path, variant=variant, width=width)
+        return cls(loaded.network, loaded.info)
+
+    @property
+    def variant(self) -> str:
+        return self.network.variant
+
+    @property
+    def width(self) -> float:
+        return self.network.width
+
+    def softmax(self, submap: np.ndarray) -> torch.Tensor:
+        """The (12, X, Y, Z) softmax as a float32 tensor (for callers that reduce it themselves)."""
+        check_submap(submap)
+        # The `base` variant sees occupancy only.
+        device = next(self.network.parameters()).device
+        x = torch.from_numpy(submap[: self.network.in_channels]).unsqueeze(0).to(device)
+        with torch.inference_mode():
+            return self.network(x)[0].cpu()
+
+    def complete(self, submap: np.ndarray, with_softmax: bool = False) -> Completion:
+        probabilities = self.softmax(submap)
+        confidence, labels = probabilities.max(dim=0)
+        return Completion(
+            labels=labels.to(torch.uint8).numpy(),
+            confidence=confidence.numpy().astype(np.float32, copy=False),
+            softmax=probabilities.numpy() if with_softmax else None,
+        )
+
+
+def load_completer(network: NetworkConfig) -> Completer:
+    """The Completer the config asks for: `network.checkpoint`, or the shipped weights; the
+    checkpoint must be of `network.variant` and `network.width`."""
+    path = Path(network.checkpoint) if network.checkpoint else SHIPPED_CHECKPOINT
+    if network.checkpoint is None and not path.is_file():
+        raise UserError(f"{path}: no shipped completion weights; set network.checkpoint=FILE")
+    return Completer.from_checkpoint(path, variant=network.variant, width=network.width)

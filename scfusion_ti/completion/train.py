@@ -1,0 +1,299 @@
+"""The training run: a step or wall-clock budget, validation, checkpoints, a CSV log, resume.
+
+Files in the output folder:
+- `last.pt`: float32 weights plus the training state (discriminator, optimisers, RNG states,
+  step, elapsed time, best validation score), written at each validation and at the end;
+- `best.pt`: float16 generator only, the best validation mean IoU so far (ready to ship);
+- `train_log.csv`: step, wall_s, loss, nll, gan_generator, gan_discriminator, val_miou;
+- `training_curve.png`: from the CSV.
+
+`--resume` continues the step count, the optimiser state and every RNG, so a run split over
+sittings reaches the same weights as one uninterrupted run. The step budget counts the run's
+total steps; the minutes budget is this sitting's wall clock.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from tqdm import tqdm
+
+from scfusion_ti.completion.checkpoint import load_checkpoint, save_checkpoint
+from scfusion_ti.completion.crops import CropSampler
+from scfusion_ti.completion.curve import plot_training_curve
+from scfusion_ti.completion.discriminator import MIN_SIDE
+from scfusion_ti.completion.evaluate import split_confusions
+from scfusion_ti.completion.losses import GAN_WEIGHT
+from scfusion_ti.completion.network import VARIANTS
+from scfusion_ti.completion.predictor import Completer
+from scfusion_ti.completion.shards import SubmapBatch, load_split, read_manifest
+from scfusion_ti.completion.trainer import OPTIMISER_PRESETS, StepLosses, Trainer
+from scfusion_ti.errors import UserError
+from scfusion_ti.evaluation.metrics import mean_iou
+
+log = logging.getLogger("scfusion")
+
+LAST, BEST, LOG, CURVE = "last.pt", "best.pt", "train_log.csv", "training_curve.png"
+LOG_COLUMNS = ("step", "wall_s", "loss", "nll", "gan_generator", "gan_discriminator", "val_miou")
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    variant: str = "full"
+    width: float = 0.5
+    crop: int = 32  # in x and z
+    crop_height: int | None = None  # in y; None: the sub-maps' full height (they stand on the floor)
+    batch_size: int = 4
+    accumulation: int = 4
+    optimiser: str = "paper"  # a preset of OPTIMISER_PRESETS
+    lr: float | None = None  # None: the preset's
+    gan_weight: float = GAN_WEIGHT
+    seed: int = 0
+    augment: bool = True
+    val_every: int = 50  # optimiser steps between validations (0: only at the end)
+    val_limit: int = 32  # validation sub-maps (the split's first ones)
+    device: str = "cpu"  # or "cuda"
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise UserError(f"--variant: unknown '{self.variant}' (expected one of {', '.join(VARIANTS)})")
+        if not (0 < self.width <= 4):
+            raise UserError(f"--width must be in (0, 4] (got {self.width})")
+        if self.optimiser not in OPTIMISER_PRESETS:
+            raise UserError(f"--optimiser: unknown '{self.optimiser}' (expected {', '.join(OPTIMISER_PRESETS)})")
+        for flag, size in (("--crop", self.crop), ("--crop-height", self.crop_height)):
+            if size is not None and (size <= 0 or size % 2):
+                raise UserError(f"{flag} must be a positive even number (got {size})")
+            if size is not None and self.variant == "full" and size < MIN_SIDE:
+                raise UserError(f"{flag} {size}: the full variant's discriminator needs at least {MIN_SIDE}")
+        for name in ("batch_size", "accumulation"):
+            if getattr(self, name) < 1:
+                raise UserError(f"{name} must be at least 1 (got {getattr(self, name)})")
+        if self.lr is not None and self.lr <= 0:
+            raise UserError(f"--lr must be > 0 (got {self.lr})")
+        if self.val_every < 0 or self.val_limit < 0:
+            raise UserError("--val-every and --val-limit must not be negative")
+        if self.device not in ("cpu", "cuda"):
+            raise UserError(f"--device: expected cpu or cuda (got '{self.device}')")
+        if self.device == "cuda" and not torch.cuda.is_available():
+            raise UserError("--device cuda: torch sees no CUDA device")
+
+    @property
+    def adam(self) -> tuple[float, tuple[float, float]]:
+        lr, betas = OPTIMISER_PRESETS[self.optimiser]
+        return (self.lr if self.lr is not None else lr), betas
+
+
+@dataclass(frozen=True)
+class Budget:
+    steps: int | None = None  # the run's total optimiser steps
+    minutes: float | None = None  # this sitting's wall clock
+
+    def __post_init__(self) -> None:
+        if self.steps is None and self.minutes is None:
+            raise UserError("give a budget: --steps N and/or --minutes M")
+        if (self.steps is not None and self.steps < 1) or (self.minutes is not None and self.minutes <= 0):
+            raise UserError("--steps must be >= 1 and --minutes > 0")
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    step: int
+    best_val_miou: float
+    last_val_miou: float
+    out_dir: Path
+
+
+def validate(trainer: Trainer, val: SubmapBatch) -> float:
+    """Mean IoU over all voxels of the validation sub-maps (nan without any)."""
+    if len(val) == 0:
+        return math.nan
+    confusions = split_confusions(Completer(trainer.generator), [val])
+    trainer.generator.train()
+    return mean_iou(confusions["all"])
+
+
+class _Run:
+    """The mutable state of one sitting; `train_model` drives it."""
+
+    def __init__(self, data_dir: Path, out_dir: Path, given: Mapping[str, Any], config: dict[str, Any],
+                 resume: bool) -> None:
+        self.manifest = read_manifest(data_dir)
+        self.out_dir = out_dir
+        stored = self._stored_training(resume)
+        self.options = _resumed_options(stored, given, out_dir) if stored else TrainOptions(**given)
+        self.config = stored["config"] if stored else config
+        self._check_data(stored)
+        self.train = load_split(self.manifest, "train")
+        if len(self.train) == 0:
+            raise UserError(f"{data_dir}: the train split holds no sub-maps")
+        side = self.train.target.shape[1]
+        if self.options.crop > side or (self.options.crop_height or 0) > self.train.target.shape[2]:
+            raise UserError(f"--crop {self.options.crop} / --crop-height {self.options.crop_height} "
+                            f"exceed the sub-maps' side {side}")
+        self.val = load_split(self.manifest, "val", limit=self.options.val_limit)
+        lr, betas = self.options.adam
+        self.trainer = Trainer(self.options.variant, self.options.width, lr, betas,
+                               self.options.gan_weight, self.options.seed, self.options.device)
+        self.sampler = CropSampler(self.train, self.options.crop, self.options.seed, self.options.augment,
+                                   self.options.crop_height)
+        self.step, self.elapsed, self.best = 0, 0.0, -math.inf
+        if stored:
+            self._restore(stored)
+
+    def _stored_training(self, resume: bool) -> dict[str, Any] | None:
+        last = self.out_dir / LAST
+        if not resume:
+            if last.exists():
+                raise UserError(
+                    f"{self.out_dir}: already holds a training run ({LAST}); pass --resume or another --out"
+                )
+            return None
+        if not last.exists():
+            raise UserError(f"{last}: nothing to resume (no {LAST} in the output folder)")
+        loaded = load_checkpoint(last)
+        if loaded.training is None:
+            raise UserError(f"{last}: holds no training state, cannot resume from it")
+        return {"generator": loaded.network.state_dict(), "data_sha256": loaded.info.data_sha256,
+                "config": loaded.info.config, **loaded.training}
+
+    def _check_data(self, stored: dict[str, Any] | None) -> None:
+        if stored and stored["data_sha256"] != self.manifest.sha256:
+            raise UserError(f"{self.manifest.folder}: not the data this run was trained on (manifest SHA-256 differs)")
+
+    def _restore(self, stored: dict[str, Any]) -> None:
+        try:
+            self.trainer.load_state_dict(stored["generator"], stored["trainer"])
+            self.sampler.restore(stored["sampler_rng"])
+            torch.set_rng_state(stored["torch_rng"])
+            self.step = int(stored["step"])
+            self.elapsed = float(stored["elapsed_s"])
+            self.best = float(stored["best_val_miou"])
+        except (KeyError, ValueError, RuntimeError, TypeError) as error:
+            problem = f"{type(error).__name__}: {error}".splitlines()[0]
+            raise UserError(f"{self.out_dir / LAST}: damaged training state ({problem})") from None
+
+    def training_state(self) -> dict[str, Any]:
+        return {
+            "options": asdict(self.options),
+            "trainer": self.trainer.state_dict(),
+            "sampler_rng": self.sampler.state(),
+            "torch_rng": torch.get_rng_state(),
+            "step": self.step,
+            "elapsed_s": self.elapsed,
+            "best_val_miou": self.best,
+        }
+
+    def save(self, name: str) -> None:
+        common = dict(config=self.config, data_sha256=self.manifest.sha256, step=self.step,
+                      train_options=asdict(self.options))
+        if name == LAST:
+            save_checkpoint(self.out_dir / LAST, self.trainer.generator, training=self.training_state(), **common)
+        else:
+            save_checkpoint(self.out_dir / BEST, self.trainer.generator, half=True, **common)
+
+    def one_step(self) -> StepLosses:
+        batches = [self.sampler.sample(self.options.batch_size) for _ in range(self.options.accumulation)]
+        losses = self.trainer.step(batches)
+        self.step += 1
+        return losses
+
+
+# What may change between sittings without changing what is trained.
+SITTING_OPTIONS = ("device", "val_every", "val_limit")
+
+
+def _resumed_options(stored: dict[str, Any], given: Mapping[str, Any], out_dir: Path) -> TrainOptions:
+    """A resumed run keeps its options (but for SITTING_OPTIONS); another value is a mistake."""
+    saved = stored.get("options")
+    if not isinstance(saved, dict):
+        raise UserError(f"{out_dir / LAST}: training state lacks its options")
+    known = {f.name for f in fields(TrainOptions)}
+    kept = {k: v for k, v in saved.items() if k in known}
+    for name, value in given.items():
+        if name not in known:
+            raise ValueError(f"unknown training option '{name}'")
+        if name in SITTING_OPTIONS:
+            kept[name] = value
+        elif value != kept.get(name, getattr(TrainOptions, name)):
+            flag = "--" + name.replace("_", "-")
+            raise UserError(f"{flag} {value} differs from the resumed run's {kept.get(name)} "
+                            f"(a resumed run keeps its options)")
+    return TrainOptions(**kept)
+
+
+def _open_log(path: Path):
+    new = not path.exists() or path.stat().st_size == 0
+    handle = open(path, "a", newline="")
+    writer = csv.writer(handle)
+    if new:
+        writer.writerow(LOG_COLUMNS)
+    return handle, writer
+
+
+def _fmt(value: float) -> str:
+    return "" if value is None or math.isnan(value) else f"{value:.6g}"
+
+
+def train_model(data_dir: Path | str, out_dir: Path | str, options: Mapping[str, Any], budget: Budget,
+                config: dict[str, Any], resume: bool = False, progress: bool = True) -> TrainResult:
+    """Train (or, with `resume`, continue) a run in `out_dir`.
+
+    options: TrainOptions fields; a fresh run fills the rest with defaults, a resumed run keeps
+    its stored options and refuses different values. config: the resolved Config as a dict,
+    recorded in the checkpoints (a resumed run keeps its own).
+    """
+    out_dir = Path(out_dir)
+    if not resume:
+        TrainOptions(**options)  # a bad option fails before anything is written
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run = _Run(Path(data_dir), out_dir, options, config, resume)
+    if len(run.val) == 0:
+        log.warning("%s: no validation sub-maps; best.pt will hold the final weights", data_dir)
+    handle, writer = _open_log(out_dir / LOG)
+    start, start_elapsed = time.perf_counter(), run.elapsed
+    bar = tqdm(total=budget.steps, initial=run.step, desc=f"train {run.options.variant} w{run.options.width:g}",
+               unit="step", disable=not progress, dynamic_ncols=True)
+    last_val = math.nan
+
+    def finished() -> bool:
+        over_time = budget.minutes is not None and time.perf_counter() - start >= budget.minutes * 60
+        return over_time or (budget.steps is not None and run.step >= budget.steps)
+
+    try:
+        while not finished():
+            losses = run.one_step()
+            done = finished()
+            val = math.nan
+            if (run.options.val_every and run.step % run.options.val_every == 0) or done:
+                val = last_val = validate(run.trainer, run.val)
+            run.elapsed = start_elapsed + time.perf_counter() - start
+            writer.writerow([run.step, f"{run.elapsed:.2f}", _fmt(losses.loss), _fmt(losses.nll),
+                             _fmt(losses.gan_generator), _fmt(losses.gan_discriminator), _fmt(val)])
+            handle.flush()
+            if not math.isnan(val) and val > run.best:
+                run.best = val
+                run.save(BEST)
+            if not math.isnan(val) or done:
+                run.save(LAST)
+            bar.update(1)
+            bar.set_postfix(nll=f"{losses.nll:.3f}", val="-" if math.isnan(last_val) else f"{last_val:.3f}")
+    except KeyboardInterrupt:
+        run.elapsed = start_elapsed + time.perf_counter() - start
+        run.save(LAST)
+        raise
+    finally:
+        bar.close()
+        handle.close()
+    if len(run.val) == 0 or not (out_dir / BEST).exists():
+        run.save(BEST)
+    plot_training_curve(out_dir / LOG, out_dir / CURVE,
+                        title=f"{run.options.variant}, width {run.options.width:g}, data {run.manifest.sha256[:12]}")
+    return TrainResult(run.step, run.best, last_val, out_dir)

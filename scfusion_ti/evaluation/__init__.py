@@ -1,0 +1,1 @@
+"""Evaluation: voxel metrics (`metrics`) shared by the sub-map and the scene-level evaluation."""

@@ -1,0 +1,143 @@
+"""`scfusion train` and `scfusion eval-submaps` end to end on tiny synthetic shard folders."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from runners.cli import app
+from scfusion_ti.completion.checkpoint import load_checkpoint
+from scfusion_ti.completion.synthetic import write_synthetic_dataset
+from scfusion_ti.errors import UserError
+
+TINY = ["--width", "0.25", "--crop", "16", "--batch-size", "2", "--accumulation", "2", "--threads", "1"]
+
+
+@pytest.fixture(autouse=True)
+def _restore_torch_threads() -> Iterator[None]:
+    # --threads sets torch's process-wide count; CliRunner runs in this process.
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def data16(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("data16")
+    write_synthetic_dataset(folder, {"train": 6, "val": 2, "test": 3}, size=16, seed=1)
+    return folder
+
+
+def _invoke(*args: str):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def _ok(*args: str) -> None:
+    result = _invoke(*args)
+    assert result.exit_code == 0, f"{result.output}\n{result.exception!r}"
+
+
+def _rows(run: Path) -> list[dict[str, str]]:
+    with open(run / "train_log.csv", newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_train_then_eval_submaps(data16: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    _ok("train", data16, "--out", run, "--variant", "gated", "--steps", "3", "--val-every", "2", *TINY)
+    rows = _rows(run)
+    assert [r["step"] for r in rows] == ["1", "2", "3"]
+    assert rows[0]["val_miou"] == "" and rows[1]["val_miou"] != "" and rows[2]["val_miou"] != ""
+    assert all(float(r["nll"]) > 0 for r in rows) and rows[0]["gan_generator"] == ""
+    assert (run / "training_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    best = load_checkpoint(run / "best.pt", variant="gated", width=0.25)
+    assert best.info.dtype == "float16" and best.training is None and best.info.step in (2, 3)
+    last = load_checkpoint(run / "last.pt")
+    assert last.info.step == 3 and last.training is not None and last.info.train_options["crop"] == 16
+    assert best.info.config["network"]["variant"] == "gated"
+
+    _ok("eval-submaps", run / "best.pt", data16, "--out", run, "--threads", "1")
+    result = json.loads((run / "submap_eval.json").read_text())
+    confusion = {region: np.array(m) for region, m in result["confusion"].items()}
+    np.testing.assert_array_equal(confusion["all"], confusion["observed"] + confusion["unknown"])
+    assert confusion["all"].sum() == 3 * 16**3 and result["submaps"] == 3
+    # The reported mean IoU, recomputed by brute force from the reported matrix.
+    matrix = confusion["all"]
+    ious = [matrix[c, c] / (matrix[c].sum() + matrix[:, c].sum() - matrix[c, c])
+            for c in range(1, 12) if matrix[c].sum() > 0]
+    assert result["regions"]["all"]["mean_iou"] == pytest.approx(np.mean(ious))
+    table = result["regions"]["unknown"]["table"]
+    assert list(table) == ["IoU", "Precision", "Recall"] and list(table["IoU"])[-1] == "Mean"
+    occupied_truth, occupied_pred = matrix[1:].sum(), matrix[:, 1:].sum()
+    assert 0 <= result["geometric_unknown"]["IoU"] <= 1 and occupied_truth > 0 and occupied_pred >= 0
+    markdown = (run / "submap_eval.md").read_text()
+    assert "| Metric | Ceiling | Floor |" in markdown and "Unknown voxels" in markdown
+
+
+def test_resume_continues_as_one_uninterrupted_run(data16: Path, tmp_path: Path) -> None:
+    split, whole = tmp_path / "split", tmp_path / "whole"
+    common = ["--variant", "gated", "--val-every", "2", "--seed", "4", *TINY]
+    _ok("train", data16, "--out", split, "--steps", "2", *common)
+    # Validation settings may change between sittings; they do not change what is trained.
+    _ok("train", data16, "--out", split, "--steps", "4", "--resume", "--threads", "1", "--val-every", "1")
+    _ok("train", data16, "--out", whole, "--steps", "4", *common)
+    assert [r["step"] for r in _rows(split)] == ["1", "2", "3", "4"]
+    assert _rows(split)[2]["val_miou"] != "" and _rows(whole)[2]["val_miou"] == ""
+    assert float(_rows(split)[3]["wall_s"]) >= float(_rows(split)[1]["wall_s"])
+    a, b = load_checkpoint(split / "last.pt"), load_checkpoint(whole / "last.pt")
+    assert a.info.step == b.info.step == 4
+    for name, tensor in b.network.state_dict().items():
+        torch.testing.assert_close(a.network.state_dict()[name], tensor, atol=1e-6, rtol=1e-5)
+    for (ra, rb) in zip(_rows(split), _rows(whole)):
+        assert float(ra["nll"]) == pytest.approx(float(rb["nll"]), rel=1e-4)
+
+
+def test_full_variant_trains_its_discriminator(tmp_path: Path) -> None:
+    data = tmp_path / "data32"
+    write_synthetic_dataset(data, {"train": 2, "val": 1, "test": 1}, size=32, seed=2)
+    run = tmp_path / "full"
+    _ok("train", data, "--out", run, "--variant", "full", "--width", "0.125", "--crop", "24", "--steps", "2",
+        "--batch-size", "1", "--accumulation", "2", "--threads", "1")
+    rows = _rows(run)
+    assert all(r["gan_generator"] and r["gan_discriminator"] for r in rows)
+    last = load_checkpoint(run / "last.pt", variant="full")
+    assert "discriminator" in last.training["trainer"]
+
+
+def test_user_mistakes_are_one_line_errors(data16: Path, tmp_path: Path) -> None:
+    def error(*args: str) -> str:
+        result = _invoke(*args)
+        assert isinstance(result.exception, UserError), result.output
+        return str(result.exception)
+
+    run = tmp_path / "run"
+    assert "nothing to resume" in error("train", data16, "--out", run, "--steps", "1", "--resume")
+    assert "needs at least 24" in error("train", data16, "--out", run, "--variant", "full", "--crop", "16",
+                                        "--steps", "1")
+    assert "give a budget" in error("train", data16, "--out", run, "--variant", "gated")
+    assert "data folder not found" in error("train", tmp_path / "absent", "--out", run, "--steps", "1")
+    assert "exceed the sub-maps' side 16" in error("train", data16, "--out", run, "--variant", "gated",
+                                                    "--crop", "32", "--steps", "1")
+    _ok("train", data16, "--out", run, "--variant", "gated", "--steps", "1", *TINY)
+    assert "already holds a training run" in error("train", data16, "--out", run, "--steps", "1")
+    other = tmp_path / "other"
+    write_synthetic_dataset(other, {"train": 2, "val": 1, "test": 1}, size=16, seed=9)
+    assert "manifest SHA-256 differs" in error("train", other, "--out", run, "--steps", "2", "--resume")
+    assert "differs from the resumed run's" in error("train", data16, "--out", run, "--steps", "2", "--resume",
+                                                     "--crop", "8")
+    assert "no split 'dev'" in error("eval-submaps", run / "best.pt", data16, "--split", "dev")
+    (tmp_path / "broken.pt").write_bytes(b"not a checkpoint")
+    # Through the real console entry point: exit status 2 and one line on stderr, no traceback.
+    done = subprocess.run([sys.executable, "-m", "runners.cli", "eval-submaps", str(tmp_path / "broken.pt"),
+                           str(data16)], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 2
+    assert done.stderr.strip().count("\n") == 0 and "not a readable checkpoint" in done.stderr

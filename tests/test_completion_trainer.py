@@ -1,0 +1,56 @@
+"""One optimiser step of the `full` variant: the discriminator learns only from its own loss."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from scfusion_ti.completion.crops import CropSampler
+from scfusion_ti.completion.losses import discriminator_gan_loss
+from scfusion_ti.completion.synthetic import blocky_submaps
+from scfusion_ti.completion.trainer import Trainer
+
+
+def test_generator_adversarial_term_leaves_discriminator_gradients_alone() -> None:
+    trainer = Trainer("full", 0.125, lr=1e-3, betas=(0.5, 0.9), seed=0)
+    inputs, target = CropSampler(blocky_submaps(2, 32, seed=1), 24, seed=0).sample(2)
+    trainer.discriminator.eval()  # freeze spectral norm's power iteration, so the replay sees the same weights
+    trainer._accumulate(torch.from_numpy(inputs), torch.from_numpy(target), share=1.0)
+    got = [p.grad.clone() for p in trainer.discriminator.parameters()]
+    generator_grads = [p.grad for p in trainer.generator.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in generator_grads)
+
+    for p in trainer.discriminator.parameters():
+        p.grad = None
+    probabilities = trainer.generator(torch.from_numpy(inputs))
+    real = F.one_hot(torch.from_numpy(target), 12).permute(0, 4, 1, 2, 3).float()
+    discriminator_gan_loss(trainer.discriminator(real), trainer.discriminator(probabilities.detach())).backward()
+    # Only the discriminator's own loss reached its parameters (a leak of the generator's term would add to it).
+    for g, expected in zip(got, (p.grad for p in trainer.discriminator.parameters())):
+        torch.testing.assert_close(g, expected, rtol=1e-5, atol=1e-8)
+
+
+def test_crops_keep_the_full_height_and_y_up() -> None:
+    data = blocky_submaps(3, 32, seed=4)
+    inputs, target = CropSampler(data, 16, seed=2, augment=True).sample(16)
+    assert inputs.shape == (16, 2, 16, 32, 16) and target.shape == (16, 16, 32, 16)
+    # Flips and the x/z swap never touch y: every full-height crop has its floor slab at y = 0, 1.
+    floor = 2
+    for t in target:
+        ys = np.nonzero(t == floor)[1]
+        assert ys.size > 0 and ys.max() <= 1
+    cubic, _ = CropSampler(data, 16, seed=2, crop_height=16).sample(2)
+    assert cubic.shape == (2, 2, 16, 16, 16)
+
+
+def test_a_crop_without_augmentation_is_a_window_of_one_submap() -> None:
+    data = blocky_submaps(3, 32, seed=4)
+    x, t = CropSampler(data, 16, seed=5, augment=False, crop_height=16).sample(1)
+    found = any(
+        np.array_equal(t[0], data.target[i, a:a + 16, b:b + 16, c:c + 16])
+        and np.array_equal(x[0, 1], data.unknown[i, a:a + 16, b:b + 16, c:c + 16])
+        and np.array_equal(x[0, 0], data.occupancy[i, a:a + 16, b:b + 16, c:c + 16].astype(np.float32))
+        for i in range(3) for a in range(17) for b in range(17) for c in range(17)
+    )
+    assert found
