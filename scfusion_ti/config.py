@@ -103,6 +103,9 @@ class SubmapConfig(_Section):
     """Sub-map covering, staleness and the completion queue (DESIGN.md section 5)."""
 
     size: int = Field(64, gt=0, description="sub-map side in voxels")
+    floor_margin: int = Field(
+        2, ge=0, description="sub-maps start this many voxels below the floor, so they hold the floor itself (ours)"
+    )
     frustum_near: float = Field(0.01, ge=0, description="m")
     frustum_far: float = Field(5.0, gt=0, description="m")
     covering: Literal["frustum", "grid"] = "frustum"

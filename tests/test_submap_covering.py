@@ -118,7 +118,7 @@ def frustum_corners_xz(pose: np.ndarray, config: Config) -> np.ndarray:
 
 def slab(config: Config, floor: float) -> tuple[float, float]:
     voxel = config.map.voxel_size
-    low = ORIGIN[1] + round((floor - ORIGIN[1]) / voxel) * voxel
+    low = ORIGIN[1] + (round((floor - ORIGIN[1]) / voxel) - config.submap.floor_margin) * voxel
     return low, low + config.submap.size * voxel
 
 
@@ -190,7 +190,8 @@ def test_covering_matches_brute_force(occupancy_map, config, rule):
     for pose, floor in random_poses(rng, POSES):
         anchors = cover_frustum(occupancy_map, pose, K, WIDTH, HEIGHT, floor, rule=rule)
         assert anchors.dtype == np.int32 and anchors.shape[1] == 3
-        assert np.all(anchors[:, 1] == floor_voxel_index(occupancy_map, floor))
+        # Sub-maps start floor_margin voxel layers below the floor (ours), so they hold the floor.
+        assert np.all(anchors[:, 1] == floor_voxel_index(occupancy_map, floor) - config.submap.floor_margin)
         returned = set(map(tuple, anchors[:, [0, 2]].tolist()))
         assert len(returned) == len(anchors), "a box returned twice"
         inner, outer = expected_boxes(pose, floor, rule, config)
@@ -223,7 +224,8 @@ def test_every_allocated_voxel_in_view_lies_in_a_box(full_map, config, rule):
             u = K[0, 0] * camera[:, 0] / z + K[0, 2]
             v = K[1, 1] * camera[:, 1] / z + K[1, 2]
         in_view = (z >= near) & (z <= far) & (u >= -0.5) & (u <= WIDTH - 0.5) & (v >= -0.5) & (v <= HEIGHT - 0.5)
-        in_slab = (centres[:, 1] >= floor) & (centres[:, 1] <= floor + box * config.map.voxel_size)
+        y_low, y_high = slab(config, floor)
+        in_slab = (centres[:, 1] >= y_low) & (centres[:, 1] <= y_high)
         wanted = voxels[in_view & in_slab]
         anchors = cover_frustum(full_map, pose, K, WIDTH, HEIGHT, floor, rule=rule)
         inside_some = np.zeros(len(wanted), bool)

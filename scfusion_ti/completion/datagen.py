@@ -50,9 +50,8 @@ from scfusion_ti.config import Config, config_from_dict, config_to_dict
 from scfusion_ti.geometry import transform_points, world_to_map_for_up
 from scfusion_ti.labels import NUM_CLASSES
 from scfusion_ti.mapping import OccupancyMap
-from scfusion_ti.mapping.placement import origin_around_camera
 from scfusion_ti.runtime import init_taichi
-from scfusion_ti.submap import cover_frustum, extract_submap, floor_voxel_index, resolve_floor_height
+from scfusion_ti.submap import cover_frustum, extract_submap, resolve_floor_height, submap_bottom_index
 from sim_sensor.camera import SCANNET_SIZE, DepthCamera, scannet_intrinsics
 from sim_sensor.noise import KinectNoise
 from sim_sensor.record import SIMULATOR_VERSION
@@ -128,12 +127,8 @@ class _StageClock:
 class RoomMaps:
     """One OccupancyMap for a sequence of rooms, placed anew around each room's first camera.
 
-    Why not a new map per room: Taichi compiles the map's kernels again for every new map
-    instance (about 1 s, most of a room's time), and a process that has filled and released about
-    14 full-extent maps crashes (segfault in FieldsBuilder.finalize, Taichi 1.7.4). OccupancyMap
-    has no re-placement call, so `around` empties the map (`reset`) and sets its origin, the one
-    thing placement decides: the kernels get origin-relative arguments computed from it on every
-    call. tests/test_datagen.py checks that a reused map gives the same sub-maps as a fresh one.
+    Why not a new map per room: see `OccupancyMap.reset`. tests/test_datagen.py checks that a
+    reused map gives the same sub-maps as a fresh one.
     """
 
     def __init__(self, config: Config) -> None:
@@ -145,9 +140,7 @@ class RoomMaps:
         if self._map is None:
             self._map = OccupancyMap.around_camera(self.config, first_pose, self.world_to_map)
             return self._map
-        self._map.reset()
-        camera_in_map = (self.world_to_map @ np.asarray(first_pose, np.float64))[:3, 3]
-        self._map.origin = origin_around_camera(self.config.map, camera_in_map)
+        self._map.reset_around_camera(first_pose)
         return self._map
 
     def close(self) -> None:
@@ -210,7 +203,7 @@ def floor_bottom(occupancy_map: OccupancyMap) -> tuple[float, int]:
     else 0) and the map-y voxel index of the sub-maps' bottom layer."""
     floor_height = resolve_floor_height(occupancy_map, SIMULATOR_FLOOR_HEIGHT, camera_height=0.0)
     assert floor_height is not None, "the reader's floor height is given, so it always resolves"
-    return floor_height, floor_voxel_index(occupancy_map, floor_height)
+    return floor_height, submap_bottom_index(occupancy_map, floor_height)
 
 
 def candidate_anchors(
@@ -498,7 +491,9 @@ def _write_stats(path: Path, summary: DatasetSummary, workers: int) -> None:
     document = {
         "workers": workers,
         "wall_seconds": round(summary.wall_seconds, 3),
-        "seconds_per_room": {"mean": float(totals.mean()), "median": float(np.median(totals)), "max": float(totals.max())},
+        "seconds_per_room": {
+            "mean": float(totals.mean()), "median": float(np.median(totals)), "max": float(totals.max()),
+        },
         "splits": {
             split: {"rooms": len(tally.rooms), "submaps": tally.submaps, "shards": len(tally.shards),
                     "class_counts": tally.class_counts.tolist(),

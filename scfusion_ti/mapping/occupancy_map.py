@@ -320,10 +320,22 @@ class OccupancyMap:
         return measured_bytes_per_voxel(self.block_size)
 
     # --- lifetime -------------------------------------------------------------------------------
-    def reset(self) -> None:
-        """Free every block; the map is as new (its one out-of-extent warning stays spent)."""
+    def reset(self, origin: np.ndarray | None = None) -> None:
+        """Free every block; the map is as new (its one out-of-extent warning stays spent), placed at
+        `origin` if given. Reusing one map beats making a new one per sequence: Taichi compiles the
+        kernels again for every new map, and a process that filled and released about 14 full-extent
+        maps crashed in FieldsBuilder.finalize (Taichi 1.7.4)."""
         mapping.deactivate_all_blocks(self)
         self.frame_count = 0
+        if origin is not None:
+            origin = np.array(origin, dtype=np.float64)
+            assert origin.shape == (3,) and np.all(np.isfinite(origin)), "origin must be finite float64[3]"
+            self.origin = origin
+
+    def reset_around_camera(self, first_pose: np.ndarray) -> None:
+        """`reset`, placed around a new first camera as `around_camera` places a new map."""
+        camera_in_map = (self.world_to_map @ np.asarray(first_pose, np.float64))[:3, 3]
+        self.reset(origin_around_camera(self.config.map, camera_in_map))
 
     def release(self) -> None:
         """Give the fields' memory back to Taichi; the map is unusable afterwards."""

@@ -45,6 +45,12 @@ def floor_voxel_index(occupancy_map: OccupancyMap, floor_height: float) -> int:
     return int(round((float(floor_height) - occupancy_map.origin[1]) / occupancy_map.voxel_size))
 
 
+def submap_bottom_index(occupancy_map: OccupancyMap, floor_height: float) -> int:
+    """The map-y voxel index of every sub-map's bottom layer: config.submap.floor_margin layers below
+    the floor surface (ours), so that sub-maps hold the floor's own voxels and the network learns it."""
+    return floor_voxel_index(occupancy_map, floor_height) - occupancy_map.config.submap.floor_margin
+
+
 def frustum_corners(
     occupancy_map: OccupancyMap, pose: np.ndarray, intrinsics: np.ndarray, width: int, height: int
 ) -> np.ndarray:
@@ -124,8 +130,8 @@ def cover_frustum(
     floor_height: float,
     rule: str | None = None,
 ) -> np.ndarray:
-    """(N, 3) int32 anchors of the boxes that cover the view frustum between the floor and
-    floor + size voxels, in lexicographic order; pose is camera-to-world. rule: `frustum` or `grid`
+    """(N, 3) int32 anchors of the boxes that cover the view frustum between the sub-maps' bottom
+    (`submap_bottom_index`, just below the floor) and size voxels above it, in lexicographic order; pose is camera-to-world. rule: `frustum` or `grid`
     (default config.submap.covering). Only boxes that meet the region are returned."""
     rule = occupancy_map.config.submap.covering if rule is None else rule
     assert rule in COVERING_RULES, f"covering rule must be one of {COVERING_RULES} (got {rule!r})"
@@ -134,7 +140,7 @@ def cover_frustum(
     size = occupancy_map.config.submap.size
     voxel = occupancy_map.voxel_size
     origin_xz = occupancy_map.origin[[0, 2]]
-    bottom = floor_voxel_index(occupancy_map, floor_height)
+    bottom = submap_bottom_index(occupancy_map, floor_height)
     y_low = occupancy_map.origin[1] + bottom * voxel
     corners = frustum_corners(occupancy_map, pose, intrinsics, width, height)
     footprint = region_footprint(corners, y_low, y_low + size * voxel)

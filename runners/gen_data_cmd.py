@@ -1,0 +1,140 @@
+"""`scfusion gen-data --rooms N --out DIR`: skip-frame training sub-maps from procedural rooms."""
+
+from __future__ import annotations
+
+import logging
+import shlex
+from pathlib import Path
+from typing import TYPE_CHECKING, Optional
+
+import typer
+
+from runners.options import ConfigFile, SetOverrides, resolve_config
+from scfusion_ti.errors import UserError
+
+if TYPE_CHECKING:
+    from scfusion_ti.completion.datagen import DatasetSummary
+
+log = logging.getLogger("scfusion")
+
+# Seeds below this are the demo's (`sim:0`) and the scene benchmark's; training data stays above.
+RESERVED_SEEDS = 1000
+
+
+def gen_data(
+    rooms: int = typer.Option(..., "--rooms", help="Number of procedural rooms (seeds FIRST .. FIRST + N - 1)."),
+    out: Path = typer.Option(..., "--out", help="Folder for manifest.json, shard_NNNNN.npz and gen_stats.json."),
+    workers: int = typer.Option(1, "--workers", help="Worker processes (one Taichi thread and one renderer each)."),
+    first_seed: int = typer.Option(
+        RESERVED_SEEDS, "--first-seed",
+        help=f"First room seed. The default {RESERVED_SEEDS} keeps seeds 0..{RESERVED_SEEDS - 1} (the sim:0 demo "
+        "and the scene benchmark) out of training data.",
+    ),
+    every: int = typer.Option(200, "--every", help="Render and fuse one trajectory frame in K (skip-frame input)."),
+    frames: Optional[int] = typer.Option(
+        None, "--frames", help="Trajectory length in frames at 30 Hz (default: a full-length scan of the room)."
+    ),
+    submaps_per_room: int = typer.Option(12, "--submaps-per-room", help="At most this many sub-maps per room."),
+    val_fraction: float = typer.Option(0.1, "--val-fraction", help="Share of rooms in the val split (by seed)."),
+    test_fraction: float = typer.Option(0.1, "--test-fraction", help="Share of rooms in the test split (by seed)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace data already in --out."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar over rooms."),
+    config_file: Optional[Path] = ConfigFile,
+    overrides: Optional[list[str]] = SetOverrides,
+) -> None:
+    """Render procedural rooms (one frame in --every of a full scan, Kinect noise), fuse them with
+    the real front-end, and keep sub-maps (network input and voxelized ground truth on the same
+    grid) with at most 95% empty voxels and at least 2 non-empty labels; train / val / test by
+    room seed. Same seeds, same data, whatever --workers.
+
+    Example: scfusion gen-data --rooms 240 --out data/submaps_v1 --workers 2
+    """
+    _check_arguments(rooms, workers, first_seed, every, frames, submaps_per_room, val_fraction, test_fraction)
+    config = resolve_config(config_file, overrides)
+    _prepare(out, overwrite)
+    from scfusion_ti.completion.datagen import RoomSettings, generate_dataset
+
+    command = _command_line(rooms, first_seed, every, frames, submaps_per_room, val_fraction, test_fraction,
+                            config_file, overrides)
+    settings = RoomSettings(every=every, trajectory_frames=frames, submaps_per_room=submaps_per_room)
+    seeds = list(range(first_seed, first_seed + rooms))
+    summary = generate_dataset(out, seeds, config, settings, workers, val_fraction, test_fraction, command,
+                               progress=progress)
+    _report(summary)
+
+
+def _check_arguments(rooms: int, workers: int, first_seed: int, every: int, frames: Optional[int],
+                     submaps_per_room: int, val_fraction: float, test_fraction: float) -> None:
+    for flag, value in (("--rooms", rooms), ("--workers", workers), ("--every", every),
+                        ("--submaps-per-room", submaps_per_room)):
+        if value < 1:
+            raise UserError(f"{flag} must be at least 1 (got {value})")
+    if frames is not None and frames < 1:
+        raise UserError(f"--frames must be at least 1 (got {frames})")
+    if first_seed < 0:
+        raise UserError(f"--first-seed must be >= 0 (got {first_seed})")
+    if not (0 <= val_fraction < 1 and 0 <= test_fraction < 1 and val_fraction + test_fraction < 1):
+        raise UserError(
+            "--val-fraction and --test-fraction must be in [0, 1) with a sum below 1 "
+            f"(got {val_fraction}, {test_fraction})"
+        )
+    if first_seed < RESERVED_SEEDS:
+        log.warning("seeds below %d are the demo's and the scene benchmark's; this data will hold some",
+                    RESERVED_SEEDS)
+
+
+def _prepare(out: Path, overwrite: bool) -> None:
+    from scfusion_ti.completion.datagen import existing_data
+
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
+    existing = existing_data(out)
+    if existing and not overwrite:
+        raise UserError(f"{out}: already holds data ({existing[0].name}); pass --overwrite to replace it")
+    for path in existing:
+        path.unlink()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise UserError(f"{out}: cannot create the folder ({error.strerror})") from None
+
+
+def _command_line(rooms: int, first_seed: int, every: int, frames: Optional[int], submaps_per_room: int,
+                  val_fraction: float, test_fraction: float, config_file: Optional[Path],
+                  overrides: Optional[list[str]]) -> str:
+    """The command with every option that shapes the data spelled out, so that it reproduces the data
+    even if defaults change. --out and --workers are left out: the manifest's hash is the data's
+    identity, and neither where it was written nor how many workers wrote it changes a byte."""
+    words = ["scfusion", "gen-data", "--rooms", rooms, "--first-seed", first_seed,
+             "--every", every, "--submaps-per-room", submaps_per_room, "--val-fraction", val_fraction,
+             "--test-fraction", test_fraction]
+    words += ["--frames", frames] if frames is not None else []
+    words += ["--config", config_file] if config_file is not None else []
+    for assignment in overrides or []:
+        words += ["--set", assignment]
+    return shlex.join(str(word) for word in words)
+
+
+def _report(summary: "DatasetSummary") -> None:
+    import numpy as np
+
+    from scfusion_ti.labels import NAMES
+
+    seconds = summary.seconds_per_room
+    typer.echo(f"wrote {summary.folder} in {summary.wall_seconds:.0f} s "
+               f"(manifest sha256 {summary.manifest_sha256[:12]})")
+    typer.echo(f"seconds per room (in one worker): mean {seconds.mean():.2f}, median {np.median(seconds):.2f}, "
+               f"max {seconds.max():.2f}")
+    for split, tally in summary.splits.items():
+        unknown = f", {100 * tally.unknown_fraction:.1f}% of input voxels unknown" if tally.voxels else ""
+        typer.echo(f"{split}: {len(tally.rooms)} rooms, {tally.submaps} sub-maps, {len(tally.shards)} shards{unknown}")
+    train = summary.splits["train"].class_counts
+    if train.sum():
+        shares = ", ".join(f"{name} {100 * count / train.sum():.2f}%" for name, count in zip(NAMES, train))
+        typer.echo(f"train voxels by class: {shares}")
+    if summary.failed_rooms:
+        typer.echo(f"skipped {len(summary.failed_rooms)} rooms: {sorted(summary.failed_rooms)}", err=True)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("gen-data")(gen_data)
