@@ -57,11 +57,15 @@ def _register() -> None:
         eval_submaps_cmd,
         gen_data_cmd,
         inspect_cmd,
+        run_cmd,
         sim_cmd,
         train_cmd,
     )
 
-    for module in (config_cmd, inspect_cmd, sim_cmd, gen_data_cmd, train_cmd, eval_submaps_cmd, eval_scene_cmd, bench_cmd):
+    for module in (
+        config_cmd, inspect_cmd, run_cmd, sim_cmd, gen_data_cmd, train_cmd, eval_submaps_cmd, eval_scene_cmd,
+        bench_cmd,
+    ):
         module.register(app)
 
 

@@ -1,0 +1,62 @@
+"""The files of a run folder (docs/FORMATS.md): map.npz, map_state.npz, mesh.ply, points.ply,
+config.yaml, timings.json, summary.md, and the recording's gt_voxels.npz when it has one."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scfusion_ti.config import Config, config_to_yaml
+from scfusion_ti.mapping import STATE_EMPTY, STATE_OCCUPIED, STATE_UNKNOWN, OccupancyMap
+from scfusion_ti.mapping.export import write_map_npz
+from scfusion_ti.mapping.mesh import occupied_points, occupied_surface_mesh, write_mesh_ply, write_points_ply
+
+GROUND_TRUTH = "gt_voxels.npz"
+
+
+def write_map_files(folder: Path, occupancy_map: OccupancyMap, exported: dict[str, np.ndarray]) -> list[str]:
+    """map.npz (the exported arrays), map_state.npz (exact), mesh.ply and points.ply."""
+    write_map_npz(folder / "map.npz", exported)
+    occupancy_map.save(folder / "map_state.npz")
+    write_mesh_ply(folder / "mesh.ply", occupied_surface_mesh(exported))
+    write_points_ply(folder / "points.ply", *occupied_points(exported))
+    return ["map.npz", "map_state.npz", "mesh.ply", "points.ply"]
+
+
+def write_config(folder: Path, config: Config) -> str:
+    (folder / "config.yaml").write_text(config_to_yaml(config))
+    return "config.yaml"
+
+
+def write_timings(folder: Path, timings: dict[str, Any]) -> str:
+    (folder / "timings.json").write_text(json.dumps(timings, indent=2) + "\n")
+    return "timings.json"
+
+
+def write_summary(folder: Path, text: str) -> str:
+    (folder / "summary.md").write_text(text)
+    return "summary.md"
+
+
+def copy_ground_truth(folder: Path, recording: Path) -> list[str]:
+    """The recording's gt_voxels.npz (simulated rooms have one), for comparing the map with it."""
+    source = recording / GROUND_TRUTH
+    if not source.is_file():
+        return []
+    shutil.copyfile(source, folder / GROUND_TRUTH)
+    return [GROUND_TRUTH]
+
+
+def map_counts(occupancy_map: OccupancyMap, exported: dict[str, np.ndarray]) -> dict[str, int]:
+    """Active blocks and voxels by state, for the summary."""
+    state = exported["state"]
+    return {
+        "active blocks": occupancy_map.num_active_blocks(),
+        "occupied voxels": int(np.count_nonzero(state == STATE_OCCUPIED)),
+        "empty voxels": int(np.count_nonzero(state == STATE_EMPTY)),
+        "unknown voxels in the crop": int(np.count_nonzero(state == STATE_UNKNOWN)),
+    }

@@ -1,0 +1,49 @@
+"""timings.json: per-stage latency, front-end time per frame, frame counts and completion
+throughput, in the schema of the pipeline issue. Every key is always present; a stage that is off
+has zeros."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from scfusion_ti.pipeline import STAGES
+from scfusion_ti.timing import StageTimer, summarize_ms
+
+
+@dataclass(frozen=True)
+class FrameCounts:
+    """received = integrated + dropped + rejected for a run that went to its end."""
+
+    received: int = 0  # frames the sensor produced, including those the reader skipped
+    integrated: int = 0
+    dropped: int = 0  # lost by playback because the front-end fell behind
+    rejected: int = 0  # skipped by the reader (bad pose, unreadable depth) or refused by the map
+
+
+@dataclass(frozen=True)
+class CompletionCounts:
+    """The completion worker's throughput and lag (zeros while completion is off)."""
+
+    submaps: int = 0
+    per_second: float = 0.0
+    lag_frames_mean: float = 0.0
+    lag_frames_p95: float = 0.0
+    queue_dropped: int = 0
+    worker_errors: int = 0
+
+
+def timings_document(
+    timer: StageTimer,
+    front_end_ms: list[float],
+    frames: FrameCounts,
+    completion: CompletionCounts = CompletionCounts(),
+) -> dict[str, Any]:
+    per_frame = summarize_ms(front_end_ms)
+    per_frame.pop("count")
+    return {
+        "stages": timer.summary(STAGES),
+        "per_frame": per_frame,
+        "frames": asdict(frames),
+        "completion": asdict(completion),
+    }

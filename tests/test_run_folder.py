@@ -1,0 +1,79 @@
+"""Run folders and reports without Taichi: --out rules, runs/latest, the timings schema with zeros
+for stages that are off, and the runtime table's rows."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from pathlib import Path
+
+import pytest
+
+from scfusion_ti.config import Config, replace
+from scfusion_ti.errors import UserError
+from scfusion_ti.pipeline import STAGES
+from scfusion_ti.run.folder import (
+    RUN_OUTPUTS,
+    discard_failed_run,
+    new_timestamped_folder,
+    prepare_run_folder,
+)
+from scfusion_ti.run.report import PER_FRAME_TITLE, runtime_rows, stages_off
+from scfusion_ti.run.timings import FrameCounts, timings_document
+from scfusion_ti.timing import StageTimer
+
+
+def test_out_is_used_exactly_and_created(tmp_path: Path) -> None:
+    out = tmp_path / "a" / "b"
+    folder, created = prepare_run_folder(out, overwrite=False)
+    assert folder == out and created and out.is_dir()
+    folder, created = prepare_run_folder(out, overwrite=False)  # empty: fine
+    assert folder == out and not created
+
+
+def test_non_empty_out_is_refused_and_overwrite_removes_only_run_outputs(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in RUN_OUTPUTS:
+        (out / name).write_text("old")
+    (out / "mine.txt").write_text("keep")
+    with pytest.raises(UserError, match="not empty; pass --overwrite"):
+        prepare_run_folder(out, overwrite=False)
+    prepare_run_folder(out, overwrite=True)
+    assert sorted(p.name for p in out.iterdir()) == ["mine.txt"]
+
+
+def test_out_that_is_a_file_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(UserError, match="not a folder"):
+        prepare_run_folder(tmp_path / "file", overwrite=True)
+
+
+def test_timestamped_folders_and_latest_link(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    now = datetime(2024, 5, 6, 7, 8, 9)
+    first = new_timestamped_folder(runs, now)
+    second = new_timestamped_folder(runs, now)  # the same second: a suffix, not a clash
+    assert (first.name, second.name) == ("20240506-070809", "20240506-070809-2")
+    assert (runs / "latest").resolve() == second.resolve()
+    discard_failed_run(second, created=True)  # a run that could not start leaves nothing
+    assert not second.exists() and not (runs / "latest").is_symlink()
+
+
+def test_timings_list_every_stage_with_zeros_for_those_that_are_off() -> None:
+    timer = StageTimer()
+    timer.add("input_processing", 1.0)
+    timer.add("mapping", 4.0)
+    timer.add("mapping", 6.0)
+    timings = timings_document(timer, [5.0, 7.0], FrameCounts(received=3, integrated=2, rejected=1))
+    assert list(timings["stages"]) == list(STAGES)
+    assert timings["stages"]["mapping"] == {"mean_ms": 5.0, "std_ms": 1.0, "p95_ms": pytest.approx(5.9), "count": 2}
+    assert timings["stages"]["crf"] == {"mean_ms": 0.0, "std_ms": 0.0, "p95_ms": 0.0, "count": 0}
+    assert timings["per_frame"] == {"mean_ms": 6.0, "std_ms": 1.0, "p95_ms": pytest.approx(6.9)}
+    assert timings["frames"] == {"received": 3, "integrated": 2, "dropped": 0, "rejected": 1}
+    assert timings["completion"]["submaps"] == 0 and timings["completion"]["worker_errors"] == 0
+
+    mapping_only = replace(Config(), pipeline={"completion": False})
+    rows = runtime_rows(timings, stages_off(mapping_only))
+    assert [row[0] for row in rows][-1] == PER_FRAME_TITLE
+    assert rows[1][1:] == ["5.000", "1.000", "5.900", "2"] and rows[5][1] == "off"
+    assert stages_off(Config()) == set() and stages_off(replace(Config(), crf={"enabled": False})) == {"crf"}
