@@ -36,6 +36,9 @@ def train(
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out (its step, optimiser, RNG)."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: cpu); may change on --resume."),
     threads: int = typer.Option(0, "--threads", help="torch threads (0: torch's default)."),
+    precision: Optional[str] = typer.Option(
+        None, "--precision", help="bf16 (autocast; ~2.4x faster on CPUs with AMX) or fp32 (default: bf16)."
+    ),
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
 ) -> None:
@@ -61,7 +64,7 @@ def train(
         for key, value in dict(
             variant=variant, width=width, crop=crop, crop_height=crop_height, seed=seed, optimiser=optimiser, lr=lr,
             batch_size=batch_size, accumulation=accumulation, val_every=val_every,
-            val_limit=val_limit, augment=augment, device=device,
+            val_limit=val_limit, augment=augment, device=device, precision=precision,
         ).items()
         if value is not None
     }

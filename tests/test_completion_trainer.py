@@ -54,3 +54,16 @@ def test_a_crop_without_augmentation_is_a_window_of_one_submap() -> None:
         for i in range(3) for a in range(17) for b in range(17) for c in range(17)
     )
     assert found
+
+
+def test_bf16_autocast_step_tracks_the_float32_step() -> None:
+    """Mixed precision changes rounding, not the optimisation: the same seeded step gives nearly the
+    same loss, and the weights stay float32."""
+    inputs, target = CropSampler(blocky_submaps(2, 32, seed=1), 24, seed=0).sample(2)
+    losses = {}
+    for precision in ("fp32", "bf16"):
+        trainer = Trainer("full", 0.125, lr=1e-3, betas=(0.5, 0.9), seed=0, precision=precision)
+        losses[precision] = [trainer.step([(inputs, target)]).nll for _ in range(3)]
+        assert all(p.dtype == torch.float32 for p in trainer.generator.parameters())
+    np.testing.assert_allclose(losses["bf16"], losses["fp32"], rtol=0.05)
+    assert losses["bf16"][-1] < losses["bf16"][0]

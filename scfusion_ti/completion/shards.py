@@ -214,18 +214,30 @@ def iter_split(manifest: Manifest, split: str) -> Iterator[SubmapBatch]:
 
 
 def load_split(manifest: Manifest, split: str, limit: int | None = None) -> SubmapBatch:
-    """The whole split (or its first `limit` sub-maps) in memory: about 1 MB per 64^3 sub-map."""
-    parts: list[SubmapBatch] = []
-    total = 0
+    """The whole split (or its first `limit` sub-maps) in memory: about 1 MB per 64^3 sub-map.
+
+    Arrays are allocated once at the manifest's count and filled shard by shard, so the peak is the
+    split plus one shard, not twice the split."""
+    size = manifest.submap_size
+    wanted = manifest.counts.get(split, 0) if limit is None else min(limit, manifest.counts.get(split, 0))
+    arrays = {key: np.empty((wanted,) + _TRAILING_SHAPES[key](size), dtype) for key, dtype in _ARRAY_DTYPES.items()}
+    filled = 0
     for batch in iter_split(manifest, split):
-        if limit is not None and total + len(batch) > limit:
-            batch = batch.take(slice(0, limit - total))
-        parts.append(batch)
-        total += len(batch)
-        if limit is not None and total >= limit:
+        if filled >= wanted:
             break
-    if not parts:
-        size = manifest.submap_size
-        return SubmapBatch(np.zeros((0, size, size, size), np.float16), np.zeros((0, size, size, size), np.uint8),
-                           np.zeros((0, size, size, size), np.uint8), np.zeros(0, np.int64), np.zeros((0, 3)))
-    return SubmapBatch(*(np.concatenate([getattr(p, key) for p in parts]) for key in _ARRAY_DTYPES))
+        take = min(len(batch), wanted - filled)
+        for key in _ARRAY_DTYPES:
+            arrays[key][filled:filled + take] = getattr(batch, key)[:take]
+        filled += take
+    if filled < wanted:
+        raise UserError(f"{manifest.folder}: the {split} shards hold {filled} sub-maps, the manifest says {wanted}")
+    return SubmapBatch(*(arrays[key] for key in _ARRAY_DTYPES))
+
+
+_TRAILING_SHAPES = {
+    "occupancy": lambda size: (size, size, size),
+    "unknown": lambda size: (size, size, size),
+    "target": lambda size: (size, size, size),
+    "room_seed": lambda size: (),
+    "origin": lambda size: (3,),
+}

@@ -34,7 +34,7 @@ from scfusion_ti.completion.losses import GAN_WEIGHT
 from scfusion_ti.completion.network import VARIANTS
 from scfusion_ti.completion.predictor import Completer
 from scfusion_ti.completion.shards import SubmapBatch, load_split, read_manifest
-from scfusion_ti.completion.trainer import OPTIMISER_PRESETS, StepLosses, Trainer
+from scfusion_ti.completion.trainer import OPTIMISER_PRESETS, PRECISIONS, StepLosses, Trainer
 from scfusion_ti.errors import UserError
 from scfusion_ti.evaluation.metrics import mean_iou
 
@@ -60,6 +60,7 @@ class TrainOptions:
     val_every: int = 50  # optimiser steps between validations (0: only at the end)
     val_limit: int = 32  # validation sub-maps (the split's first ones)
     device: str = "cpu"  # or "cuda"
+    precision: str = "bf16"  # forward passes under bfloat16 autocast, or "fp32"
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -80,6 +81,8 @@ class TrainOptions:
             raise UserError(f"--lr must be > 0 (got {self.lr})")
         if self.val_every < 0 or self.val_limit < 0:
             raise UserError("--val-every and --val-limit must not be negative")
+        if self.precision not in PRECISIONS:
+            raise UserError(f"--precision: expected {' or '.join(PRECISIONS)} (got '{self.precision}')")
         if self.device not in ("cpu", "cuda"):
             raise UserError(f"--device: expected cpu or cuda (got '{self.device}')")
         if self.device == "cuda" and not torch.cuda.is_available():
@@ -141,7 +144,8 @@ class _Run:
         self.val = load_split(self.manifest, "val", limit=self.options.val_limit)
         lr, betas = self.options.adam
         self.trainer = Trainer(self.options.variant, self.options.width, lr, betas,
-                               self.options.gan_weight, self.options.seed, self.options.device)
+                               self.options.gan_weight, self.options.seed, self.options.device,
+                               self.options.precision)
         self.sampler = CropSampler(self.train, self.options.crop, self.options.seed, self.options.augment,
                                    self.options.crop_height)
         self.step, self.elapsed, self.best = 0, 0.0, -math.inf
