@@ -24,22 +24,28 @@ def cache_root() -> Path:
     return Path(base) / "sim" if base else Path.home() / ".cache" / "scfusion_ti" / "sim"
 
 
-def recording_key(seed: int, frames: int | None, noise: bool, width: int, height: int) -> str:
+def recording_key(seed: int, frames: int | None, noise: bool, width: int, height: int, every: int = 1) -> str:
     length = "full" if frames is None else f"{frames}f"
-    return f"v{SIMULATOR_VERSION}_room{seed}_{length}_{'noisy' if noise else 'clean'}_{width}x{height}"
+    skip = "" if every == 1 else f"_every{every}"
+    return f"v{SIMULATOR_VERSION}_room{seed}_{length}{skip}_{'noisy' if noise else 'clean'}_{width}x{height}"
 
 
-def recording_for(seed: int, frames: int | None = 900, noise: bool = True, width: int = 640, height: int = 480) -> Path:
+def recording_for(
+    seed: int, frames: int | None = 900, noise: bool = True, width: int = 640, height: int = 480, every: int = 1
+) -> Path:
     """The folder of room `seed`'s recording (a ScanNet export with ground truth), rendered on first use.
 
     frames: trajectory length at 30 Hz (None: a full scan of about two rounds of the room).
+    every: render only one frame in `every` (the skip-frame protocol renders 1 in 200, not all).
     """
+    if every < 1:
+        raise UserError(f"sim:{seed}: --every must be at least 1 (got {every})")
     if seed < 0:
         raise UserError(f"sim:{seed}: the room seed must be >= 0")
     if frames is not None and frames < 1:
         raise UserError(f"sim:{seed}: a recording needs at least one frame (got {frames})")
     root = cache_root()
-    final = root / recording_key(seed, frames, noise, width, height)
+    final = root / recording_key(seed, frames, noise, width, height, every)
     if _complete(final):
         return final
     try:
@@ -49,7 +55,7 @@ def recording_for(seed: int, frames: int | None = 900, noise: bool = True, width
     log.info("rendering sim:%d once into %s", seed, final)
     staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=root))
     try:
-        record(seed, staging, frames=frames, noise=noise, width=width, height=height)
+        record(seed, staging, frames=frames, noise=noise, width=width, height=height, every=every)
         _move_into_place(staging, final)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

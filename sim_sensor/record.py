@@ -48,11 +48,14 @@ def record(
     height: int = 480,
     progress: bool = True,
     voxel_size: float | None = None,
+    every: int = 1,
 ) -> RecordingSummary:
-    """Render room `seed` along a trajectory of `frames` frames (None: a full scan) into `out_dir`."""
+    """Render room `seed` along a trajectory of `frames` frames (None: a full scan) into `out_dir`;
+    with `every` > 1 only one frame in `every` is rendered (a skip-frame recording; files keep the
+    trajectory's frame numbers)."""
     out_dir = Path(out_dir)
     voxel_size = voxel_size or MapConfig().voxel_size
-    sequence = simulated_sequence(seed, frames, noise=noise, width=width, height=height)
+    sequence = simulated_sequence(seed, frames, every=every, noise=noise, width=width, height=height)
     try:
         seconds = _write_frames(sequence, out_dir, progress)
     finally:

@@ -183,11 +183,14 @@ def test_sim_source_opens_the_cached_recording_as_scannet(tmp_path: Path, monkey
     build_scannet(tmp_path / "recording")
     calls = []
 
-    def recording_for(seed: int, frames: int | None, noise: bool) -> Path:
-        calls.append((seed, frames, noise))
+    def recording_for(seed: int, frames: int | None, noise: bool, every: int) -> Path:
+        calls.append((seed, frames, noise, every))
         return tmp_path / "recording"
 
     monkeypatch.setitem(sys.modules, "sim_sensor.cache", types.SimpleNamespace(recording_for=recording_for))
     reader = open_source("sim:7", ReaderOptions(frames=2), frames=120, noise=False)
-    assert calls == [(7, 120, False)]
+    assert calls == [(7, 120, False, 1)]
     assert isinstance(reader, ScanNetReader) and [frame.index for frame in reader] == [1, 2]
+    # --every is rendered by the simulator (only the frames asked for), not selected from a full render.
+    reader = open_source("sim:7", ReaderOptions(every=200), frames=None, noise=True)
+    assert calls[-1] == (7, None, True, 200) and reader.options.every == 1

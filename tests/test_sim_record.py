@@ -103,3 +103,14 @@ def test_sim_command_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
     a_file.write_text("")
     result = runner.invoke(app, ["sim", "1", "--out", str(a_file)])
     assert isinstance(result.exception, UserError) and "not a folder" in str(result.exception)
+
+
+def test_a_skip_frame_recording_renders_only_the_frames_asked_for(tmp_path: Path, monkeypatch) -> None:
+    from scfusion_ti.sensor.registry import open_source
+    from scfusion_ti.sensor.base import ReaderOptions
+
+    monkeypatch.setenv("SCFUSION_CACHE", str(tmp_path))
+    reader = open_source("sim:4", ReaderOptions(every=7), frames=30, noise=False)
+    depth_files = sorted(int(p.stem) for p in (reader.root / "depth").iterdir())
+    assert depth_files == [0, 7, 14, 21, 28]
+    assert [frame.index for frame in reader] == depth_files

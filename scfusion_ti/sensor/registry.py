@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
@@ -59,13 +60,15 @@ def open_source(
     """A reader for a recorded folder (format detected) or for `sim:SEED`, the simulator's recording
     of procedural room SEED (recorded once and cached; a ScanNet export).
 
-    frames, noise: the length and depth noise of a sim recording (not --frames, which selects from it).
+    frames, noise: the trajectory length (None: a full scan) and depth noise of a sim recording (not
+    --frames, which selects from it). A sim recording renders only the frames that --every selects.
     """
     seed = sim_seed(source) if isinstance(source, str) else None
     if seed is not None:
         from sim_sensor.cache import recording_for  # the simulator (pyrender) loads only when asked for
 
-        return ScanNetReader(Path(recording_for(seed, frames, noise)), options)
+        folder = recording_for(seed, frames, noise, every=options.every)
+        return ScanNetReader(Path(folder), dataclasses.replace(options, every=1))
     root = Path(source)
     name = detect_format(root, options)
     if options.trajectory is not None and name != "redwood":
