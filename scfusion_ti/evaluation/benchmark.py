@@ -1,0 +1,102 @@
+"""The paper's comparison (table 2) on held-out simulated rooms: what runs, and how scores add up.
+
+Every method runs with `--sync-completion` on exactly the same frames of a room:
+(a) mapping only, (b) naive fusion of single predictions (the paper's "ForkNet+Fusion"),
+(c) ours without CRF, (d) ours, (e) ours with the grid covering. Two protocols: skip-frame input
+(one frame in 200 of a full-length scan, as the paper's scene evaluation) and the full 30 Hz stream.
+Scores over many rooms come from confusion matrices summed over the rooms (SSCNet's convention).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from scfusion_ti.evaluation.scene import SceneConfusions
+
+# Room seeds 0..999 never enter training data (`scfusion gen-data` starts at 1000).
+FIRST_HELD_OUT_SEED = 0
+LAST_HELD_OUT_SEED = 999
+
+
+@dataclass(frozen=True)
+class Method:
+    key: str
+    label: str  # the row name in the table
+    run_flags: tuple[str, ...]
+
+
+METHODS: tuple[Method, ...] = (
+    Method("mapping", "Mapping only", ("--no-completion",)),
+    Method("naive", "Naive fusion (ForkNet+Fusion)", ("--fusion", "naive")),
+    Method("ours_no_crf", "Ours w/o CRF", ("--no-crf",)),
+    Method("ours", "Ours", ()),
+    Method("ours_grid", "Ours, grid covering", ("--covering", "grid")),
+)
+METHODS_BY_KEY = {method.key: method for method in METHODS}
+
+
+@dataclass(frozen=True)
+class Protocol:
+    key: str
+    label: str
+    trajectory_frames: int | None  # None: a full-length scan
+    every: int
+    default_rooms: int
+
+
+PROTOCOLS: tuple[Protocol, ...] = (
+    Protocol("skip", "skip-frame input (1 frame in 200 of a full scan)", None, 200, 20),
+    Protocol("stream", "full 30 Hz stream (900 frames)", 900, 1, 5),
+)
+PROTOCOLS_BY_KEY = {protocol.key: protocol for protocol in PROTOCOLS}
+
+
+@dataclass(frozen=True)
+class Job:
+    protocol: Protocol
+    seed: int
+    method: Method
+
+    def folder(self, root: Path) -> Path:
+        return root / self.protocol.key / f"room{self.seed:04d}" / self.method.key
+
+    def run_arguments(self, out: Path, checkpoint: Path | None) -> list[str]:
+        """`scfusion run` arguments for this job (without the program name)."""
+        length = "full" if self.protocol.trajectory_frames is None else str(self.protocol.trajectory_frames)
+        arguments = [
+            "run", f"sim:{self.seed}", "--out", str(out), "--overwrite", "--sync-completion", "--no-progress",
+            "--sim-frames", length, "--every", str(self.protocol.every), *self.method.run_flags,
+        ]
+        if checkpoint is not None and self.method.key != "mapping":
+            arguments += ["--checkpoint", str(checkpoint)]
+        return arguments
+
+
+def plan_jobs(protocol: Protocol, seeds: list[int], methods: tuple[Method, ...] = METHODS) -> list[Job]:
+    for seed in seeds:
+        assert FIRST_HELD_OUT_SEED <= seed <= LAST_HELD_OUT_SEED, f"room {seed} is not a held-out seed"
+    return [Job(protocol, seed, method) for seed in seeds for method in methods]
+
+
+CONFUSIONS_FILE = "scene_confusions.npz"
+
+
+def save_confusions(path: Path, confusions: SceneConfusions) -> None:
+    np.savez(path, filled=confusions.filled, surface=confusions.surface,
+             geometry_all=confusions.geometry_all, geometry_unobserved=confusions.geometry_unobserved)
+
+
+def load_confusions(path: Path) -> SceneConfusions:
+    with np.load(path) as data:
+        return SceneConfusions(data["filled"], data["surface"], data["geometry_all"], data["geometry_unobserved"])
+
+
+def total_confusions(parts: list[SceneConfusions]) -> SceneConfusions:
+    assert parts, "no room scored"
+    total = parts[0]
+    for part in parts[1:]:
+        total = total + part
+    return total
