@@ -20,7 +20,9 @@ app = typer.Typer(
         "Examples:\n\n"
         "  scfusion inspect ../shared/data/redwood_livingroom_5frames\n\n"
         "  scfusion config dump > my.yaml\n\n"
-        "  scfusion run sim:0 --out runs/room0 --set submap.tau_t=60"
+        "  scfusion run sim:0 --out runs/room0 --set submap.tau_t=60\n\n"
+        "  scfusion profile sim:0 --rate 30\n\n"
+        "  scfusion benchmark --rooms 20 --out runs/benchmark --workers 2"
     ),
     no_args_is_help=True,
     pretty_exceptions_enable=False,
@@ -46,25 +48,29 @@ def _root(
         format="%(levelname)s: %(message)s",
         stream=sys.stderr,
     )
+    # PyOpenGL announces at INFO that its optional accelerator is missing; nothing a user can act on.
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
 
 
 def _register() -> None:
     # Explicit, in pipeline order; each module adds its own commands.
     from runners import (
         bench_cmd,
+        benchmark_cmd,
         config_cmd,
         eval_scene_cmd,
         eval_submaps_cmd,
         gen_data_cmd,
         inspect_cmd,
+        profile_cmd,
         run_cmd,
         sim_cmd,
         train_cmd,
     )
 
     for module in (
-        config_cmd, inspect_cmd, run_cmd, sim_cmd, gen_data_cmd, train_cmd, eval_submaps_cmd, eval_scene_cmd,
-        bench_cmd,
+        config_cmd, inspect_cmd, run_cmd, profile_cmd, sim_cmd, gen_data_cmd, train_cmd, eval_submaps_cmd,
+        eval_scene_cmd, benchmark_cmd, bench_cmd,
     ):
         module.register(app)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional
@@ -20,10 +22,9 @@ from runners.options import (
     reader_options,
     resolve_config,
 )
-from scfusion_ti.config import Config
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.folder import discard_failed_run, prepare_run_folder
-from scfusion_ti.sensor.registry import open_source
+from scfusion_ti.sensor.registry import SIM_DEFAULT_FRAMES, open_source, sim_seed
 
 # Taichi loads only when a run starts: the CLI imports every command at start-up.
 if TYPE_CHECKING:
@@ -35,15 +36,46 @@ class Arch(str, Enum):
     cuda = "cuda"
 
 
+class Fusion(str, Enum):
+    gated = "gated"
+    naive = "naive"
+
+
+class Covering(str, Enum):
+    frustum = "frustum"
+    grid = "grid"
+
+
 INTERRUPTED_EXIT = 130  # the shell's status for Ctrl-C; the outputs are complete all the same
-COMPLETION_MISSING = (
-    "semantic completion is not available yet in scfusion run; pass --no-completion for a mapping-only run"
-)
 
 
-def _flag_overrides(no_completion: bool, arch: Optional[Arch], threads: Optional[int]) -> list[str]:
+@dataclass(frozen=True)
+class BackendFlags:
+    """The back-end flags of `scfusion run` (and `scfusion profile`)."""
+
+    no_completion: bool = False
+    no_crf: bool = False
+    sync_completion: bool = False
+    fusion: Optional[Fusion] = None
+    covering: Optional[Covering] = None
+    checkpoint: Optional[Path] = None
+
+    def overrides(self) -> list[str]:
+        more = ["pipeline.completion=false"] if self.no_completion else []
+        more += ["crf.enabled=false"] if self.no_crf else []
+        more += ["pipeline.sync_completion=true"] if self.sync_completion else []
+        more += [f"fusion.mode={self.fusion.value}"] if self.fusion is not None else []
+        more += [f"submap.covering={self.covering.value}"] if self.covering is not None else []
+        if self.checkpoint is not None:
+            if not self.checkpoint.is_file():
+                raise UserError(f"{self.checkpoint}: --checkpoint file not found")
+            more.append(f"network.checkpoint={json.dumps(str(self.checkpoint.resolve()))}")
+        return more
+
+
+def _flag_overrides(backend: BackendFlags, arch: Optional[Arch], threads: Optional[int]) -> list[str]:
     """The --set assignments of this command's own flags (applied after --config and --set)."""
-    more = ["pipeline.completion=false"] if no_completion else []
+    more = backend.overrides()
     if arch is not None:
         more.append(f"pipeline.arch={arch.value}")
     if threads is not None:
@@ -51,9 +83,34 @@ def _flag_overrides(no_completion: bool, arch: Optional[Arch], threads: Optional
     return more
 
 
-def _check_supported(config: Config) -> None:
-    if config.pipeline.completion:
-        raise UserError(COMPLETION_MISSING)
+def parse_sim_frames(text: Optional[str], source: str) -> Optional[int]:
+    """--sim-frames: a sim: recording's trajectory length (None: a full scan of the room)."""
+    if text is None:
+        return SIM_DEFAULT_FRAMES
+    if sim_seed(source) is None:
+        raise UserError("--sim-frames applies to sim:SEED sources only")
+    if text == "full":
+        return None
+    if not text.isdigit() or int(text) < 1:
+        raise UserError(f"--sim-frames: expected a number of frames or 'full' (got '{text}')")
+    return int(text)
+
+
+SimFrames = typer.Option(
+    None, "--sim-frames", help=f"sim:SEED only: trajectory length in frames at 30 Hz (default {SIM_DEFAULT_FRAMES}), "
+    "or 'full' for a whole scan of the room; rendered once into the cache."
+)
+NoCompletion = typer.Option(False, "--no-completion", help="Mapping only: no semantic completion.")
+NoCRF = typer.Option(False, "--no-crf", help="Skip the CRF regularisation of completed sub-maps.")
+SyncCompletion = typer.Option(
+    False, "--sync-completion", help="Complete every due sub-map before the next frame: deterministic, "
+    "not real time (tests and benchmark tables)."
+)
+FusionOption = typer.Option(None, "--fusion", help="Sub-map fusion: gated (the paper's rules, default) or naive.")
+CoveringOption = typer.Option(None, "--covering", help="Sub-map covering: frustum (default) or grid.")
+CheckpointOption = typer.Option(
+    None, "--checkpoint", help="Completion weights (default: network.checkpoint, else the shipped weights)."
+)
 
 
 def run(
@@ -63,10 +120,12 @@ def run(
         "Default: a new runs/<date>-<time> folder, linked as runs/latest."
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the run outputs already in --out."),
-    no_completion: bool = typer.Option(
-        False, "--no-completion", help="Mapping only: no semantic completion (required for now: completion "
-        "is not wired into scfusion run yet)."
-    ),
+    no_completion: bool = NoCompletion,
+    no_crf: bool = NoCRF,
+    sync_completion: bool = SyncCompletion,
+    fusion: Optional[Fusion] = FusionOption,
+    covering: Optional[Covering] = CoveringOption,
+    checkpoint: Optional[Path] = CheckpointOption,
     rate: float = typer.Option(
         0.0, "--rate", min=0.0, help="Replay at this sensor rate in Hz, dropping frames when the front-end falls "
         "behind; 0: as fast as possible, nothing dropped."
@@ -75,6 +134,7 @@ def run(
     threads: Optional[int] = typer.Option(
         None, "--threads", min=0, help="Taichi CPU threads (default: pipeline.taichi_threads; 0: all cores)."
     ),
+    sim_frames: Optional[str] = SimFrames,
     up: Optional[str] = UpAxis,
     every: int = Every,
     frames: Optional[int] = Frames,
@@ -84,31 +144,33 @@ def run(
     overrides: Optional[list[str]] = SetOverrides,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
 ) -> None:
-    """Integrate a depth sequence into the occupancy map and write a run folder: map.npz,
-    map_state.npz, mesh.ply, points.ply, config.yaml, timings.json, summary.md (and gt_voxels.npz
-    for simulated rooms). Ends with the runtime table. Ctrl-C stops early and still writes them.
-
-    For now the run is mapping only: pass --no-completion (semantic completion is not wired in yet).
+    """Reconstruct a depth sequence with semantic scene completion and write a run folder: map.npz,
+    map_state.npz, mesh.ply, points.ply, config.yaml, timings.json, summary.md, views.png (the map
+    before and after completion), latency.png (and gt_voxels.npz for simulated rooms). Ends with
+    the runtime table. Ctrl-C stops early and still writes them.
 
     Examples:
 
-      scfusion run sim:0 --no-completion --out runs/room0
+      scfusion run sim:0 --out runs/room0 --rate 30
+
+      scfusion run sim:3 --sync-completion --fusion naive --out runs/room3_naive
 
       scfusion run ../shared/data/redwood_livingroom_5frames --no-completion
 
-      scfusion run scans/scene0000_00 --no-completion --every 2 --frames 300 --rate 30
+      scfusion run scans/scene0000_00 --every 2 --frames 300 --rate 30 --checkpoint my.pt
 
-      scfusion run sim:3 --no-completion --threads 1 --set map.voxel_size=0.04 --out /tmp/r --overwrite
+      scfusion run sim:3 --no-crf --covering grid --set submap.tau_t=60 --out /tmp/r --overwrite
     """
-    from scfusion_ti.run.report import MAPPING_ONLY_NOTE, rate_text
+    from scfusion_ti.run.report import mode_text, rate_text
     from scfusion_ti.run.run_pipeline import RunPipeline
 
-    config = resolve_config(config_file, overrides, *_flag_overrides(no_completion, arch, threads))
-    _check_supported(config)
-    reader = open_source(source, reader_options(up, every, frames, intrinsics, trajectory))
+    backend = BackendFlags(no_completion, no_crf, sync_completion, fusion, covering, checkpoint)
+    config = resolve_config(config_file, overrides, *_flag_overrides(backend, arch, threads))
+    length = parse_sim_frames(sim_frames, source)
+    reader = open_source(source, reader_options(up, every, frames, intrinsics, trajectory), frames=length)
     folder, created = prepare_run_folder(out, overwrite)
     console = Console(stderr=False, highlight=False, soft_wrap=True)
-    console.print(f"scfusion run {source}: {MAPPING_ONLY_NOTE}; {rate_text(rate)}; writing {folder}")
+    console.print(f"scfusion run {source}: {mode_text(config)}; {rate_text(rate)}; writing {folder}")
     try:
         result = RunPipeline(reader, config, folder, source, rate, progress).run()
     except BaseException:
@@ -118,13 +180,18 @@ def run(
 
 
 def _print_result(console: Console, result: RunResult) -> None:
-    from scfusion_ti.run.report import frames_line, runtime_table
+    from scfusion_ti.run.report import completion_line, frames_line, runtime_table
 
     console.print(runtime_table(result.timings, result.stages_off))
     console.print(f"frames: {frames_line(result.timings['frames'], result.facts.skip_reasons)}")
+    if not result.facts.mapping_only:
+        console.print(f"completion: {completion_line(result.timings['completion'])}")
     if result.facts.interrupted:
         console.print("interrupted (Ctrl-C): the outputs hold the frames integrated until then")
+    pictures = [name for name in result.facts.outputs if name.endswith(".png")]
     console.print(f"wrote {result.folder} (summary.md, timings.json, map.npz, mesh.ply, points.ply)")
+    if pictures:
+        console.print("pictures: " + ", ".join(str(result.folder / name) for name in pictures))
     if result.facts.interrupted:
         raise typer.Exit(INTERRUPTED_EXIT)
 

@@ -13,8 +13,8 @@ from runners.options import ConfigFile, SetOverrides, resolve_config
 def train(
     data: Path = typer.Argument(..., help="Training data folder (manifest.json + shards)."),
     out: Path = typer.Option(..., "--out", help="Run folder: last.pt, best.pt, train_log.csv, training_curve.png."),
-    variant: Optional[str] = typer.Option(None, "--variant", help="base | gated | full (default: network.variant)."),
-    width: Optional[float] = typer.Option(None, "--width", help="Channel multiplier (default: network.width)."),
+    variant: Optional[str] = typer.Option(None, "--variant", help="base | gated | full (default: network.variant, else gated)."),
+    width: Optional[float] = typer.Option(None, "--width", help="Channel multiplier (default: network.width, else 0.375)."),
     steps: Optional[int] = typer.Option(None, "--steps", help="Total optimiser steps of the run (across sittings)."),
     minutes: Optional[float] = typer.Option(None, "--minutes", help="Wall-clock budget of this sitting."),
     crop: Optional[int] = typer.Option(None, "--crop", help="Training crop side in x and z, voxels (default: 32)."),
@@ -69,8 +69,10 @@ def train(
         if value is not None
     }
     if not resume:
-        given.setdefault("variant", config.network.variant)
-        given.setdefault("width", config.network.width)
+        if config.network.variant is not None:
+            given.setdefault("variant", config.network.variant)
+        if config.network.width is not None:
+            given.setdefault("width", config.network.width)
     try:
         result = train_model(data, out, given, budget, config_to_dict(config), resume=resume)
     except KeyboardInterrupt:

@@ -138,8 +138,13 @@ class CRFConfig(_Section):
 class NetworkConfig(_Section):
     """The completion network."""
 
-    variant: Literal["base", "gated", "full"] = "full"
-    width: float = Field(0.5, gt=0, le=4, description="channel multiplier of the authors' network")
+    variant: Literal["base", "gated", "full"] | None = Field(
+        None, description="null: a checkpoint's own variant (training: gated); a value must match the checkpoint's"
+    )
+    width: float | None = Field(
+        None, gt=0, le=4,
+        description="channel multiplier of the authors' network; null: a checkpoint's own (training: 0.375)",
+    )
     checkpoint: str | None = Field(None, description="null: the shipped weights")
 
 
@@ -149,9 +154,20 @@ class PipelineConfig(_Section):
     completion: bool = True
     sync_completion: bool = False
     arch: Literal["cpu", "cuda"] = "cpu"
-    taichi_threads: int = Field(0, ge=0, description="0: all cores")
-    torch_threads: int = Field(1, ge=0, description="0: torch's default")
+    taichi_threads: int = Field(
+        0, ge=0, description="0: all cores (the completion worker runs niced, so the front-end preempts it)"
+    )
+    torch_threads: int = Field(1, ge=0, description="the completion worker's; 0: torch's default")
     input_queue_size: int = Field(4, ge=1, description="frames buffered by sensor playback")
+    worker_niceness: int = Field(
+        19, ge=0, le=19, description="the completion worker thread's nice increment (Linux): under CPU "
+        "contention the front-end wins; 0: same priority",
+    )
+    cover_every: int = Field(
+        3, ge=1,
+        description="asynchronous completion covers the view and measures staleness on every k-th frame "
+        "(synchronous: every frame)",
+    )
 
 
 class Config(_Section):

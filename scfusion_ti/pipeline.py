@@ -1,9 +1,11 @@
 """The core SCFusion object: frames in, map out, no I/O (DESIGN.md section 1).
 
 Whoever owns an `SCFusion` is the map owner: the one thread that calls Taichi. Each frame goes
-through input processing and mapping (the front-end); the back-end stages (sub-map covering and
-extraction, the completion worker, sub-map fusion, CRF) hook in after mapping in `integrate`, and
-drain in `finish`. Their stage names are already in `STAGES`, so timings always list all six.
+through input processing and mapping (the front-end); with completion on, the back-end's owner
+side (`backend.scheduler.CompletionScheduler`: covering, staleness, extraction, fusion, the CRF's
+snapshot and write-back) runs right after, and its completion worker thread (`backend.worker`)
+runs the network and the CRF with torch. `finish` completes what is still queued or in flight.
+With completion off (`config.pipeline.completion` false) it is mapping only, nothing else runs.
 """
 
 from __future__ import annotations
@@ -11,26 +13,33 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import taichi as ti
 
+from scfusion_ti.backend.stats import BackendStats, CompletionCounts
 from scfusion_ti.config import Config
 from scfusion_ti.geometry import intrinsics_problem, pose_problem
 from scfusion_ti.mapping import IntegrationStats, OccupancyMap
 from scfusion_ti.sensor.frame import Frame
+from scfusion_ti.stages import (  # noqa: F401 - re-exported: the stage names' historical home
+    COMPLETION,
+    CRF,
+    INPUT_PROCESSING,
+    MAPPING,
+    STAGES,
+    SUBMAP_EXTRACTION,
+    SUBMAP_FUSION,
+)
 from scfusion_ti.timing import StageTimer
 
-log = logging.getLogger("scfusion")
+# The back-end (and torch with it) loads only when completion is on: mapping-only runs start faster.
+if TYPE_CHECKING:
+    from scfusion_ti.backend.scheduler import CompletionScheduler
+    from scfusion_ti.backend.worker import Completes
 
-INPUT_PROCESSING = "input_processing"
-MAPPING = "mapping"
-SUBMAP_EXTRACTION = "submap_extraction"
-COMPLETION = "completion"
-SUBMAP_FUSION = "submap_fusion"
-CRF = "crf"
-# The paper's runtime table, in its order.
-STAGES = (INPUT_PROCESSING, MAPPING, SUBMAP_EXTRACTION, COMPLETION, SUBMAP_FUSION, CRF)
+log = logging.getLogger("scfusion")
 
 
 @dataclass(frozen=True)
@@ -39,7 +48,7 @@ class FrameReport:
 
     frame_index: int  # the frame's own index in its sequence
     stats: IntegrationStats  # the map's view: pixels, blocks, out-of-extent, why rejected
-    front_end_ms: float  # everything the owner did for this frame, 0 if rejected
+    front_end_ms: float  # everything the owner did for this frame (not its waits for the worker), 0 if rejected
 
     @property
     def integrated(self) -> bool:
@@ -51,50 +60,77 @@ class FrameReport:
 
 
 class SCFusion:
-    """Incremental mapping (and, once wired in, semantic completion) of a stream of depth frames.
+    """Incremental mapping and semantic completion of a stream of depth frames.
 
+    completer: what completes a sub-map (a `Completer`, or a test's fake); required when
+    config.pipeline.completion is on, unused otherwise. The caller loads it (weights are I/O).
     Counters: `frames_integrated`, `frames_rejected`; latency: `timer` (per stage, ms, ti.sync
-    included) and `front_end_ms` (per integrated frame)."""
+    included; the worker's stages as it measured them) and `front_end_ms` (per integrated frame);
+    the back-end's counts and trace in `backend_stats`."""
 
-    def __init__(self, config: Config, occupancy_map: OccupancyMap, floor_height: float | None = None) -> None:
+    def __init__(self, config: Config, occupancy_map: OccupancyMap, floor_height: float | None = None,
+                 completer: Completes | None = None) -> None:
         self.config = config
         self.map = occupancy_map
-        # Map-frame floor height for the bottom of sub-maps; None: estimated from the map when needed.
-        self.floor_height = config.map.floor_height if config.map.floor_height is not None else floor_height
         self.timer = StageTimer(sync=ti.sync)
         self.front_end_ms: list[float] = []
         self.frames_integrated = 0
         self.frames_rejected = 0
+        self.backend_stats = BackendStats()
+        self.poses: list[np.ndarray] = []  # camera-to-world of each integrated frame, for pictures
+        self._scheduler: CompletionScheduler | None = None
+        if config.pipeline.completion:
+            if completer is None:
+                raise ValueError("completion is on (pipeline.completion) but no completer was given")
+            self._scheduler = self._start_backend(completer, floor_height)
+
+    def _start_backend(self, completer: Completes, floor_height: float | None) -> CompletionScheduler:
+        from scfusion_ti.backend.floor import FloorTracker
+        from scfusion_ti.backend.scheduler import CompletionScheduler
+        from scfusion_ti.backend.worker import CompletionWorker
+
+        settings = self.config
+        worker = CompletionWorker(completer, settings.crf, settings.fusion.label_weight_max, settings.submap.size,
+                                  settings.pipeline.torch_threads, settings.pipeline.worker_niceness)
+        worker.start()
+        return CompletionScheduler(settings, self.map, worker, self.timer, FloorTracker(floor_height),
+                                   self.backend_stats)
 
     @classmethod
     def around_first_camera(
-        cls, config: Config, world_to_map: np.ndarray, first_pose: np.ndarray, floor_height: float | None = None
+        cls, config: Config, world_to_map: np.ndarray, first_pose: np.ndarray, floor_height: float | None = None,
+        completer: Completes | None = None,
     ) -> "SCFusion":
         """A fresh map whose extent is placed around the first camera (DESIGN.md section 2)."""
-        return cls(config, OccupancyMap.around_camera(config, first_pose, world_to_map), floor_height)
+        return cls(config, OccupancyMap.around_camera(config, first_pose, world_to_map), floor_height, completer)
 
     def warm_up(self, width: int, height: int, intrinsics: np.ndarray, pose: np.ndarray) -> float:
         """Compile (or load from Taichi's cache) the per-frame kernels on an all-hole frame, which
         changes no voxel and no counter, so that the first real frame is not a 0.5 s outlier that a
-        live sensor would answer with dropped frames. Returns its milliseconds."""
+        live sensor would answer with dropped frames; with completion on, also the back-end's
+        kernels (on a box outside the extent) and the network and CRF, once each. Returns its
+        milliseconds."""
         start = time.perf_counter()
         frame_count = self.map.frame_count
         self.map.process_input(np.zeros((height, width), np.float32))
         self.map.update_map(intrinsics, pose)
         self.map.frame_count = frame_count
+        if self._scheduler is not None:
+            self._scheduler.warm_up()
         ti.sync()
         return (time.perf_counter() - start) * 1e3
 
     @property
     def mapping_only(self) -> bool:
-        return not self.config.pipeline.completion
+        return self._scheduler is None
 
     def integrate(self, frame: Frame) -> FrameReport:
-        """Process and map one frame. A frame with an unusable pose or intrinsics is counted as
-        rejected and changes nothing."""
+        """Process and map one frame, then do the owner's back-end work for it. A frame with an
+        unusable pose or intrinsics is counted as rejected and changes nothing."""
         problem = intrinsics_problem(frame.intrinsics) or pose_problem(frame.pose)
         if problem is not None:
             return self._reject(frame, IntegrationStats(frame_index=self.map.frame_count, rejected=problem))
+        self.backend_stats.now()  # the first frame starts the run's clock
         start = time.perf_counter()
         with self.timer.stage(INPUT_PROCESSING):
             self.map.process_input(frame.depth)
@@ -102,11 +138,12 @@ class SCFusion:
             stats = self.map.update_map(frame.intrinsics, frame.pose)
         if not stats.integrated:
             return self._reject(frame, stats)
-        # The back-end's owner-side work (covering, extraction, fusing finished results) goes here,
-        # inside the front-end time: it is what the owner spends on this frame.
-        elapsed_ms = (time.perf_counter() - start) * 1e3
+        waited_ms = self._scheduler.after_frame(frame) if self._scheduler is not None else 0.0
+        elapsed_ms = (time.perf_counter() - start) * 1e3 - waited_ms
         self.front_end_ms.append(elapsed_ms)
         self.frames_integrated += 1
+        self.poses.append(np.asarray(frame.pose, np.float64))
+        self.backend_stats.record_frame(elapsed_ms, self.queue_length)
         return FrameReport(frame.index, stats, elapsed_ms)
 
     def _reject(self, frame: Frame, stats: IntegrationStats) -> FrameReport:
@@ -114,14 +151,36 @@ class SCFusion:
         self.frames_rejected += 1
         return FrameReport(frame.index, stats, 0.0)
 
-    def finish(self) -> None:
-        """Complete what is still queued (nothing while mapping-only) and wait for the device."""
+    @property
+    def queue_length(self) -> int:
+        """Due boxes waiting for the worker."""
+        return 0 if self._scheduler is None else len(self._scheduler.queue)
+
+    def finish(self, complete_queued: bool = True) -> None:
+        """Complete what is still queued and in flight (complete_queued False: only what is in
+        flight, e.g. after Ctrl-C), then wait for the device."""
+        if self._scheduler is not None:
+            self._scheduler.finish(complete_queued)
         ti.sync()
+        self.backend_stats.mark_end()
+
+    def completion_counts(self) -> CompletionCounts:
+        """timings.json's "completion" (zeros while mapping only)."""
+        if self._scheduler is None:
+            return CompletionCounts()
+        return self.backend_stats.counts(self._scheduler.queue.dropped)
 
     def export(self) -> dict[str, np.ndarray]:
         """The map.npz arrays (docs/FORMATS.md)."""
         return self.map.export()
 
     def close(self) -> None:
-        """Give the map's memory back to Taichi; the object is unusable afterwards."""
+        """Stop the completion worker (after its current job) and give the map's memory back to
+        Taichi; the object is unusable afterwards."""
+        self.stop_worker()
         self.map.release()
+
+    def stop_worker(self) -> None:
+        """Stop the completion worker, keeping the map (jobs still out are abandoned)."""
+        if self._scheduler is not None:
+            self._scheduler.worker.close()

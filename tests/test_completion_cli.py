@@ -87,6 +87,8 @@ def test_resume_continues_as_one_uninterrupted_run(data16: Path, tmp_path: Path)
     split, whole = tmp_path / "split", tmp_path / "whole"
     common = ["--variant", "gated", "--val-every", "2", "--seed", "4", *TINY]
     _ok("train", data16, "--out", split, "--steps", "2", *common)
+    with open(split / "train_log.csv", "a") as log:  # a sitting killed after logging step 3
+        log.write("3,99.0,9.0,9.0,,,\n")
     # Validation settings may change between sittings; they do not change what is trained.
     _ok("train", data16, "--out", split, "--steps", "4", "--resume", "--threads", "1", "--val-every", "1")
     _ok("train", data16, "--out", whole, "--steps", "4", *common)

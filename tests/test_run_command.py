@@ -28,7 +28,10 @@ from scfusion_ti.sensor.scannet_writer import ScanNetWriter
 REPO_ROOT = Path(__file__).resolve().parents[1]
 WIDTH, HEIGHT, FRAMES = 160, 120, 10
 K = intrinsics_matrix(577.87 / 4, 577.87 / 4, (WIDTH - 1) / 2, (HEIGHT - 1) / 2)
-RUN_FILES = ("map.npz", "map_state.npz", "mesh.ply", "points.ply", "config.yaml", "timings.json", "summary.md")
+RUN_FILES = (
+    "map.npz", "map_state.npz", "mesh.ply", "points.ply", "config.yaml", "timings.json", "summary.md", "views.png",
+    "latency.png",
+)
 SUMMARY_KEYS = {"mean_ms", "std_ms", "p95_ms", "count"}
 
 
@@ -164,7 +167,8 @@ def test_run_on_the_redwood_sample(redwood_sample: Path, tmp_path: Path) -> None
 @pytest.mark.parametrize(
     ("args", "says"),
     [
-        (("run", "{room}", "--out", "{out}"), "--no-completion"),
+        (("run", "{room}", "--checkpoint", "{missing}/weights.pt", "--out", "{out}"), "--checkpoint file not found"),
+        (("run", "{room}", "--set", "network.width=0.5", "--out", "{out}"), "0.5 was asked for"),
         (("run", "{missing}", "--no-completion", "--out", "{out}"), "folder not found"),
         (("run", "{unknown}", "--no-completion", "--out", "{out}"), "unknown sequence layout"),
         (("run", "{all_lost}", "--no-completion", "--out", "{out}"), "no frame with a usable pose"),

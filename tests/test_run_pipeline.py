@@ -138,7 +138,7 @@ def test_ctrl_c_stops_the_run_exits_130_and_still_writes_complete_outputs(
     taichi_cpu, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     sequence = write_room_sequence(tmp_path / "scan")
-    monkeypatch.setattr(run_cmd, "open_source", lambda source, options: InterruptingReader(Path(source), options))
+    monkeypatch.setattr(run_cmd, "open_source", lambda source, options, **_: InterruptingReader(Path(source), options))
     out = tmp_path / "run"
     result = CliRunner().invoke(app, ["run", str(sequence), "--no-completion", "--out", str(out), "--no-progress"])
     assert result.exit_code == run_cmd.INTERRUPTED_EXIT, result.output

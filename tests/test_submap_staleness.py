@@ -74,14 +74,15 @@ def test_due_at_the_stale_fraction_threshold():
     assert not staleness.due(0.0)[2]
 
 
-def test_queue_pops_most_stale_first_ties_oldest_first():
+def test_queue_pops_most_stale_first_ties_most_recently_seen_first():
     queue = DueQueue(capacity=8)
-    for n, fraction in enumerate([0.4, 0.9, 0.4, 0.6]):
+    for n, fraction in enumerate([0.4, 0.9, 0.4, 0.6, 1.0, 1.0]):
         assert queue.offer((n, 0, 0), fraction, frame=10 + n)
-    assert len(queue) == 4
-    popped = [queue.pop() for _ in range(4)]
-    assert [box.anchor for box in popped] == [(1, 0, 0), (3, 0, 0), (0, 0, 0), (2, 0, 0)]
-    assert [box.queued_frame for box in popped] == [11, 13, 10, 12]
+    queue.offer((4, 0, 0), 1.0, frame=20)  # seen again: now the most recent of the two at 1.0
+    assert len(queue) == 6
+    popped = [queue.pop() for _ in range(6)]
+    assert [box.anchor for box in popped] == [(4, 0, 0), (5, 0, 0), (1, 0, 0), (3, 0, 0), (2, 0, 0), (0, 0, 0)]
+    assert [box.queued_frame for box in popped] == [14, 15, 11, 13, 12, 10]
     assert queue.pop() is None and len(queue) == 0 and queue.dropped == 0
 
 
@@ -102,12 +103,12 @@ def test_queue_bound_drops_the_least_stale_and_counts():
         queue.offer((n, 0, 0), fraction, frame=n)
     assert queue.offer((3, 0, 0), 0.8, frame=3)  # 0.5 is dropped
     assert not queue.offer((4, 0, 0), 0.6, frame=4)  # the newcomer is the least stale: dropped
-    assert not queue.offer((5, 0, 0), 0.7, frame=5)  # ties with a waiting box: the newcomer goes
-    assert len(queue) == 3 and queue.dropped == 3
-    assert [box.anchor for box in queue.waiting()] == [(1, 0, 0), (3, 0, 0), (2, 0, 0)]
+    assert queue.offer((5, 0, 0), 0.7, frame=5)  # ties with (2, 0, 0), seen at frame 2: that one goes
+    assert len(queue) == 3 and queue.dropped == 3 and (2, 0, 0) not in queue
+    assert [box.anchor for box in queue.waiting()] == [(1, 0, 0), (3, 0, 0), (5, 0, 0)]
     # Updating a waiting box never drops anything.
-    assert queue.offer((2, 0, 0), 0.95, frame=6)
-    assert queue.dropped == 3 and queue.pop().anchor == (2, 0, 0)
+    assert queue.offer((5, 0, 0), 0.95, frame=6)
+    assert queue.dropped == 3 and queue.pop().anchor == (5, 0, 0)
 
 
 def test_queue_due_boxes_offers_due_and_withdraws_resolved():

@@ -81,8 +81,11 @@ class Completer:
 
 
 def load_completer(network: NetworkConfig) -> Completer:
-    """The Completer the config asks for: `network.checkpoint`, or the shipped weights; the
-    checkpoint must be of `network.variant` and `network.width`."""
+    """The Completer the config asks for: `network.checkpoint`, or the shipped weights.
+
+    A checkpoint records its own architecture: `network.variant` and `network.width` left null
+    take the checkpoint's; a value (--set, --config) must match it, or it is a UserError naming
+    both."""
     path = Path(network.checkpoint) if network.checkpoint else SHIPPED_CHECKPOINT
     if network.checkpoint is None and not path.is_file():
         raise UserError(f"{path}: no shipped completion weights; set network.checkpoint=FILE")

@@ -46,8 +46,8 @@ LOG_COLUMNS = ("step", "wall_s", "loss", "nll", "gan_generator", "gan_discrimina
 
 @dataclass(frozen=True)
 class TrainOptions:
-    variant: str = "full"
-    width: float = 0.5
+    variant: str = "gated"  # the shipped weights' (docs/RESULTS.md: the GAN did not help here)
+    width: float = 0.375  # completes a 64^3 sub-map within 300 ms on 2 CPU cores
     crop: int = 32  # in x and z
     crop_height: int | None = None  # in y; None: the sub-maps' full height (they stand on the floor)
     batch_size: int = 4
@@ -233,7 +233,16 @@ def _resumed_options(stored: dict[str, Any], given: Mapping[str, Any], out_dir: 
     return TrainOptions(**kept)
 
 
-def _open_log(path: Path):
+def _open_log(path: Path, resumed_step: int):
+    """Append to the log, first dropping rows past `resumed_step`: a sitting killed between
+    checkpoints logged steps that the resumed run repeats."""
+    if path.exists() and path.stat().st_size > 0:
+        with open(path, newline="") as old:
+            rows = list(csv.reader(old))
+        kept = [row for row in rows[1:] if row and row[0].isdigit() and int(row[0]) <= resumed_step]
+        if len(kept) != len(rows) - 1:
+            with open(path, "w", newline="") as fresh:
+                csv.writer(fresh).writerows([rows[0], *kept])
     new = not path.exists() or path.stat().st_size == 0
     handle = open(path, "a", newline="")
     writer = csv.writer(handle)
@@ -261,7 +270,7 @@ def train_model(data_dir: Path | str, out_dir: Path | str, options: Mapping[str,
     run = _Run(Path(data_dir), out_dir, options, config, resume)
     if len(run.val) == 0:
         log.warning("%s: no validation sub-maps; best.pt will hold the final weights", data_dir)
-    handle, writer = _open_log(out_dir / LOG)
+    handle, writer = _open_log(out_dir / LOG, run.step)
     start, start_elapsed = time.perf_counter(), run.elapsed
     bar = tqdm(total=budget.steps, initial=run.step, desc=f"train {run.options.variant} w{run.options.width:g}",
                unit="step", disable=not progress, dynamic_ncols=True)

@@ -1,6 +1,8 @@
 """Ray-cast render of the map (for pictures): per pixel, the camera depth and label of the first
-occupied voxel (depth weight > 0 and log-odds > 0) along its ray, the depth refined to the zero
-crossing of the interpolated log-odds.
+occupied voxel (depth weight >= min_weight, at least 1, and log-odds > 0) below voxel layer
+y_limit along its ray, the depth refined to the zero crossing of the interpolated log-odds.
+min_weight 2 shows only what depth observed; y_limit below the ceiling opens a room to a view from
+above.
 
 Rays march in half-voxel steps through allocated blocks and jump over unallocated ones.
 """
@@ -91,6 +93,8 @@ def render_first_occupied(
     near: ti.f32,
     far: ti.f32,
     naive: ti.i32,
+    min_weight: ti.i32,
+    y_limit: ti.i32,
 ):
     """pixel_to_voxels maps (u, v, 1) to the voxel-grid offset of the ray's point at camera depth 1;
     camera_in_voxels is the camera centre in voxel-grid units. No hit: depth 0, label -1."""
@@ -106,7 +110,7 @@ def render_first_occupied(
             b = g // m.block_size
             if not ti.is_active(m.blocks, b):
                 z = ti.max(z + step * 0.01, _block_exit(m, camera_in_voxels, direction, b) + step * 0.01)
-            elif m.depth_weight[g] > 0 and m.log_odds[g] > 0.0:
+            elif m.depth_weight[g] >= min_weight and m.log_odds[g] > 0.0 and g[1] < y_limit:
                 hit_depth = _zero_crossing(m, camera_in_voxels, direction, z, step)
                 hit_label = ti.cast(m.label[g], ti.i32)
                 if naive != 0:

@@ -271,9 +271,14 @@ class OccupancyMap:
         near: float | None = None,
         far: float | None = None,
         naive_label: bool = False,
+        min_depth_weight: int = 1,
+        max_height: float | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Ray-cast (depth float32 metres, label int32) images of the first occupied voxel seen from a
-        camera-to-world pose; no hit: depth 0, label -1. naive_label: the naive baseline's labels."""
+        camera-to-world pose; no hit: depth 0, label -1. naive_label: the naive baseline's labels.
+        min_depth_weight: only voxels with at least this depth weight count as occupied (2,
+        sensor_model.observed_weight: what depth observed, leaving out completion-only voxels);
+        max_height: map-frame y above which voxels are ignored (e.g. below the ceiling)."""
         assert pose_problem(pose) is None and intrinsics_problem(intrinsics) is None, "pose/intrinsics unusable"
         near = self.config.sensor_model.ray_start if near is None else near
         far = self.config.input.depth_max if far is None else far
@@ -282,8 +287,12 @@ class OccupancyMap:
         camera_in_voxels = (camera_to_map[:3, 3] - self.origin) / self.voxel_size
         depth = np.zeros((height, width), np.float32)
         labels = np.zeros((height, width), np.int32)
+        y_limit = self.shape[1]
+        if max_height is not None:
+            y_limit = int(np.clip(np.floor((max_height - self.origin[1]) / self.voxel_size), 0, self.shape[1]))
         raycast.render_first_occupied(
-            self, depth, labels, _mat3(pixel_to_voxels), _vec3(camera_in_voxels), near, far, int(naive_label)
+            self, depth, labels, _mat3(pixel_to_voxels), _vec3(camera_in_voxels), near, far, int(naive_label),
+            max(1, int(min_depth_weight)), y_limit,
         )
         return depth, labels
 

@@ -13,7 +13,7 @@ from scfusion_ti.errors import UserError
 # Everything a run writes; --overwrite removes exactly these, nothing else in the folder.
 RUN_OUTPUTS = (
     "map.npz", "map_state.npz", "mesh.ply", "points.ply", "config.yaml", "timings.json", "summary.md",
-    "gt_voxels.npz",
+    "gt_voxels.npz", "views.png", "latency.png",
 )
 LATEST_LINK = "latest"
 

@@ -9,7 +9,7 @@ from typing import Any
 from rich.table import Table
 
 from scfusion_ti.config import Config
-from scfusion_ti.pipeline import COMPLETION, CRF, STAGES, SUBMAP_EXTRACTION, SUBMAP_FUSION
+from scfusion_ti.stages import COMPLETION, CRF, STAGES, SUBMAP_EXTRACTION, SUBMAP_FUSION
 
 STAGE_TITLES = {
     "input_processing": "Input processing",
@@ -23,10 +23,38 @@ PER_FRAME_TITLE = "Average per frame (front-end)"
 MAPPING_ONLY_NOTE = "mapping only: semantic completion is off (--no-completion), so no labels are predicted"
 
 
+OWNER_EXTRA_TITLES = {
+    "covering": "covering and staleness",
+    "pop_due": "due queue: re-measuring the box to hand over",
+    "crf_snapshot": "CRF snapshot",
+    "crf_write_back": "CRF write-back",
+}
+
+
 def stages_off(config: Config) -> set[str]:
     if not config.pipeline.completion:
         return {SUBMAP_EXTRACTION, COMPLETION, SUBMAP_FUSION, CRF}
-    return set() if config.crf.enabled else {CRF}
+    crf_runs = config.crf.enabled and config.fusion.mode == "gated"  # naive fusion has no CRF
+    return set() if crf_runs else {CRF}
+
+
+def mode_text(config: Config) -> str:
+    if not config.pipeline.completion:
+        return MAPPING_ONLY_NOTE
+    parts = [
+        "synchronous completion (every due sub-map before the next frame)" if config.pipeline.sync_completion
+        else "asynchronous completion",
+        f"{config.fusion.mode} fusion",
+        "CRF on" if CRF not in stages_off(config) else "CRF off",
+        f"{config.submap.covering} covering",
+    ]
+    return "mapping and semantic completion: " + ", ".join(parts)
+
+
+def completion_line(completion: dict[str, Any]) -> str:
+    return (f"{completion['submaps']} sub-maps completed ({completion['per_second']:.2f} per second), "
+            f"lag mean {completion['lag_frames_mean']:.1f} frames, p95 {completion['lag_frames_p95']:.1f}; "
+            f"{completion['queue_dropped']} dropped from the due queue, {completion['worker_errors']} worker errors")
 
 
 @dataclass(frozen=True)
@@ -44,6 +72,11 @@ class RunFacts:
     skip_reasons: dict[str, int] = field(default_factory=dict)
     map_counts: dict[str, int] = field(default_factory=dict)  # active blocks, voxels by state
     outputs: tuple[str, ...] = ()
+    mode: str = MAPPING_ONLY_NOTE
+    network: str = ""  # the completion network that ran (variant, width, step, file)
+    threads: str = ""  # Taichi and torch thread counts
+    backend_counts: dict[str, int] = field(default_factory=dict)  # voxels completed, CRF written / skipped
+    owner_extras: dict[str, dict[str, float | int]] = field(default_factory=dict)  # other owner work, ms
 
 
 def _cells(summary: dict[str, float | int], off: bool) -> list[str]:
@@ -93,16 +126,28 @@ def summary_markdown(facts: RunFacts, timings: dict[str, Any], off: set[str]) ->
         "",
         f"- source: `{facts.source}`",
         f"- started: {facts.started}, {facts.wall_s:.1f} s wall time ({fps:.1f} integrated frames/s)",
-        f"- mode: {MAPPING_ONLY_NOTE if facts.mapping_only else 'mapping and semantic completion'}",
-        f"- playback: {rate_text(facts.rate_hz)}, after a {facts.warm_up_ms:.0f} ms kernel warm-up",
+        f"- mode: {facts.mode}",
+        f"- playback: {rate_text(facts.rate_hz)}, after a {facts.warm_up_ms:.0f} ms warm-up (kernels, network)",
         f"- frames: {frames_line(frames, facts.skip_reasons)}",
     ]
+    if facts.threads:
+        lines.append(f"- threads: {facts.threads}")
+    if not facts.mapping_only:
+        lines.append(f"- network: {facts.network}")
+        lines.append(f"- completion: {completion_line(timings['completion'])}")
+        if facts.backend_counts:
+            lines.append("- back-end: " + ", ".join(f"{count} {name}" for name, count in facts.backend_counts.items()))
     if facts.interrupted:
         lines.append("- **interrupted** (Ctrl-C): the outputs hold the frames integrated until then")
     if facts.map_counts:
         lines.append("- map: " + ", ".join(f"{count} {name}" for name, count in facts.map_counts.items()))
     lines += ["", "## Runtime (ms per call)", "", "| Stage | mean ms | std ms | p95 ms | count |", "|---|---:|---:|---:|---:|"]
     lines += ["| " + " | ".join(row) + " |" for row in runtime_rows(timings, off)]
+    if facts.owner_extras:
+        lines += ["", "Completion and CRF run on the worker thread; the front-end time per frame includes the "
+                  "owner's extraction and fusion and this other owner-side work (ms per call):", ""]
+        lines += [f"- {OWNER_EXTRA_TITLES.get(name, name)}: mean {summary['mean_ms']:.3f}, p95 {summary['p95_ms']:.3f}, "
+                  f"count {summary['count']}" for name, summary in facts.owner_extras.items()]
     if facts.outputs:
         lines += ["", "## Files", ""] + [f"- `{name}`" for name in facts.outputs]
     return "\n".join(lines) + "\n"

@@ -3,21 +3,30 @@ loop, the timing report and the output writing; `SCFusion` (no I/O) does the wor
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from scfusion_ti import runtime
-from scfusion_ti.config import Config
+from scfusion_ti.config import Config, replace
 from scfusion_ti.errors import UserError
 from scfusion_ti.pipeline import SCFusion
 from scfusion_ti.run import outputs
+from scfusion_ti.run.latency_plot import write_latency_plot
 from scfusion_ti.run.loop import LoopResult, run_frames
-from scfusion_ti.run.report import RunFacts, stages_off, summary_markdown
+from scfusion_ti.run.pictures import write_views
+from scfusion_ti.run.report import RunFacts, mode_text, stages_off, summary_markdown
 from scfusion_ti.run.timings import FrameCounts, timings_document
 from scfusion_ti.sensor.base import SequenceReader
 from scfusion_ti.sensor.playback import SensorPlayback
+from scfusion_ti.stages import OWNER_EXTRAS
+
+if TYPE_CHECKING:
+    from scfusion_ti.backend.worker import Completes
+
+log = logging.getLogger("scfusion")
 
 
 @dataclass(frozen=True)
@@ -28,13 +37,27 @@ class RunResult:
     stages_off: set[str]
 
 
+def load_network(config: Config) -> tuple[Completes | None, Config, str]:
+    """The completer the config asks for (None while mapping only), the config with the network
+    section the checkpoint really has (so config.yaml records what ran), and a one-line description."""
+    if not config.pipeline.completion:
+        return None, config, ""
+    from scfusion_ti.completion.predictor import SHIPPED_CHECKPOINT, load_completer  # torch loads only here
+
+    completer = load_completer(config.network)
+    config = replace(config, network={"variant": completer.variant, "width": completer.width})
+    path = config.network.checkpoint or f"{SHIPPED_CHECKPOINT} (shipped)"
+    step = completer.info.step if completer.info is not None else "?"
+    return completer, config, f"{completer.variant}, width {completer.width:g}, step {step}, {path}"
+
+
 class RunPipeline:
     """Run `reader`'s frames through SCFusion at `rate_hz` (0: as fast as possible) and write
-    everything into `folder`."""
+    everything into `folder`. completer: inject one (tests); default: load_network(config)."""
 
     def __init__(
         self, reader: SequenceReader, config: Config, folder: Path, source: str, rate_hz: float = 0.0,
-        progress: bool = True,
+        progress: bool = True, completer: Completes | None = None,
     ) -> None:
         self.reader = reader
         self.config = config
@@ -42,25 +65,43 @@ class RunPipeline:
         self.source = source
         self.rate_hz = rate_hz
         self.progress = progress
+        self.completer = completer
+        self.network = "injected completer" if completer is not None else ""
 
     def run(self) -> RunResult:
         started = datetime.now().isoformat(timespec="seconds")
         first_pose = self.reader.first_valid_pose()
         if first_pose is None:
             raise UserError(f"{self.reader.root}: no frame with a usable pose among {len(self.reader)} selected")
-        runtime.init_taichi(self.config.pipeline.arch, self.config.pipeline.taichi_threads)
+        if self.completer is None:
+            self.completer, self.config, self.network = load_network(self.config)
+        threads = self.config.pipeline.taichi_threads
+        runtime.init_taichi(self.config.pipeline.arch, threads)
         system = SCFusion.around_first_camera(
-            self.config, self.reader.world_to_map, first_pose, self.reader.floor_height
+            self.config, self.reader.world_to_map, first_pose, self.reader.floor_height,
+            self.completer if self.config.pipeline.completion else None,
         )
         try:
             size = self.reader.image_size()
             warm_up_ms = system.warm_up(*size, self.reader.intrinsics, first_pose) if size is not None else 0.0
             playback = SensorPlayback(self.reader, self.rate_hz, self.config.pipeline.input_queue_size)
             loop = run_frames(system, playback, len(self.reader), self.progress)
-            system.finish()
-            return self._write_outputs(system, loop, started, warm_up_ms)
+            interrupted = self._finish(system, loop.interrupted)
+            return self._write_outputs(system, loop, started, warm_up_ms, interrupted, threads)
         finally:
             system.close()
+
+    def _finish(self, system: SCFusion, interrupted: bool) -> bool:
+        """Complete what is queued (after Ctrl-C: only what is in flight); True if interrupted."""
+        if not system.mapping_only and not interrupted and system.queue_length:
+            log.info("completing the %d sub-maps still queued", system.queue_length)
+        try:
+            system.finish(complete_queued=not interrupted)
+        except KeyboardInterrupt:
+            log.warning("interrupted while completing the queued sub-maps: writing the outputs")
+            system.stop_worker()
+            return True
+        return interrupted
 
     def _frame_counts(self, system: SCFusion, loop: LoopResult) -> FrameCounts:
         skipped = self.reader.skipped.total
@@ -71,22 +112,47 @@ class RunPipeline:
             rejected=skipped + system.frames_rejected,
         )
 
-    def _write_outputs(self, system: SCFusion, loop: LoopResult, started: str, warm_up_ms: float) -> RunResult:
+    def _write_outputs(self, system: SCFusion, loop: LoopResult, started: str, warm_up_ms: float,
+                       interrupted: bool, threads: int) -> RunResult:
         exported = system.export()
         written = outputs.write_map_files(self.folder, system.map, exported)
         written.append(outputs.write_config(self.folder, self.config))
         written += outputs.copy_ground_truth(self.folder, self.reader.root)
-        timings = timings_document(system.timer, system.front_end_ms, self._frame_counts(system, loop))
-        written.append(outputs.write_timings(self.folder, timings))
-        reasons = dict(self.reader.skipped.reasons)
-        if system.frames_rejected:
-            reasons["unusable camera (refused by the map)"] = system.frames_rejected
-        facts = RunFacts(
-            source=self.source, folder=str(self.folder), started=started, wall_s=loop.wall_s,
-            rate_hz=self.rate_hz, warm_up_ms=warm_up_ms, interrupted=loop.interrupted, mapping_only=system.mapping_only,
-            skip_reasons=reasons, map_counts=outputs.map_counts(system.map, exported),
-            outputs=(*written, "summary.md"),
+        timings = timings_document(
+            system.timer, system.front_end_ms, self._frame_counts(system, loop), system.completion_counts()
         )
+        written.append(outputs.write_timings(self.folder, timings))
+        middle_pose = system.poses[len(system.poses) // 2] if system.poses else None
+        written += write_views(self.folder, system.map, exported, middle_pose, system.mapping_only)
+        written += write_latency_plot(self.folder, system.backend_stats.trace, self.rate_hz, system.mapping_only)
+        facts = self._facts(system, loop, started, warm_up_ms, interrupted, threads, exported, written)
         off = stages_off(self.config)
         outputs.write_summary(self.folder, summary_markdown(facts, timings, off))
         return RunResult(self.folder, timings, facts, off)
+
+    def _facts(self, system: SCFusion, loop: LoopResult, started: str, warm_up_ms: float, interrupted: bool,
+               threads: int, exported: dict, written: list[str]) -> RunFacts:
+        reasons = dict(self.reader.skipped.reasons)
+        if system.frames_rejected:
+            reasons["unusable camera (refused by the map)"] = system.frames_rejected
+        stats = system.backend_stats
+        backend_counts = {} if system.mapping_only else {
+            "unknown voxels completed": stats.voxels_completed,
+            "CRF results written back": stats.regularized,
+            "CRF nodes written": stats.crf_written,
+            "CRF nodes skipped (changed since the snapshot)": stats.crf_skipped,
+            "due boxes waiting at most": max(stats.trace.queue_length, default=0),
+        }
+        pipeline = self.config.pipeline
+        thread_text = f"Taichi {threads or 'all cores'}" + (
+            "" if system.mapping_only else f", torch (completion worker) {pipeline.torch_threads or 'default'} "
+            f"at nice +{pipeline.worker_niceness}"
+        )
+        return RunFacts(
+            source=self.source, folder=str(self.folder), started=started, wall_s=loop.wall_s,
+            rate_hz=self.rate_hz, warm_up_ms=warm_up_ms, interrupted=interrupted, mapping_only=system.mapping_only,
+            skip_reasons=reasons, map_counts=outputs.map_counts(system.map, exported),
+            outputs=(*written, "summary.md"), mode=mode_text(self.config), network=self.network,
+            threads=thread_text, backend_counts=backend_counts,
+            owner_extras={} if system.mapping_only else system.timer.summary(OWNER_EXTRAS),
+        )

@@ -7,7 +7,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from scfusion_ti.pipeline import STAGES
+from scfusion_ti.backend.stats import CompletionCounts
+from scfusion_ti.stages import STAGES
 from scfusion_ti.timing import StageTimer, summarize_ms
 
 
@@ -19,18 +20,6 @@ class FrameCounts:
     integrated: int = 0
     dropped: int = 0  # lost by playback because the front-end fell behind
     rejected: int = 0  # skipped by the reader (bad pose, unreadable depth) or refused by the map
-
-
-@dataclass(frozen=True)
-class CompletionCounts:
-    """The completion worker's throughput and lag (zeros while completion is off)."""
-
-    submaps: int = 0
-    per_second: float = 0.0
-    lag_frames_mean: float = 0.0
-    lag_frames_p95: float = 0.0
-    queue_dropped: int = 0
-    worker_errors: int = 0
 
 
 def timings_document(

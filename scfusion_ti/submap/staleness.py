@@ -73,9 +73,11 @@ class DueBox:
 
 
 class DueQueue:
-    """Bounded priority queue of due boxes, most stale first (ties: the longest waiting first).
-    Offering a box that is already waiting updates it. When full, the least stale box (ties: the
-    latest arrival) is dropped, possibly the one offered, and counted in `dropped`."""
+    """Bounded priority queue of due boxes, most stale first; ties go to the box measured most
+    recently (the camera is looking at it now), then to the latest arrival. Ties are the rule, not
+    the exception: a box never completed is stale at 1.0. Offering a box that is already waiting
+    updates it. When full, the least stale box (ties: measured longest ago, then the earliest
+    arrival) is dropped, possibly the one offered, and counted in `dropped`."""
 
     def __init__(self, capacity: int) -> None:
         assert capacity >= 1, "capacity must be >= 1"
@@ -102,7 +104,7 @@ class DueQueue:
         self._arrival[key] = self._arrivals
         self._arrivals += 1
         if len(self._waiting) > self.capacity:
-            least = min(self._waiting, key=lambda k: (self._waiting[k].stale_fraction, -self._arrival[k]))
+            least = min(self._waiting, key=self._priority)
             self.remove(least)
             self.dropped += 1
             return least != key
@@ -112,7 +114,7 @@ class DueQueue:
         """The most stale waiting box, removed from the queue; None if empty."""
         if not self._waiting:
             return None
-        best = max(self._waiting, key=lambda k: (self._waiting[k].stale_fraction, -self._arrival[k]))
+        best = max(self._waiting, key=self._priority)
         box = self._waiting[best]
         self.remove(best)
         return box
@@ -125,8 +127,12 @@ class DueQueue:
 
     def waiting(self) -> list[DueBox]:
         """The waiting boxes in the order `pop` would return them."""
-        order = sorted(self._waiting, key=lambda k: (-self._waiting[k].stale_fraction, self._arrival[k]))
+        order = sorted(self._waiting, key=self._priority, reverse=True)
         return [self._waiting[k] for k in order]
+
+    def _priority(self, key: Anchor) -> tuple[float, int, int]:
+        box = self._waiting[key]
+        return (box.stale_fraction, box.measured_frame, self._arrival[key])
 
 
 def queue_due_boxes(queue: DueQueue, staleness: BoxStaleness, tau_s: float, frame: int) -> int:

@@ -1,0 +1,22 @@
+"""The back-end of the real-time system: incremental semantic completion (DESIGN.md section 5).
+
+Two threads share the work. The map owner (the one thread that calls Taichi, the caller of
+`SCFusion.integrate`) runs `scheduler.CompletionScheduler`; the completion worker
+(`worker.CompletionWorker`, its own thread) runs torch only, on numpy arrays. Per due box:
+
+    owner:  cover_frustum + measure_staleness -> DueQueue (most stale first)
+    owner:  pop_still_due -> extract_submap ------------- NetworkJob ---->  worker: Completer.complete
+    owner:  fuse_submap (stamp = extraction frame) <----- NetworkDone ----
+    owner:  read_crf_snapshot --------------------------- CRFJob -------->  worker: crf.regularize
+    owner:  write_back_crf (skips voxels changed since) <- CRFDone -------
+
+Modules: `messages` (what crosses the queues), `worker` (the torch thread), `floor` (the floor
+height for sub-map bottoms, cached), `scheduler` (the owner's side), `stats` (counts, lag and the
+latency trace).
+
+Sharing the cores: the worker runs config.pipeline.torch_threads torch threads (default 1) at nice
++config.pipeline.worker_niceness (default 19), and Taichi uses all cores (pipeline.taichi_threads
+0): whenever the front-end has work, the scheduler gives it the cores and the worker waits. On the
+loaded 2-core machine this beat Taichi on one thread, and a worker at normal priority dropped
+frames (docs/RESULTS.md, "Real-time system").
+"""

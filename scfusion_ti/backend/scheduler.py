@@ -1,0 +1,223 @@
+"""The map owner's side of the back-end (DESIGN.md section 5): which boxes are due, when one is
+extracted for the worker, and the fusion and CRF write-back of what the worker returns.
+
+Per frame, after mapping (`after_frame`):
+1. the oldest outcome the worker finished, if any: a network result is fused (`fuse_submap`,
+   stamped with the box's extraction frame, `config.fusion.mode`), then the fused box's CRF
+   snapshot goes back to the worker; a CRF result is written back (`write_back_crf`);
+2. the frame's frustum is covered (floor from `FloorTracker`), each box's staleness measured, and
+   the due boxes offered to the bounded `DueQueue`, most stale first (asynchronous: on every
+   `config.pipeline.cover_every`-th frame only);
+3. if no outcome was handled in this frame and no network job is out, the most stale box still
+   due is extracted and handed over. One network job at a time keeps the network's input fresh;
+   one heavy step (an outcome or an extraction) per frame keeps the frame's time flat, and costs
+   the worker nothing while the CRF of the box just fused runs in front of the next network job.
+
+Asynchronous (the default), the owner never waits for the worker. With
+`config.pipeline.sync_completion` it completes every due box before returning, so the same frames
+always give the same map, bit for bit. The time spent blocked on the worker is returned, so that
+the front-end time counts only what the owner itself does.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+import taichi as ti
+
+from scfusion_ti.backend.floor import FloorTracker
+from scfusion_ti.backend.messages import CRFDone, CRFJob, JobFailed, NetworkDone, NetworkJob, Outcome, Ticket
+from scfusion_ti.backend.stats import BackendStats
+from scfusion_ti.backend.worker import CompletionWorker
+from scfusion_ti.config import Config
+from scfusion_ti.crf import CRFResult
+from scfusion_ti.fusion import fuse_submap, read_crf_snapshot, write_back_crf
+from scfusion_ti.sensor.frame import Frame
+from scfusion_ti.stages import (
+    COMPLETION,
+    COVERING,
+    CRF,
+    CRF_SNAPSHOT,
+    CRF_WRITE_BACK,
+    POP_DUE,
+    SUBMAP_EXTRACTION,
+    SUBMAP_FUSION,
+)
+from scfusion_ti.submap import DueBox, DueQueue, cover_frustum, extract_submap, measure_staleness, pop_still_due
+from scfusion_ti.submap import queue_due_boxes
+from scfusion_ti.submap.covering import upward_surface_histogram
+from scfusion_ti.timing import StageTimer
+
+if TYPE_CHECKING:
+    from scfusion_ti.mapping import OccupancyMap
+
+log = logging.getLogger("scfusion")
+
+
+class CompletionScheduler:
+    def __init__(self, config: Config, occupancy_map: OccupancyMap, worker: CompletionWorker, timer: StageTimer,
+                 floor: FloorTracker, stats: BackendStats) -> None:
+        self.config = config
+        self.map = occupancy_map
+        self.worker = worker
+        self.timer = timer
+        self.floor = floor
+        self.stats = stats
+        self.queue = DueQueue(config.submap.queue_size)
+        self.sync = config.pipeline.sync_completion
+        # The CRF regularises the fused labels; naive fusion writes a separate label map it never reads.
+        self.use_crf = config.crf.enabled and config.fusion.mode == "gated"
+        self._network_ticket: Ticket | None = None  # the box whose network job is out
+        self._outstanding = 0  # jobs submitted whose outcome has not been handled
+        self._tickets = 0
+        size = config.submap.size
+        self._input = np.empty((2, size, size, size), np.float32)  # reused: one network job at a time
+
+    def warm_up(self) -> None:
+        """Compile (or load from Taichi's cache) the owner's back-end kernels on a box entirely
+        outside the extent, which changes nothing, while the worker runs its network once; returns
+        when both are done."""
+        worker_ready = self.worker.start_warm_up()
+        size = self.config.submap.size
+        outside = np.array([-2 * size] * 3, np.int32)
+        measure_staleness(self.map, outside[None])
+        extract_submap(self.map, outside, out=self._input)
+        empty = np.zeros((size,) * 3, np.uint8)
+        fuse_submap(self.map, outside, empty, np.zeros(empty.shape, np.float32), 0, self.config.fusion.mode)
+        snapshot = read_crf_snapshot(self.map, outside)
+        write_back_crf(self.map, snapshot, CRFResult(snapshot.labels, snapshot.label_weight, snapshot.node_mask))
+        if self.floor.reader_floor_height is None and self.config.map.floor_height is None:
+            upward_surface_histogram(self.map)  # the floor estimate's kernel
+        ti.sync()
+        worker_ready.wait()
+
+    @property
+    def busy(self) -> bool:
+        return self._outstanding > 0
+
+    def after_frame(self, frame: Frame) -> float:
+        """The owner's back-end work after mapping `frame` (module docstring); returns the
+        milliseconds spent waiting for the worker (0 unless synchronous)."""
+        outcome = self.worker.poll()
+        if outcome is not None:
+            self._handle(outcome)
+        self._queue_due_boxes(frame)
+        if self.sync:
+            return self._complete_due_boxes()
+        if outcome is None:
+            self._dispatch()
+        return 0.0
+
+    def finish(self, complete_queued: bool = True) -> None:
+        """Complete every box still due in the queue (or, with complete_queued False, only the jobs
+        already out) and handle their outcomes."""
+        if complete_queued:
+            self._complete_due_boxes()
+        else:
+            self._wait_until_idle()
+
+    # --- covering and queueing ----------------------------------------------------------------
+    def _queue_due_boxes(self, frame: Frame) -> None:
+        # Live, consecutive views overlap almost entirely, and the queue is full anyway: measuring
+        # every k-th one saves front-end time. Synchronous runs complete what every frame makes due.
+        if not self.sync and (self.map.frame_count - 1) % self.config.pipeline.cover_every != 0:
+            return
+        with self.timer.stage(COVERING):
+            camera_height = float((self.map.world_to_map @ frame.pose)[1, 3])
+            floor = self.floor.height(self.map, camera_height)
+            if floor is None:
+                return  # no floor seen yet: sub-maps have no bottom
+            anchors = cover_frustum(self.map, frame.pose, frame.intrinsics, frame.width, frame.height, floor)
+            staleness = measure_staleness(self.map, anchors)
+            queue_due_boxes(self.queue, staleness, self.config.submap.tau_s, self.map.frame_count)
+
+    # --- handing boxes to the worker ----------------------------------------------------------
+    def _dispatch(self) -> bool:
+        """Extract the most stale box still due for the worker if it has no network job; True if
+        one was handed over."""
+        if self._network_ticket is not None:
+            return False
+        with self.timer.stage(POP_DUE):  # re-measuring the waiting boxes is scheduling, not extraction
+            box = pop_still_due(self.queue, self.map)
+        if box is None:
+            return False
+        with self.timer.stage(SUBMAP_EXTRACTION):
+            extracted = extract_submap(self.map, np.asarray(box.anchor), out=self._input)
+        ticket = self._ticket(box, extracted.frame)
+        self._network_ticket = ticket
+        self._submit(NetworkJob(ticket, extracted.network_input))
+        return True
+
+    def _ticket(self, box: DueBox, extracted_frame: int) -> Ticket:
+        self._tickets += 1
+        return Ticket(self._tickets - 1, box.anchor, box.queued_frame, extracted_frame)
+
+    def _submit(self, job: NetworkJob | CRFJob) -> None:
+        # Counted after the hand-over: a Ctrl-C in between leaves an outcome nobody waits for (it is
+        # discarded), never a wait for an outcome that cannot come.
+        self.worker.submit(job)
+        self._outstanding += 1
+
+    def _complete_due_boxes(self) -> float:
+        waited = self._wait_until_idle()
+        while self._dispatch():
+            waited += self._wait_until_idle()
+        return waited
+
+    def _wait_until_idle(self) -> float:
+        """Handle outcomes until no job is out; returns the milliseconds blocked on the worker."""
+        waited = 0.0
+        while self._outstanding > 0:
+            start = time.perf_counter()
+            outcome = self.worker.wait()
+            waited += (time.perf_counter() - start) * 1e3
+            self._handle(outcome)
+        return waited
+
+    # --- outcomes -----------------------------------------------------------------------------
+    def _handle(self, outcome: Outcome) -> None:
+        self._outstanding = max(0, self._outstanding - 1)
+        if isinstance(outcome, NetworkDone):
+            self._fuse(outcome)
+        elif isinstance(outcome, CRFDone):
+            self._write_back(outcome)
+        else:
+            self._drop(outcome)
+
+    def _fuse(self, done: NetworkDone) -> None:
+        ticket = done.ticket
+        self._network_ticket = None
+        self.timer.add(COMPLETION, done.milliseconds)
+        with self.timer.stage(SUBMAP_FUSION):
+            counts = fuse_submap(self.map, np.asarray(ticket.anchor), done.labels, done.confidence,
+                                 ticket.extracted_frame, self.config.fusion.mode)
+        lag = self.map.frame_count - ticket.queued_frame
+        self.stats.submaps += 1
+        self.stats.voxels_completed += counts.completed
+        self.stats.lag_frames.append(lag)
+        self.stats.record_event("fused", ticket.anchor, lag)
+        if self.use_crf:
+            with self.timer.stage(CRF_SNAPSHOT):
+                snapshot = read_crf_snapshot(self.map, np.asarray(ticket.anchor))
+            self._submit(CRFJob(ticket, snapshot))
+
+    def _write_back(self, done: CRFDone) -> None:
+        self.timer.add(CRF, done.milliseconds)
+        with self.timer.stage(CRF_WRITE_BACK):
+            counts = write_back_crf(self.map, done.snapshot, done.result)
+        self.stats.regularized += 1
+        self.stats.crf_written += counts.written
+        self.stats.crf_skipped += counts.skipped
+        self.stats.record_event("crf", done.ticket.anchor, self.map.frame_count - done.ticket.queued_frame)
+
+    def _drop(self, failed: JobFailed) -> None:
+        ticket = failed.ticket
+        if failed.stage == COMPLETION:
+            self._network_ticket = None
+        self.stats.worker_errors += 1
+        self.stats.record_event("failed", ticket.anchor, self.map.frame_count - ticket.queued_frame)
+        log.warning("completion worker: %s of the box at %s failed, box dropped (%s)",
+                    "the network" if failed.stage == COMPLETION else "the CRF", ticket.anchor, failed.message)

@@ -1,0 +1,92 @@
+"""What the back-end did: sub-maps completed, lag, drops and errors, and a trace of the run over
+wall time (per-frame front-end latency, queue length, completion events) for the latency picture."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+
+@dataclass(frozen=True)
+class CompletionCounts:
+    """The completion worker's throughput and lag, as timings.json's "completion" (zeros while
+    completion is off)."""
+
+    submaps: int = 0
+    per_second: float = 0.0
+    lag_frames_mean: float = 0.0
+    lag_frames_p95: float = 0.0
+    queue_dropped: int = 0
+    worker_errors: int = 0
+
+
+@dataclass(frozen=True)
+class CompletionEvent:
+    seconds: float  # since the first frame
+    kind: str  # "fused", "crf" or "failed"
+    anchor: tuple[int, int, int]
+    lag_frames: int  # frames between queueing and this event
+
+
+@dataclass
+class LatencyTrace:
+    """Per integrated frame: seconds since the first frame, front-end ms, due boxes waiting."""
+
+    frame_seconds: list[float] = field(default_factory=list)
+    front_end_ms: list[float] = field(default_factory=list)
+    queue_length: list[int] = field(default_factory=list)
+    events: list[CompletionEvent] = field(default_factory=list)
+
+
+class BackendStats:
+    def __init__(self, clock=time.perf_counter) -> None:
+        self._clock = clock
+        self._start: float | None = None
+        self._end: float | None = None
+        self.trace = LatencyTrace()
+        self.lag_frames: list[int] = []
+        self.submaps = 0  # network results fused into the map
+        self.regularized = 0  # CRF results written back
+        self.worker_errors = 0
+        self.voxels_completed = 0  # unknown voxels made occupied by fusion
+        self.crf_written = 0
+        self.crf_skipped = 0  # CRF nodes changed between snapshot and write-back
+
+    def now(self) -> float:
+        """Seconds since the first frame (which starts the clock)."""
+        if self._start is None:
+            self._start = self._clock()
+        return self._clock() - self._start
+
+    def record_frame(self, front_end_ms: float, queue_length: int) -> None:
+        self.trace.frame_seconds.append(self.now())
+        self.trace.front_end_ms.append(float(front_end_ms))
+        self.trace.queue_length.append(int(queue_length))
+
+    def record_event(self, kind: str, anchor: tuple[int, int, int], lag_frames: int) -> None:
+        self.trace.events.append(CompletionEvent(self.now(), kind, anchor, int(lag_frames)))
+
+    def mark_end(self) -> None:
+        self._end = self.now()
+
+    @property
+    def elapsed_s(self) -> float:
+        """From the first frame to `mark_end` (or now)."""
+        if self._start is None:
+            return 0.0
+        return self._end if self._end is not None else self.now()
+
+    def counts(self, queue_dropped: int) -> CompletionCounts:
+        lags = np.asarray(self.lag_frames, np.float64)
+        elapsed = self.elapsed_s
+        return CompletionCounts(
+            submaps=self.submaps,
+            per_second=self.submaps / elapsed if elapsed > 0 else 0.0,
+            lag_frames_mean=float(lags.mean()) if lags.size else 0.0,
+            lag_frames_p95=float(np.percentile(lags, 95)) if lags.size else 0.0,
+            queue_dropped=int(queue_dropped),
+            worker_errors=self.worker_errors,
+        )
