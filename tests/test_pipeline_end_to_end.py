@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scfusion_ti.completion.predictor import SHIPPED_CHECKPOINT, Completer, load_completer
+from scfusion_ti.completion.predictor import Completer, load_completer
 from scfusion_ti.config import Config, load_config, replace
 from scfusion_ti.evaluation.scene import MapPrediction, load_ground_truth, scene_confusions, scene_scores
 from scfusion_ti.mapping import STATE_OCCUPIED, OccupancyMap
@@ -29,7 +29,6 @@ SEED, TRAJECTORY_FRAMES, EVERY = 7, 300, 5
 COMPLETION_LOG_ODDS = math.log2(0.51 / 0.49)
 
 skip_unless_in_own_process()
-pytestmark = pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="no shipped completion weights")
 
 
 @pytest.fixture(scope="module")

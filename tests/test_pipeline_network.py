@@ -11,9 +11,10 @@ import torch
 
 from scfusion_ti.completion.checkpoint import save_checkpoint
 from scfusion_ti.completion.network import CompletionNet
-from scfusion_ti.completion.predictor import load_completer
+from scfusion_ti.completion.predictor import SHIPPED_CHECKPOINT, load_completer
 from scfusion_ti.config import Config, NetworkConfig, config_to_dict, load_config
 from scfusion_ti.errors import UserError
+from scfusion_ti.labels import NAMES
 from scfusion_ti.run.run_pipeline import load_network
 
 
@@ -27,6 +28,16 @@ def gated_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_the_network_defaults_defer_to_the_checkpoint() -> None:
     assert (NetworkConfig().variant, NetworkConfig().width) == (None, None)
+
+
+def test_the_shipped_weights_are_the_documented_network() -> None:
+    """docs/RESULTS.md: gated, width 0.375, 1000 steps, fp16, trained on the data of manifest 9b836cbc2129."""
+    assert SHIPPED_CHECKPOINT.is_file() and SHIPPED_CHECKPOINT.stat().st_size < 10 * 2**20
+    completer = load_completer(NetworkConfig())
+    assert (completer.variant, completer.width) == ("gated", 0.375)
+    assert completer.info.dtype == "float16" and completer.info.step == 1000
+    assert completer.info.data_sha256.startswith("9b836cbc2129")
+    assert completer.info.classes == tuple(NAMES)
 
 
 def test_defaults_take_the_checkpoints_own_architecture(gated_checkpoint: Path) -> None:

@@ -31,7 +31,6 @@ from test_run_command import (
     write_room_sequence,
 )
 
-pytestmark = pytest.mark.skipif(not SHIPPED_CHECKPOINT.is_file(), reason="no shipped completion weights")
 BACKEND_STAGES = ("submap_extraction", "completion", "submap_fusion", "crf")
 
 
