@@ -34,6 +34,10 @@ def benchmark(
     results: Optional[Path] = typer.Option(
         None, "--results", help="Also write each table into this Markdown file (e.g. docs/RESULTS.md)."
     ),
+    overrides: Optional[list[str]] = typer.Option(
+        None, "--set", help="section.key=value for every run alike (repeatable; use its own --out: finished "
+        "runs are kept).",
+    ),
 ) -> None:
     """Run mapping only, naive fusion, ours without CRF, ours, and ours with grid covering on the same
     frames of held-out rooms (all with --sync-completion), score each room against its ground truth,
@@ -44,6 +48,8 @@ def benchmark(
       scfusion benchmark --out runs/benchmark --workers 2 --results docs/RESULTS.md
 
       scfusion benchmark --out /tmp/b --protocol skip --rooms 2 --method mapping --method ours
+
+      scfusion benchmark --out runs/crf_w1 --protocol skip --method ours --set crf.weight=1
     """
     from scfusion_ti.evaluation.benchmark import METHODS, METHODS_BY_KEY, PROTOCOLS, PROTOCOLS_BY_KEY, plan_jobs
 
@@ -53,6 +59,11 @@ def benchmark(
         raise UserError(f"--workers must be at least 1 (got {workers})")
     if checkpoint is not None and not checkpoint.is_file():
         raise UserError(f"{checkpoint}: checkpoint not found")
+    settings = tuple(overrides or ())
+    if settings:
+        from scfusion_ti.config import load_config
+
+        load_config(overrides=list(settings))  # a bad setting fails here, not in every run
     command = shlex.join(["scfusion", *sys.argv[1:]])
     failed = []
     for chosen in chosen_protocols:
@@ -62,11 +73,11 @@ def benchmark(
         seeds = list(range(first_seed, first_seed + count))
         _render_recordings(chosen, seeds)
         jobs = plan_jobs(chosen, seeds, chosen_methods)
-        failed += _run_jobs(jobs, out, workers, checkpoint)
+        failed += _run_jobs(jobs, out, workers, checkpoint, settings)
         table = _write_tables(chosen, jobs, out, command)
         typer.echo(table)
         if results is not None:
-            _update_results(results, chosen.key, table)
+            _update_results(results, chosen.key + "".join(f" {o}" for o in settings), table)
     if failed:
         raise UserError(f"{len(failed)} run(s) failed, see their run.log: " + ", ".join(map(str, failed[:5])))
 
@@ -85,7 +96,7 @@ def _render_recordings(protocol, seeds: list[int]) -> None:
         recording_for(seed, protocol.trajectory_frames, True, every=protocol.every)
 
 
-def _run_jobs(jobs: list, out: Path, workers: int, checkpoint: Optional[Path]) -> list[Path]:
+def _run_jobs(jobs: list, out: Path, workers: int, checkpoint: Optional[Path], overrides: tuple[str, ...]) -> list[Path]:
     from tqdm import tqdm
 
     from scfusion_ti.evaluation.benchmark import CONFUSIONS_FILE
@@ -95,21 +106,21 @@ def _run_jobs(jobs: list, out: Path, workers: int, checkpoint: Optional[Path]) -
     with ThreadPoolExecutor(max_workers=workers) as pool, tqdm(
         total=len(jobs), initial=len(jobs) - len(pending), desc="benchmark runs", unit="run", file=sys.stderr
     ) as bar:
-        for folder, ok in pool.map(lambda job: _run_one(job, out, checkpoint), pending):
+        for folder, ok in pool.map(lambda job: _run_one(job, out, checkpoint, overrides), pending):
             if not ok:
                 failed.append(folder)
             bar.update()
     return failed
 
 
-def _run_one(job, out: Path, checkpoint: Optional[Path]) -> tuple[Path, bool]:
+def _run_one(job, out: Path, checkpoint: Optional[Path], overrides: tuple[str, ...]) -> tuple[Path, bool]:
     """One `scfusion run` in its own process (Taichi and torch state never shared), then its scores."""
     from scfusion_ti.evaluation.benchmark import CONFUSIONS_FILE, save_confusions
     from scfusion_ti.evaluation.scene import load_ground_truth, load_map_prediction, scene_confusions
 
     folder = job.folder(out)
     folder.mkdir(parents=True, exist_ok=True)
-    arguments = [sys.executable, "-m", "runners.cli", *job.run_arguments(folder, checkpoint)]
+    arguments = [sys.executable, "-m", "runners.cli", *job.run_arguments(folder, checkpoint, overrides)]
     start = time.perf_counter()
     with open(folder / "run.log", "w") as log_file:
         log_file.write(shlex.join(arguments) + "\n")

@@ -133,6 +133,9 @@ class CRFConfig(_Section):
     weight: float = Field(3.0, ge=0)
     iterations: int = Field(5, ge=0)
     truncate: float = Field(3.0, gt=0, description="kernel truncation in sigmas")
+    write_back_scale: float | None = Field(
+        None, gt=0, description="written W = Q(label) x this; null: fusion.label_weight_max (ours), 2: the authors' code"
+    )
 
 
 class NetworkConfig(_Section):

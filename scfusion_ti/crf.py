@@ -32,7 +32,8 @@ box of the nodes (outside it there is nobody to send), and all labels absent fro
 nodes share one channel (their unaries, hence their marginals, are equal at every node by
 symmetry), counted with its multiplicity in the softmax.
 
-Write-back (DESIGN.md, ours): at nodes label = argmax_l Q and W = Q(label) * W_max; every
+Write-back (DESIGN.md, ours): at nodes label = argmax_l Q and W = Q(label) * W_max (or
+`config.write_back_scale`, e.g. 2 as the authors' code; capped at W_max); every
 other voxel unchanged. `merge_write_back` defines how the result meets a map that moved on
 meanwhile: voxels whose label or weight changed after the snapshot are skipped.
 ``config.enabled`` is the caller's switch; `regularize` always runs.
@@ -213,7 +214,8 @@ def regularize(
     label_marginals = channel_marginals[to_device(channel_of_label)]  # (11, N): row = label id - 1
     best_q, best_index = label_marginals.max(dim=0)
     new_labels[crop][crop_nodes] = (best_index + 1).to(torch.uint8).cpu().numpy()
-    new_weight[crop][crop_nodes] = (best_q * w_max).cpu().numpy()
+    scale = w_max if config.write_back_scale is None else config.write_back_scale
+    new_weight[crop][crop_nodes] = torch.clamp(best_q * scale, max=w_max).cpu().numpy()
     if marginals_out is not None:
         marginals_out[crop][crop_nodes] = label_marginals.T.cpu().numpy()
     return CRFResult(new_labels, new_weight, nodes, marginals_out)

@@ -33,6 +33,10 @@ def test_every_method_runs_on_the_same_frames_with_sync_completion(tmp_path: Pat
     assert "--no-completion" in flags["mapping"] and "naive" in flags["naive"] and "--no-crf" in flags["ours_no_crf"]
     assert "grid" in flags["ours_grid"] and not {"--no-crf", "--no-completion"} & set(flags["ours"])
     assert len({job.folder(tmp_path) for job in jobs}) == len(jobs)
+    # A sensitivity setting reaches every method's run alike.
+    for job in jobs:
+        arguments = job.run_arguments(tmp_path, None, ("crf.weight=1",))
+        assert arguments[-2:] == ["--set", "crf.weight=1"]
 
 
 def test_training_seeds_are_refused() -> None:

@@ -108,6 +108,16 @@ def test_write_back_values_only_at_nodes(rng):
     assert result.labels.dtype == np.uint8 and result.weight.dtype == np.float32
 
 
+def test_write_back_scale_of_the_authors_code(rng):
+    labels, weight, node_mask = random_box(rng, (8, 8, 8), np.arange(0, NUM_SEMANTIC + 1), occupied=0.5)
+    ours = regularize(labels, weight, node_mask, CRFConfig(), W_MAX, return_marginals=True)
+    authors = regularize(labels, weight, node_mask, CRFConfig(write_back_scale=2.0), W_MAX)
+    nodes = ours.nodes
+    np.testing.assert_array_equal(authors.labels, ours.labels)  # the scale changes W only
+    np.testing.assert_allclose(authors.weight[nodes], ours.marginals[nodes].max(axis=1) * 2.0, rtol=1e-6)
+    np.testing.assert_array_equal(authors.weight[~nodes], weight[~nodes])
+
+
 def blocky_scene(size: int) -> np.ndarray:
     """Ground-truth labels: four slabs along x, with a box of a fifth label inside."""
     truth = np.empty((size, size, size), np.uint8)

@@ -63,8 +63,9 @@ class Job:
     def folder(self, root: Path) -> Path:
         return root / self.protocol.key / f"room{self.seed:04d}" / self.method.key
 
-    def run_arguments(self, out: Path, checkpoint: Path | None) -> list[str]:
-        """`scfusion run` arguments for this job (without the program name)."""
+    def run_arguments(self, out: Path, checkpoint: Path | None, overrides: tuple[str, ...] = ()) -> list[str]:
+        """`scfusion run` arguments for this job (without the program name); `overrides` are
+        `section.key=value` settings given to every method alike (a sensitivity study)."""
         length = "full" if self.protocol.trajectory_frames is None else str(self.protocol.trajectory_frames)
         arguments = [
             "run", f"sim:{self.seed}", "--out", str(out), "--overwrite", "--sync-completion", "--no-progress",
@@ -72,6 +73,8 @@ class Job:
         ]
         if checkpoint is not None and self.method.key != "mapping":
             arguments += ["--checkpoint", str(checkpoint)]
+        for override in overrides:
+            arguments += ["--set", override]
         return arguments
 
 
