@@ -71,6 +71,19 @@ def pose_problem(pose: np.ndarray) -> str | None:
     return None
 
 
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """4x4 pose of an OpenCV camera (x right, y down, z forward) at `eye` looking at `target`, with
+    the frame's `up` pointing up in the image (the pose is in the frame of eye, target and up)."""
+    forward = np.asarray(target, np.float64) - np.asarray(eye, np.float64)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye
+    return pose
+
+
 def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (N, 3) points."""
     points = np.asarray(points, dtype=np.float64)

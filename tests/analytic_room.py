@@ -10,7 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scfusion_ti.geometry import look_at
+
 WALL_THICKNESS = 0.2
+WORLD_UP = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -117,18 +120,6 @@ def box_room() -> Room:
     return Room(interior, objects)
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """Camera-to-world pose (OpenCV: x right, y down, z forward) at eye looking at target."""
-    forward = np.asarray(target, np.float64) - eye
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye
-    return pose
-
-
 def orbit_trajectory(frames: int, radius: float = 0.5, height: float = 1.4) -> list[np.ndarray]:
     """A short hand-held-like sweep: the camera circles near the room's centre, looking outward and
     slightly down, turning a full circle."""
@@ -137,5 +128,5 @@ def orbit_trajectory(frames: int, radius: float = 0.5, height: float = 1.4) -> l
         angle = 2 * np.pi * i / frames
         eye = np.array([0.1 + radius * np.cos(angle), 0.0 + radius * np.sin(angle), height])
         direction = np.array([np.cos(angle + 0.6), np.sin(angle + 0.6), -0.35])
-        poses.append(look_at(eye, eye + direction))
+        poses.append(look_at(eye, eye + direction, WORLD_UP))
     return poses

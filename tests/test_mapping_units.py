@@ -9,9 +9,9 @@ import warnings
 import numpy as np
 import pytest
 
-from analytic_room import box_room, look_at
+from analytic_room import WORLD_UP, box_room
 from scfusion_ti.config import Config, load_config
-from scfusion_ti.geometry import intrinsics_matrix, world_to_map_for_up
+from scfusion_ti.geometry import intrinsics_matrix, look_at, world_to_map_for_up
 from scfusion_ti.mapping import OccupancyMap, OutOfExtentWarning
 from scfusion_ti.mapping.block_data import FIELD_DTYPES
 from scfusion_ti.mapping.placement import origin_around_camera
@@ -52,7 +52,7 @@ def camera_looking_down_map_minus_z(position_in_map: np.ndarray) -> np.ndarray:
 def room_frame() -> tuple[np.ndarray, np.ndarray]:
     """A depth frame of the analytic room that stays well inside the small extent."""
     room = box_room()
-    pose = look_at(np.array([0.1, 0.0, 1.4]), np.array([1.0, 0.5, 1.0]))
+    pose = look_at(np.array([0.1, 0.0, 1.4]), np.array([1.0, 0.5, 1.0]), WORLD_UP)
     return room.render_depth(pose, K, WIDTH, HEIGHT), pose
 
 

@@ -20,7 +20,8 @@ from scfusion_ti.labels import CHAIR, WALL
 from scfusion_ti.mapping import BlockData, OccupancyMap
 from scfusion_ti.mapping.block_data import FIELD_DTYPES, UNALLOCATED_VALUES
 from scfusion_ti.run.latency_plot import write_latency_plot
-from scfusion_ti.run.pictures import look_at, write_views
+from scfusion_ti.geometry import look_at
+from scfusion_ti.run.pictures import write_views
 from shared_maps import PIPELINE_MAP, placed_map, skip_unless_in_own_process
 
 VOXEL = 0.05
@@ -87,7 +88,7 @@ def test_render_ignores_what_lies_above_max_height(occupancy_map) -> None:
     # Straight down from 1.5 m onto the chair slab (z 0.6-0.7 m, y 0-0.8 m): its top at 0.8 m, or
     # with everything above 0.5 m ignored, its inside at 0.5 m.
     above = world_pose(occupancy_map, look_at(np.array([0.8, 1.5, 0.65]), np.array([0.8, 0.0, 0.65]),
-                                              up=np.array([0.0, 0.0, 1.0])))
+                                              np.array([0.0, 0.0, 1.0])))
     cut = occupancy_map.origin[1] + CORNER_BLOCK[1] * occupancy_map.block_size * VOXEL + 0.5
     on_slab = (slice(30, 34), slice(24, 40))
     depth, labels = occupancy_map.render(above, K, 64, 64, far=3.0)

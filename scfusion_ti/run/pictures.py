@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from scfusion_ti.geometry import intrinsics_matrix
+from scfusion_ti.geometry import intrinsics_matrix, look_at
 from scfusion_ti.labels import COLORS, NAMES
 from scfusion_ti.mapping import STATE_OCCUPIED
 
@@ -26,19 +26,7 @@ BACKGROUND = np.array([245, 245, 245], np.float32)
 UNLABELLED = np.array([170, 170, 170], np.float32)
 CEILING_CUT = 0.35  # m below the highest observed occupied layer: the ceiling slab goes, walls stay
 VIEW_FILE = "views.png"
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> np.ndarray:
-    """4x4 camera-to-map pose of an OpenCV camera (x right, y down, z forward) at `eye` looking at
-    `target`, with map `up` (+y) pointing up in the image."""
-    forward = np.asarray(target, np.float64) - np.asarray(eye, np.float64)
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye
-    return pose
+MAP_UP = np.array([0.0, 1.0, 0.0])
 
 
 def observed_box(exported: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None:
@@ -59,7 +47,7 @@ def overview_pose(low: np.ndarray, high: np.ndarray) -> np.ndarray:
     span = float(max(high[0] - low[0], high[2] - low[2], 1.0))
     offset = np.array([-0.6, 0.0, -0.6]) * span
     eye = centre + offset + np.array([0.0, 1.0 * span + (high[1] - centre[1]), 0.0])
-    return look_at(eye, centre - np.array([0.0, 0.25 * (high[1] - low[1]), 0.0]))
+    return look_at(eye, centre - np.array([0.0, 0.25 * (high[1] - low[1]), 0.0]), MAP_UP)
 
 
 def shading(depth: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
