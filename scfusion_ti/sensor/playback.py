@@ -124,10 +124,10 @@ class SensorPlayback:
                         break
                     self._emit_live(frame)
                 else:
-                    self._emit_when_room(frame)
+                    self._put_when_room(frame)
         except BaseException as error:  # noqa: BLE001 - handed to the consumer, which raises it
             end = _EndOfStream(error)
-        self._put_end(end)
+        self._put_when_room(end)
 
     def _wait_until(self, due: float) -> None:
         while not self._stop.is_set():
@@ -149,19 +149,11 @@ class SensorPlayback:
                 with self._lock:
                     self._dropped += 1
 
-    def _emit_when_room(self, frame: Frame) -> None:
+    def _put_when_room(self, item: Frame | _EndOfStream) -> None:
+        """Wait for room (never displacing a frame); a stopped consumer no longer reads, so give up then."""
         while not self._stop.is_set():
             try:
-                self._queue.put(frame, timeout=_POLL_S)
-                return
-            except queue.Full:
-                continue
-
-    def _put_end(self, end: _EndOfStream) -> None:
-        # The end marker never displaces a frame; a stopped consumer no longer reads, so give up then.
-        while not self._stop.is_set():
-            try:
-                self._queue.put(end, timeout=_POLL_S)
+                self._queue.put(item, timeout=_POLL_S)
                 return
             except queue.Full:
                 continue
