@@ -15,6 +15,7 @@ from typing import Optional
 
 import typer
 
+from runners.options import SetOverrides, resolve_config
 from scfusion_ti.errors import UserError
 
 RESULTS_BEGIN = "<!-- benchmark:{protocol}:begin -->"
@@ -34,10 +35,7 @@ def benchmark(
     results: Optional[Path] = typer.Option(
         None, "--results", help="Also write each table into this Markdown file (e.g. docs/RESULTS.md)."
     ),
-    overrides: Optional[list[str]] = typer.Option(
-        None, "--set", help="section.key=value for every run alike (repeatable; use its own --out: finished "
-        "runs are kept).",
-    ),
+    overrides: Optional[list[str]] = SetOverrides,
 ) -> None:
     """Run mapping only, naive fusion, ours without CRF, ours, and ours with grid covering on the same
     frames of held-out rooms (all with --sync-completion), score each room against its ground truth,
@@ -50,6 +48,8 @@ def benchmark(
       scfusion benchmark --out /tmp/b --protocol skip --rooms 2 --method mapping --method ours
 
       scfusion benchmark --out runs/crf_w1 --protocol skip --method ours --set crf.weight=1
+
+    Each --set reaches every run alike; give such a study its own --out (finished runs are kept).
     """
     from scfusion_ti.evaluation.benchmark import METHODS, METHODS_BY_KEY, PROTOCOLS, PROTOCOLS_BY_KEY, plan_jobs
 
@@ -60,10 +60,7 @@ def benchmark(
     if checkpoint is not None and not checkpoint.is_file():
         raise UserError(f"{checkpoint}: checkpoint not found")
     settings = tuple(overrides or ())
-    if settings:
-        from scfusion_ti.config import load_config
-
-        load_config(overrides=list(settings))  # a bad setting fails here, not in every run
+    resolve_config(None, list(settings))  # a bad --set fails here, not in every run
     command = shlex.join(["scfusion", *sys.argv[1:]])
     failed = []
     for chosen in chosen_protocols:
