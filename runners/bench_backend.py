@@ -107,26 +107,47 @@ def dense_conv3d_filter(
     return apply
 
 
+def synthetic_softmax(labels: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """float32 (12, X, Y, Z): a network's softmax that mostly agrees with `labels` (logit +3 on them)."""
+    logits = rng.normal(0.0, 1.0, size=(NUM_SEMANTIC + 1, *labels.shape)).astype(np.float32)
+    index = labels[None].astype(np.int64)
+    np.put_along_axis(logits, index, np.take_along_axis(logits, index, 0) + 3.0, 0)
+    logits -= logits.max(axis=0, keepdims=True)
+    softmax = np.exp(logits)
+    return softmax / softmax.sum(axis=0, keepdims=True)
+
+
 def crf_cases(config: Config, rng: np.random.Generator, occupancy: float = 0.25) -> list[BackendCase]:
+    """The CRF as configured (config.crf): with the network's softmax in the unary where
+    crf.network_weight > 0, and with 5 % of the occupied voxels unlabelled (nodes where
+    crf.unlabelled_nodes)."""
     from scfusion_ti.crf import regularize
 
     w_max = config.fusion.label_weight_max
     labels, weight, occupied = synthetic_fused_box(config.submap.size, occupancy, 0.2, w_max, rng)
-    channels = len(np.unique(labels[occupied])) + 1  # the present labels plus the shared absent one
+    softmax = synthetic_softmax(labels, rng) if config.crf.network_weight > 0 else None
+    labels[occupied & (rng.random(labels.shape) < 0.05)] = 0
+    voted = set(np.unique(labels[occupied]).tolist()) - {0}
+    if softmax is not None:
+        voted |= set((softmax[1:, occupied].argmax(axis=0) + 1).tolist())
+    channels = len(voted) + (len(voted) < NUM_SEMANTIC)  # the voted labels plus the shared one
 
     def ours(share: bool = True, return_marginals: bool = False):
-        return regularize(labels, weight, occupied, config.crf, w_max,
+        return regularize(labels, weight, occupied, config.crf, w_max, network_softmax=softmax,
                           share_absent_labels=share, return_marginals=return_marginals)
 
     def reference(share: bool = True, return_marginals: bool = False):
-        return regularize(labels, weight, occupied, config.crf, w_max, share_absent_labels=share,
-                          return_marginals=return_marginals, filter_factory=dense_conv3d_filter)
+        return regularize(labels, weight, occupied, config.crf, w_max, network_softmax=softmax,
+                          share_absent_labels=share, return_marginals=return_marginals,
+                          filter_factory=dense_conv3d_filter)
 
     # The ratio is only meaningful if both compute the same CRF; check once, untimed.
     difference = np.abs(ours(return_marginals=True).marginals - reference(return_marginals=True).marginals).max()
     reference_name = "same, one 13^3 conv3d"
-    note = (f"crf: {occupied.mean():.0%} of the box occupied, {channels} of {NUM_SEMANTIC} label channels "
-            f"(absent labels share one); max |Q - Q_reference| = {difference:.1e}")
+    unary = "map + network softmax" if softmax is not None else "map only"
+    note = (f"crf: {occupied.mean():.0%} of the box occupied, unary {unary}, unlabelled nodes "
+            f"{'on' if config.crf.unlabelled_nodes else 'off'}, {channels} of {NUM_SEMANTIC} label channels "
+            f"(labels nobody votes for share one); max |Q - Q_reference| = {difference:.1e}")
     return [
         BackendCase(f"crf, {channels} channels", ours, 100.0, reference_name, reference, note),
         BackendCase(f"crf, all {NUM_SEMANTIC} channels", lambda: ours(share=False), 100.0, reference_name,

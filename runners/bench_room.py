@@ -189,7 +189,7 @@ class DenseRegion:
 
     def crf_snapshot(self, anchor: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         slices, box = self.box(anchor)
-        nodes = self.allocated[slices] & (box["depth_weight"] > 0) & (box["log_odds"] > 0) & (box["label"] != 0)
+        nodes = self.allocated[slices] & (box["depth_weight"] > 0) & (box["log_odds"] > 0)  # labelled or not
         return box["label"].copy(), box["label_weight"].copy(), nodes
 
     def upward_surfaces(self, observed_weight: float) -> np.ndarray:

@@ -124,15 +124,41 @@ class FusionConfig(_Section):
 
 
 class CRFConfig(_Section):
-    """Dense CRF regularisation (paper section 3.2.4)."""
+    """Dense CRF regularisation (paper section 3.2.4; unary and write-back: crf.py's docstring).
+
+    The defaults were chosen on validation rooms 900..939 (docs/RESULTS.md, "CRF selection"): the
+    network's softmax and the map's confidence per completion in the unary, unlabelled occupied voxels
+    as nodes, kernel weight 0.1, the bounded write-back. DESIGN.md section 5's CRF is
+    `confidence_unit: null, network_weight: 0, unlabelled_nodes: false, write_back: scale, weight: 3`."""
 
     enabled: bool = True
     p_min: float = Field(0.1, gt=0, lt=1)
     unary_max: float = Field(0.999, gt=0, lt=1)
     sigma: float = Field(2.0, gt=0, description="Gaussian kernel, voxels")
-    weight: float = Field(3.0, ge=0)
+    weight: float = Field(0.1, ge=0, description="Potts weight of the Gaussian kernel (DESIGN.md: 3)")
     iterations: int = Field(5, ge=0)
     truncate: float = Field(3.0, gt=0, description="kernel truncation in sigmas")
+    confidence_unit: float | None = Field(
+        1.0, gt=0,
+        description="the map's unary is p = W / this, clamped to [p_min, unary_max]; 1: the largest weight one "
+        "completion gives; null: fusion.label_weight_max (DESIGN.md)",
+    )
+    network_weight: float = Field(
+        1.0, ge=0,
+        description="weight of the network's log-softmax (renormalised over the 11 classes) in the unary of the "
+        "box just completed; 0: the map's fused label and weight only",
+    )
+    unlabelled_nodes: bool = Field(
+        True, description="occupied voxels without a label are CRF nodes too, with a uniform map unary"
+    )
+    write_back: Literal["scale", "bounded"] = Field(
+        "bounded",
+        description="scale: W = Q(label) x write_back_scale (DESIGN.md); bounded: a kept label keeps its weight, a "
+        "changed one gets min(W, Q x confidence unit), never more than before",
+    )
+    relabel_margin: float = Field(
+        0.0, ge=0, lt=1, description="bounded write-back: relabel a labelled node only where Q(new) - Q(old) >= this"
+    )
     write_back_scale: float | None = Field(
         None, gt=0, description="written W = Q(label) x this; null: fusion.label_weight_max (ours), 2: the authors' code"
     )

@@ -1,42 +1,57 @@
 """Dense CRF regularisation of one sub-map's labels (DESIGN.md section 5; paper section 3.2.4).
 
-Nodes are the voxels the caller marks occupied whose label is not 0 (empty is not a CRF label).
-Each node i takes one of the L = 11 semantic labels l = 1..11. The energy minimised is the
-fully connected Potts CRF of Kraehenbuehl and Koltun (2011) with one Gaussian kernel on voxel
-coordinates:
+Nodes are the voxels the caller marks occupied whose label is not 0 (empty is not a CRF label) and,
+with `config.unlabelled_nodes`, also the occupied voxels without a label. Each node i takes one of
+the L = 11 semantic labels l = 1..11. The energy minimised is the fully connected Potts CRF of
+Kraehenbuehl and Koltun (2011) with one Gaussian kernel on voxel coordinates:
 
     E(x) = sum_i psi_i(x_i) + sum_{i < j} w * k(i, j) * [x_i != x_j]
 
-    psi_i(l) = -log u_i(l),   u_i(label_i) = p_i,   u_i(l) = (1 - p_i) / (L - 1) otherwise,
-    p_i      = min(max(W_i / W_max, p_min), unary_max)
+    psi_i(l) = -log m_i(l) - a * log s_i(l)
+    m_i(label_i) = p_i,   m_i(l) = (1 - p_i) / (L - 1) otherwise;   m_i = 1 / L for an unlabelled node
+    p_i      = min(max(W_i / U, p_min), unary_max)
+    s_i(l)   = the network's softmax of label l at i, renormalised over the 11 labels (a > 0 only)
     k(i, j)  = exp(-|c_i - c_j|^2 / (2 sigma^2))   (unnormalised; c = integer voxel coordinates),
                0 where |c_i - c_j| exceeds the truncation radius along any axis (a cube),
 
-with w = config.weight, sigma = config.sigma. Mean field approximates P(x) ~ exp(-E(x)) by a
-product of per-node marginals Q_i and iterates
+with w = config.weight, sigma = config.sigma, a = config.network_weight (the box's softmax, which
+the completion worker holds for the box it just completed), and U = config.confidence_unit (1: the
+largest weight one completion gives), or W_max where it is null (DESIGN.md's p = W / W_max, which
+clamps every voxel completed once to p_min: see docs/RESULTS.md). Mean field approximates
+P(x) ~ exp(-E(x)) by a product of per-node marginals Q_i and iterates
 
     m_i(l) = sum_{j node, j != i} k(i, j) Q_j(l)
     Q_i(l) = softmax_l( -psi_i(l) - w * sum_{l' != l} m_i(l') )
-           = softmax_l( log u_i(l) + w * m_i(l) )
+           = softmax_l( log u_i(l) + w * m_i(l) ),   log u_i = -psi_i
 
 (the second form because sum_l' m_i(l') does not depend on l, and softmax ignores a per-node
-constant), starting from Q = softmax(-psi) = u. Non-nodes neither send nor receive messages.
+constant), starting from Q = softmax(log u). Non-nodes neither send nor receive messages.
 
 How the message is computed (ours): the Gaussian factorises over the axes, so the filter is
 three 1-D passes; each pass is a matrix product with the banded (truncated) Gaussian matrix of
 that axis, which needs no permutes, runs as GEMM (on this 2-core CPU 15-30x faster than conv1d
 on the reshaped tensor) and works unchanged on CUDA tensors. The product of the three centre
 taps is 1, so subtracting Q_i removes exactly k(i, i). The truncation is a cube: |d| <= r along
-each axis, r = floor(truncate * sigma). Two exact shortcuts: the grid is cropped to the bounding
-box of the nodes (outside it there is nobody to send), and all labels absent from the box's
-nodes share one channel (their unaries, hence their marginals, are equal at every node by
-symmetry), counted with its multiplicity in the softmax.
+each axis, r = floor(truncate * sigma). Two shortcuts: the grid is cropped to the bounding box of
+the nodes (exact: outside it there is nobody to send), and the labels that are no node's label
+(nor, with the network term, any node's network argmax) share one channel, counted with its
+multiplicity in the softmax. Without the network term this is exact (their unaries, hence their
+marginals, are equal at every node by symmetry); with it, the shared channel's s is the mean of
+theirs, an approximation over labels that nothing in the box votes for.
 
-Write-back (DESIGN.md, ours): at nodes label = argmax_l Q and W = Q(label) * W_max (or
-`config.write_back_scale`, e.g. 2 as the authors' code; capped at W_max); every
-other voxel unchanged. `merge_write_back` defines how the result meets a map that moved on
-meanwhile: voxels whose label or weight changed after the snapshot are skipped.
-``config.enabled`` is the caller's switch; `regularize` always runs.
+Write-back (`config.write_back`), at nodes only, every other voxel unchanged:
+- "scale" (DESIGN.md): label = argmax_l Q and W = Q(label) * write_back_scale (null: W_max),
+  capped at W_max.
+- "bounded" (ours): never more confident than the evidence. A labelled node whose argmax is its
+  own label keeps label and weight; one whose argmax is another label l takes it only where
+  Q(l) - Q(label) >= relabel_margin, with W = min(W, Q(l) * U), so the next completion of the
+  place can still overturn it.
+In both, an unlabelled node takes argmax Q only where Q(best) exceeds the runner-up by more than
+max(relabel_margin, UNLABELLED_EVIDENCE) (a node no labelled neighbour reaches stays unlabelled),
+with W = min(Q(best) * U, W_max): at most what one completion gives.
+`merge_write_back` defines how the result meets a map that moved on meanwhile: voxels whose label
+or weight changed after the snapshot are skipped. ``config.enabled`` is the caller's switch;
+`regularize` always runs.
 """
 
 from __future__ import annotations
@@ -55,6 +70,11 @@ from scfusion_ti.labels import NUM_SEMANTIC
 # underflows towards the denormal range takes a slow path (10x on x86), and a marginal moves
 # by under 1e-26, far below float32 resolution of the marginals that matter.
 LOG_MARGINAL_FLOOR = -60.0
+# An unlabelled node is labelled only where its best label's marginal beats the runner-up by more than
+# this: with no labelled node within the kernel's reach its marginals are uniform (ties everywhere).
+UNLABELLED_EVIDENCE = 1e-3
+# The network's renormalised softmax is floored here before its log (a hard 0 would forbid a label).
+SOFTMAX_FLOOR = 1e-6
 
 # Applies the full Gaussian k (self term included) to a (C, X, Y, Z) tensor; same shape out.
 GaussianFilter = Callable[[torch.Tensor], torch.Tensor]
@@ -172,36 +192,49 @@ def regularize(
     config: CRFConfig,
     w_max: float,
     *,
+    network_softmax: np.ndarray | None = None,
     device: str | torch.device = "cpu",
     return_marginals: bool = False,
     share_absent_labels: bool = True,
     filter_factory: FilterFactory = separable_gaussian_filter,
 ) -> CRFResult:
-    """Mean-field dense CRF over the voxels with node_mask and label != 0 (module docstring).
+    """Mean-field dense CRF over the box's nodes and its write-back rule (module docstring).
 
     labels: uint8 (X, Y, Z) ids 0..11; label_weight: float32 (X, Y, Z) confidence W >= 0;
-    node_mask: bool (X, Y, Z), the occupied voxels; w_max: config.fusion.label_weight_max.
+    node_mask: bool (X, Y, Z), the occupied voxels; w_max: config.fusion.label_weight_max;
+    network_softmax: float32 (12, X, Y, Z), the network's softmax of this box (class 0 = empty),
+    used where config.network_weight > 0 (ignored otherwise, and the term is dropped without it).
     The computation runs in float32 on `device`; the arrays come back as numpy.
     """
     _check_inputs(labels, label_weight, node_mask, w_max)
-    nodes = node_mask & (labels != 0)
+    use_network = network_softmax is not None and config.network_weight > 0
+    if use_network:
+        assert network_softmax.shape == (NUM_SEMANTIC + 1, *labels.shape), (
+            f"network_softmax must be (12, X, Y, Z) = {(NUM_SEMANTIC + 1, *labels.shape)}"
+        )
+    nodes = node_mask if config.unlabelled_nodes else node_mask & (labels != 0)
     new_labels = labels.copy()
     new_weight = label_weight.copy()
     marginals_out = np.zeros(labels.shape + (NUM_SEMANTIC,), np.float32) if return_marginals else None
-    if not nodes.any():
-        return CRFResult(new_labels, new_weight, nodes, marginals_out)
+    if not (nodes & (labels != 0)).any() and not use_network:
+        # No node carries any evidence: nothing can be regularised (unlabelled nodes stay so).
+        return CRFResult(new_labels, new_weight, nodes & (labels != 0), marginals_out)
 
     crop = _bounding_box(nodes)
     crop_nodes = nodes[crop]
     node_labels = labels[crop][crop_nodes]
-    channel_labels, channel_of_label, log_multiplicity = _channel_layout(node_labels, share_absent_labels)
+    node_softmax = _semantic_softmax(network_softmax[(slice(None), *crop)][:, crop_nodes]) if use_network else None
+    voted = node_labels if node_softmax is None else np.concatenate([node_labels, node_softmax.argmax(0) + 1])
+    channel_labels, channel_of_label, log_multiplicity = _channel_layout(voted, share_absent_labels)
 
     device = torch.device(device)
     to_device = lambda array: torch.from_numpy(array).to(device)  # noqa: E731
-    log_unary = _log_unary(
-        to_device(node_labels.astype(np.int64)), to_device(label_weight[crop][crop_nodes]),
-        to_device(channel_labels), config, w_max,
-    )
+    unit = w_max if config.confidence_unit is None else config.confidence_unit
+    node_weight = label_weight[crop][crop_nodes]
+    log_unary = _log_unary(to_device(node_labels.astype(np.int64)), to_device(node_weight),
+                           to_device(channel_labels), config, unit)
+    if node_softmax is not None:
+        log_unary += config.network_weight * to_device(_channel_log_softmax(node_softmax, channel_labels))
     grid_shape = crop_nodes.shape
     gaussian_filter = filter_factory(
         (channel_labels.size, *grid_shape), config.sigma, kernel_radius(config), device, torch.float32
@@ -211,14 +244,67 @@ def regularize(
         config.weight, config.iterations, gaussian_filter,
     )
 
-    label_marginals = channel_marginals[to_device(channel_of_label)]  # (11, N): row = label id - 1
-    best_q, best_index = label_marginals.max(dim=0)
-    new_labels[crop][crop_nodes] = (best_index + 1).to(torch.uint8).cpu().numpy()
-    scale = w_max if config.write_back_scale is None else config.write_back_scale
-    new_weight[crop][crop_nodes] = torch.clamp(best_q * scale, max=w_max).cpu().numpy()
+    label_marginals = channel_marginals[to_device(channel_of_label)].T.cpu().numpy()  # (N, 11): label id - 1
+    written_labels, written_weight = _write_back_rule(label_marginals, node_labels, node_weight, config, unit, w_max)
+    new_labels[crop][crop_nodes] = written_labels
+    new_weight[crop][crop_nodes] = written_weight
     if marginals_out is not None:
-        marginals_out[crop][crop_nodes] = label_marginals.T.cpu().numpy()
+        marginals_out[crop][crop_nodes] = label_marginals
     return CRFResult(new_labels, new_weight, nodes, marginals_out)
+
+
+def _write_back_rule(
+    marginals: np.ndarray, labels: np.ndarray, weight: np.ndarray, config: CRFConfig, unit: float, w_max: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 labels and float32 weights written at the N nodes (module docstring, "Write-back").
+
+    marginals: (N, 11) Q of label id - 1; labels: uint8 (N,) before the CRF (0: unlabelled);
+    weight: float32 (N,) before the CRF."""
+    order = np.argsort(-marginals, axis=1, kind="stable")
+    best = order[:, 0]
+    rows = np.arange(marginals.shape[0])
+    best_q = marginals[rows, best]
+    runner_up_q = marginals[rows, order[:, 1]]
+    best_label = (best + 1).astype(np.uint8)
+    unlabelled = labels == 0
+
+    if config.write_back == "scale":
+        scale = w_max if config.write_back_scale is None else config.write_back_scale
+        out_labels = best_label.copy()
+        out_weight = np.minimum(best_q * scale, w_max).astype(np.float32)
+    else:
+        own_q = marginals[rows, np.maximum(labels.astype(np.int64) - 1, 0)]
+        relabel = (best_label != labels) & (best_q - own_q >= max(config.relabel_margin, 1e-7))
+        out_labels = np.where(relabel, best_label, labels).astype(np.uint8)
+        out_weight = np.where(relabel, np.minimum(weight, best_q * unit), weight).astype(np.float32)
+
+    evident = best_q - runner_up_q > max(config.relabel_margin, UNLABELLED_EVIDENCE)
+    label_it = unlabelled & evident
+    out_labels = np.where(unlabelled, np.where(label_it, best_label, 0), out_labels).astype(np.uint8)
+    out_weight = np.where(unlabelled, np.where(label_it, np.minimum(best_q * unit, w_max), weight),
+                          out_weight).astype(np.float32)
+    return out_labels, out_weight
+
+
+def _semantic_softmax(softmax: np.ndarray) -> np.ndarray:
+    """(12, N) softmax with class 0 = empty -> (11, N) over the semantic labels, renormalised and floored."""
+    semantic = np.maximum(softmax[1:].astype(np.float32), 0.0)
+    total = semantic.sum(axis=0, keepdims=True)
+    semantic = np.where(total > 0, semantic / np.maximum(total, 1e-30), 1.0 / NUM_SEMANTIC)
+    return np.maximum(semantic, SOFTMAX_FLOOR).astype(np.float32)
+
+
+def _channel_log_softmax(node_softmax: np.ndarray, channel_labels: np.ndarray) -> np.ndarray:
+    """(C, N) log s per channel; the shared channel (label id 0) takes the mean of its labels' s."""
+    rows = []
+    present = channel_labels[channel_labels != 0]
+    for label in channel_labels:
+        if label != 0:
+            rows.append(node_softmax[label - 1])
+        else:
+            absent = np.setdiff1d(np.arange(1, NUM_SEMANTIC + 1), present)
+            rows.append(node_softmax[absent - 1].mean(axis=0))
+    return np.log(np.stack(rows)).astype(np.float32)
 
 
 def merge_write_back(
@@ -269,10 +355,12 @@ def _bounding_box(mask: np.ndarray) -> tuple[slice, slice, slice]:
 def _channel_layout(node_labels: np.ndarray, share_absent_labels: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """int64 label of each channel, int64 channel of each label id - 1, float32 log multiplicities.
 
-    The shared channel for labels absent from the nodes gets label id 0, which no node has.
+    node_labels: the label ids the nodes vote for (0: none). The shared channel for the labels
+    nobody votes for gets label id 0, which is no node's own label.
     """
     all_labels = np.arange(1, NUM_SEMANTIC + 1, dtype=np.int64)
     present = np.unique(node_labels).astype(np.int64)
+    present = present[present != 0]  # unlabelled nodes vote for no label
     if not share_absent_labels or present.size == NUM_SEMANTIC:
         return all_labels, all_labels - 1, np.zeros(NUM_SEMANTIC, np.float32)
     channel_labels = np.append(present, 0)
@@ -283,11 +371,14 @@ def _channel_layout(node_labels: np.ndarray, share_absent_labels: bool) -> tuple
 
 
 def _log_unary(
-    labels: torch.Tensor, weight: torch.Tensor, channel_labels: torch.Tensor, config: CRFConfig, w_max: float
+    labels: torch.Tensor, weight: torch.Tensor, channel_labels: torch.Tensor, config: CRFConfig, unit: float
 ) -> torch.Tensor:
-    """(C, N) log u at the nodes: log p for the node's own label, log((1 - p) / 10) for the others."""
-    confidence = torch.clamp(weight.to(torch.float32) / w_max, min=config.p_min, max=config.unary_max)
+    """(C, N) log m at the nodes: log p for the node's own label, log((1 - p) / 10) for the others,
+    log(1 / 11) everywhere for an unlabelled node; p = clamp(W / unit, p_min, unary_max)."""
+    confidence = torch.clamp(weight.to(torch.float32) / unit, min=config.p_min, max=config.unary_max)
     own = torch.log(confidence)
     other = torch.log((1.0 - confidence) / (NUM_SEMANTIC - 1))
     is_own = labels.unsqueeze(0) == channel_labels.view(-1, 1)
-    return torch.where(is_own, own.unsqueeze(0), other.unsqueeze(0))
+    log_unary = torch.where(is_own, own.unsqueeze(0), other.unsqueeze(0))
+    unlabelled = (labels == 0).unsqueeze(0).expand_as(log_unary)
+    return torch.where(unlabelled, torch.full_like(log_unary, -math.log(NUM_SEMANTIC)), log_unary)

@@ -18,7 +18,10 @@ def test_defaults_match_design_constants() -> None:
     assert config.sensor_model.weight_max == 100
     assert config.fusion.label_weight_max == 10 and config.fusion.completion_probability == 0.51
     assert (config.submap.tau_s, config.submap.tau_t, config.submap.size) == (0.3, 30, 64)
-    assert (config.crf.sigma, config.crf.weight, config.crf.iterations, config.crf.p_min) == (2.0, 3.0, 5, 0.1)
+    assert (config.crf.sigma, config.crf.iterations, config.crf.p_min) == (2.0, 5, 0.1)
+    # The CRF's unary, kernel weight and write-back were chosen on validation rooms (docs/RESULTS.md).
+    assert (config.crf.weight, config.crf.network_weight, config.crf.confidence_unit) == (0.1, 1.0, 1.0)
+    assert config.crf.unlabelled_nodes and config.crf.write_back == "bounded"
     assert config.submap_metres == pytest.approx(3.2)
     assert config.map.grid_blocks == (64, 16, 64)
 

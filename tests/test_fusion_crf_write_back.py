@@ -54,7 +54,7 @@ def test_snapshot_matches_numpy(occupancy_map, anchor):
     fields, blocks = read_dense(occupancy_map)
     snapshot = read_crf_snapshot(occupancy_map, np.array(anchor))
     allocated = voxel_mask(blocks, occupancy_map.block_size)
-    occupied = allocated & (fields["depth_weight"] > 0) & (fields["log_odds"] > 0) & (fields["label"] != 0)
+    occupied = allocated & (fields["depth_weight"] > 0) & (fields["log_odds"] > 0)  # labelled or not
     np.testing.assert_array_equal(snapshot.labels, box_of(fields["label"], anchor, 0))
     np.testing.assert_array_equal(snapshot.label_weight, box_of(fields["label_weight"], anchor, 0))
     np.testing.assert_array_equal(snapshot.node_mask, box_of(occupied, anchor, False))
@@ -135,3 +135,37 @@ def test_write_back_skips_a_voxel_fused_in_between(occupancy_map, config):
     np.testing.assert_array_equal(after["label_weight"][box][written], result.weight[written])
     # The CRF did change something, so the comparison above is not vacuous.
     assert (result.labels != snapshot.labels).any()
+
+
+@pytest.mark.parametrize("write_back", ["bounded", "scale"])
+def test_a_later_completion_can_still_correct_what_the_crf_relabelled(occupancy_map, config, write_back):
+    """One odd voxel in a uniform box: the CRF relabels it to its neighbours' label; the next completion
+    predicts the odd label again with confidence 0.9. The bounded write-back (W <= its pre-CRF 0.35)
+    lets that prediction win; DESIGN.md's W = Q x W_max (about 10) locks the smoothed label in."""
+    shape = occupancy_map.shape
+    write_dense(occupancy_map, {"log_odds": np.full(shape, 2.0, np.float32),
+                                "depth_weight": np.full(shape, 6, np.uint8)}, np.ones(occupancy_map.grid_blocks, bool))
+    anchor, odd = np.array([8, 8, 8]), (7, 7, 7)
+    labels = np.full((SIZE,) * 3, 3, np.uint8)
+    confidence = np.full((SIZE,) * 3, 0.9, np.float32)
+    labels[odd], confidence[odd] = 8, 0.35
+    fuse_submap(occupancy_map, anchor, labels, confidence, frame=1)
+    snapshot = read_crf_snapshot(occupancy_map, anchor)
+    crf_config = config.crf.model_copy(update={"write_back": write_back, "confidence_unit": 1.0, "weight": 1.0})
+    result = regularize(snapshot.labels, snapshot.label_weight, snapshot.node_mask, crf_config,
+                        config.fusion.label_weight_max)
+    write_back_crf(occupancy_map, snapshot, result)
+    in_map = tuple(a + o for a, o in zip(anchor, odd))
+    relabelled, _ = read_dense(occupancy_map)
+    assert relabelled["label"][in_map] == 3  # the CRF relabelled it
+
+    again = np.zeros((SIZE,) * 3, np.uint8)
+    again[odd] = 8
+    fuse_submap(occupancy_map, anchor, again, np.full((SIZE,) * 3, 0.9, np.float32), frame=2)
+    after, _ = read_dense(occupancy_map)
+    if write_back == "bounded":
+        assert relabelled["label_weight"][in_map] <= np.float32(0.35)
+        assert after["label"][in_map] == 8
+    else:
+        assert relabelled["label_weight"][in_map] > 9.0
+        assert after["label"][in_map] == 3

@@ -1,6 +1,9 @@
 """The completion worker: a thread that runs the network and the CRF with torch, never Taichi.
 
-Jobs come in through one FIFO queue and outcomes go out through another, in the same order. Any
+Jobs come in through one FIFO queue and outcomes go out through another, in the same order. When the
+CRF's unary uses the network (crf.network_weight > 0), the worker keeps the softmax of the box it
+completed last, for that box's CRF job, which the owner submits right after fusing it (before the
+next network job); it never leaves the worker thread. Any
 exception of a job (a broken checkpoint, a fake completer in a test, a prediction of the wrong
 shape) becomes a `JobFailed` outcome: the owner drops the box and mapping goes on. Predictions are
 checked here, so the owner never fuses arrays that could corrupt the map.
@@ -8,6 +11,7 @@ checked here, so the owner never fuses arrays that could corrupt the map.
 
 from __future__ import annotations
 
+import inspect
 import os
 import queue
 import threading
@@ -38,6 +42,7 @@ class _WarmUp:
 class Prediction(Protocol):
     labels: np.ndarray
     confidence: np.ndarray
+    # and optionally softmax: float32 (12, S, S, S), when complete(..., with_softmax=True) is asked
 
 
 class Completes(Protocol):
@@ -62,6 +67,9 @@ class CompletionWorker:
         self._jobs: queue.Queue = queue.Queue()
         self._outcomes: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._serve, name="completion-worker", daemon=True)
+        # The softmax of the box completed last, (ticket number, (12, S, S, S)), for its CRF job.
+        self._wants_softmax = crf_config.enabled and crf_config.network_weight > 0 and _takes_softmax(completer)
+        self._last_softmax: tuple[int, np.ndarray] | None = None
 
     def start(self) -> None:
         self._thread.start()
@@ -124,15 +132,21 @@ class CompletionWorker:
         start = time.perf_counter()
         try:
             if isinstance(job, NetworkJob):
-                labels, confidence = self._predict(job.network_input)
+                self._last_softmax = None
+                labels, confidence, softmax = self._predict(job.network_input)
+                if softmax is not None:
+                    self._last_softmax = (job.ticket.number, softmax)
                 return NetworkDone(job.ticket, labels, confidence, _ms_since(start))
             return CRFDone(job.ticket, job.snapshot, self._regularize(job), _ms_since(start))
         except Exception as error:  # noqa: BLE001 - any failure drops this box only
             text = str(error).strip().splitlines()
             return JobFailed(job.ticket, stage, f"{type(error).__name__}: {text[0] if text else ''}".rstrip(": "))
 
-    def _predict(self, network_input: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        prediction = self.completer.complete(network_input)
+    def _predict(self, network_input: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        if self._wants_softmax:
+            prediction = self.completer.complete(network_input, with_softmax=True)
+        else:
+            prediction = self.completer.complete(network_input)
         shape = (self.submap_size,) * 3
         labels = np.ascontiguousarray(prediction.labels)
         confidence = np.ascontiguousarray(prediction.confidence)
@@ -143,12 +157,20 @@ class CompletionWorker:
             (confidence >= 0.0) & (confidence <= 1.0)
         ).all():
             raise ValueError(f"prediction confidence must be float32 {shape} within [0, 1]")
-        return labels, confidence
+        softmax = getattr(prediction, "softmax", None) if self._wants_softmax else None
+        if softmax is not None and (softmax.shape != (NUM_CLASSES, *shape) or softmax.dtype != np.float32):
+            raise ValueError(f"prediction softmax must be float32 {(NUM_CLASSES, *shape)} (got {softmax.shape})")
+        return labels, confidence, softmax
 
     def _regularize(self, job: CRFJob) -> crf.CRFResult:
         snapshot = job.snapshot
+        softmax = None
+        if self._last_softmax is not None and self._last_softmax[0] == job.ticket.number:
+            softmax = self._last_softmax[1]
+        self._last_softmax = None  # one CRF job per completed box
         return crf.regularize(
-            snapshot.labels, snapshot.label_weight, snapshot.node_mask, self.crf_config, self.label_weight_max
+            snapshot.labels, snapshot.label_weight, snapshot.node_mask, self.crf_config, self.label_weight_max,
+            network_softmax=softmax,
         )
 
 
@@ -163,6 +185,14 @@ def lower_this_threads_priority(niceness: int) -> bool:
         os.setpriority(os.PRIO_PROCESS, thread, min(19, os.getpriority(os.PRIO_PROCESS, thread) + niceness))
         return True
     except (AttributeError, OSError):
+        return False
+
+
+def _takes_softmax(completer: Completes) -> bool:
+    """Whether completer.complete accepts with_softmax (a `Completer` does; tests' fakes may not)."""
+    try:
+        return "with_softmax" in inspect.signature(completer.complete).parameters
+    except (TypeError, ValueError):
         return False
 
 

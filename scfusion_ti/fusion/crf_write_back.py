@@ -24,8 +24,9 @@ if TYPE_CHECKING:
 @dataclass(frozen=True)
 class CRFSnapshot:
     """A box's labels uint8, label weights float32 and node mask bool (occupied: w > 0 and L > 0,
-    with label != 0), all (S, S, S) [x, y, z]; 0 / False where unallocated or outside the extent.
-    Arguments for crf.regularize(labels, label_weight, node_mask, ...)."""
+    labelled or not), all (S, S, S) [x, y, z]; 0 / False where unallocated or outside the extent.
+    Arguments for crf.regularize(labels, label_weight, node_mask, ...), which takes the labelled
+    ones as nodes (and the unlabelled ones too with crf.unlabelled_nodes)."""
 
     anchor: np.ndarray
     labels: np.ndarray

@@ -157,8 +157,8 @@ def read_label_snapshot(
     label_weight: ti.types.ndarray(dtype=ti.f32, ndim=3),
     nodes: ti.types.ndarray(dtype=ti.u8, ndim=3),
 ):
-    """The box's labels and label weights (0 where unallocated) and its CRF nodes: 1 where the
-    voxel is occupied (w > 0, L > 0) with a label other than 0."""
+    """The box's labels and label weights (0 where unallocated) and its occupied voxels (w > 0,
+    L > 0), labelled or not: the CRF's candidate nodes (crf.regularize picks its nodes among them)."""
     size = labels.shape[0]
     for i, j in ti.ndrange(size, size):
         k = 0
@@ -174,9 +174,8 @@ def read_label_snapshot(
                     g = start + ti.Vector([0, 0, r])
                     label = m.label[g]
                     weight = m.label_weight[g]
-                    if label != 0:
-                        if occupied(m, g):
-                            node = ti.u8(1)
+                    if occupied(m, g):
+                        node = ti.u8(1)
                 labels[i, j, k + r] = label
                 label_weight[i, j, k + r] = weight
                 nodes[i, j, k + r] = node
