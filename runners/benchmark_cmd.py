@@ -26,7 +26,7 @@ def benchmark(
     out: Path = typer.Option(..., "--out", help="Folder for every run (resumable: finished runs are kept)."),
     rooms: Optional[int] = typer.Option(None, "--rooms", help="Rooms per protocol (default: 20 skip-frame, 5 stream)."),
     workers: int = typer.Option(2, "--workers", help="Runs in parallel (separate processes)."),
-    protocol: str = typer.Option("both", "--protocol", help="skip, stream or both."),
+    protocol: str = typer.Option("both", "--protocol", help="skip, stream, live, or both (skip and stream)."),
     first_seed: int = typer.Option(0, "--first-seed", help="First held-out room seed (0..999; training uses >= 1000)."),
     methods: Optional[list[str]] = typer.Option(
         None, "--method", help="Only these methods (repeatable): mapping, naive, ours_no_crf, ours, ours_grid."
@@ -38,7 +38,8 @@ def benchmark(
     overrides: Optional[list[str]] = SetOverrides,
 ) -> None:
     """Run mapping only, naive fusion, ours without CRF, ours, and ours with grid covering on the same
-    frames of held-out rooms (all with --sync-completion), score each room against its ground truth,
+    frames of held-out rooms (with --sync-completion; `--protocol live`: replayed at 30 Hz, asynchronous,
+    one run at a time), score each room against its ground truth,
     and write the table in the layout of the paper's table 2 (summed confusions over the rooms).
 
     Examples:
@@ -53,7 +54,8 @@ def benchmark(
     """
     from scfusion_ti.evaluation.benchmark import METHODS, METHODS_BY_KEY, PROTOCOLS, PROTOCOLS_BY_KEY, plan_jobs
 
-    chosen_protocols = PROTOCOLS if protocol == "both" else (_lookup(PROTOCOLS_BY_KEY, protocol, "--protocol"),)
+    chosen_protocols = (tuple(p for p in PROTOCOLS if p.sync) if protocol == "both"
+                        else (_lookup(PROTOCOLS_BY_KEY, protocol, "--protocol"),))
     chosen_methods = tuple(_lookup(METHODS_BY_KEY, key, "--method") for key in methods) if methods else METHODS
     if workers < 1:
         raise UserError(f"--workers must be at least 1 (got {workers})")
@@ -70,7 +72,9 @@ def benchmark(
         seeds = list(range(first_seed, first_seed + count))
         _render_recordings(chosen, seeds)
         jobs = plan_jobs(chosen, seeds, chosen_methods)
-        failed += _run_jobs(jobs, out, workers, checkpoint, settings)
+        if not chosen.sync and workers > 1:
+            typer.echo("live protocol: one run at a time (parallel runs would take each other's CPU)", err=True)
+        failed += _run_jobs(jobs, out, workers if chosen.sync else 1, checkpoint, settings)
         table = _write_tables(chosen, jobs, out, command)
         typer.echo(table)
         if results is not None:
@@ -155,7 +159,8 @@ def _write_tables(protocol, jobs: list, out: Path, command: str) -> str:
     seeds = sorted({job.seed for job in jobs})
     header = (
         f"Protocol: {protocol.label}; rooms {seeds[0]}..{seeds[-1]} ({len(seeds)}; runs finished per method: "
-        f"{', '.join(f'{k} {v}' for k, v in rooms.items())}); all with --sync-completion.\n"
+        f"{', '.join(f'{k} {v}' for k, v in rooms.items())}); "
+        f"{'all with --sync-completion' if protocol.sync else f'all live at {protocol.rate_hz:g} Hz, one at a time'}.\n"
         f"Command: `{command}`  \nMachine: {_machine()}; date: {time.strftime('%Y-%m-%d %H:%M %Z')}.\n"
     )
     table = header + "\n" + table2_markdown(scores) + "\n"

@@ -65,12 +65,13 @@ def _register() -> None:
         profile_cmd,
         run_cmd,
         sim_cmd,
+        sweep_cmd,
         train_cmd,
     )
 
     for module in (
         config_cmd, inspect_cmd, run_cmd, profile_cmd, sim_cmd, gen_data_cmd, train_cmd, eval_submaps_cmd,
-        eval_scene_cmd, benchmark_cmd, bench_cmd,
+        eval_scene_cmd, benchmark_cmd, sweep_cmd, bench_cmd,
     ):
         module.register(app)
 

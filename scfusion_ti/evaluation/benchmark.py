@@ -3,7 +3,9 @@
 Every method runs with `--sync-completion` on exactly the same frames of a room:
 (a) mapping only, (b) naive fusion of single predictions (the paper's "ForkNet+Fusion"),
 (c) ours without CRF, (d) ours, (e) ours with the grid covering. Two protocols: skip-frame input
-(one frame in 200 of a full-length scan, as the paper's scene evaluation) and the full 30 Hz stream.
+(one frame in 200 of a full-length scan, as the paper's scene evaluation) and the full 30 Hz stream;
+a third, "live", replays the stream at 30 Hz with asynchronous completion, which is what a user gets
+(one run at a time, since runs in parallel would take each other's CPU).
 Scores over many rooms come from confusion matrices summed over the rooms (SSCNet's convention).
 """
 
@@ -45,11 +47,15 @@ class Protocol:
     trajectory_frames: int | None  # None: a full-length scan
     every: int
     default_rooms: int
+    sync: bool = True  # --sync-completion; False: live playback at rate_hz, asynchronous completion
+    rate_hz: float = 0.0
 
 
 PROTOCOLS: tuple[Protocol, ...] = (
     Protocol("skip", "skip-frame input (1 frame in 200 of a full scan)", None, 200, 20),
     Protocol("stream", "full 30 Hz stream (900 frames)", 900, 1, 5),
+    Protocol("live", "live: 900 frames replayed at 30 Hz, asynchronous completion (the defaults)", 900, 1, 5,
+             sync=False, rate_hz=30.0),
 )
 PROTOCOLS_BY_KEY = {protocol.key: protocol for protocol in PROTOCOLS}
 
@@ -67,8 +73,9 @@ class Job:
         """`scfusion run` arguments for this job (without the program name); `overrides` are
         `section.key=value` settings given to every method alike (a sensitivity study)."""
         length = "full" if self.protocol.trajectory_frames is None else str(self.protocol.trajectory_frames)
+        timing = ["--sync-completion"] if self.protocol.sync else ["--rate", f"{self.protocol.rate_hz:g}"]
         arguments = [
-            "run", f"sim:{self.seed}", "--out", str(out), "--overwrite", "--sync-completion", "--no-progress",
+            "run", f"sim:{self.seed}", "--out", str(out), "--overwrite", *timing, "--no-progress",
             "--sim-frames", length, "--every", str(self.protocol.every), *self.method.run_flags,
         ]
         if checkpoint is not None and self.method.key != "mapping":

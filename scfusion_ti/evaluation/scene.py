@@ -62,7 +62,12 @@ def load_map_prediction(path: Path, fusion_mode: str = "gated") -> MapPrediction
     """A run's `map.npz`. For the naive baseline the prediction is its separate label map wherever a
     sub-map was completed (completion stamp set), and the depth map's occupancy elsewhere."""
     keys = ("state", "label", "observed", "completion_stamp", "origin", "voxel_size", "world_to_map")
-    arrays = _load_npz(path, keys + (("naive_label",) if fusion_mode == "naive" else ()))
+    return map_prediction_from_arrays(_load_npz(path, keys + (("naive_label",) if fusion_mode == "naive" else ())),
+                                      fusion_mode)
+
+
+def map_prediction_from_arrays(arrays: dict[str, np.ndarray], fusion_mode: str = "gated") -> MapPrediction:
+    """`load_map_prediction` of map.npz arrays already in memory (`SCFusion.export()`)."""
     occupied = arrays["state"] == STATE_OCCUPIED
     label = arrays["label"].astype(np.uint8)
     if fusion_mode == "naive":
