@@ -21,14 +21,18 @@ def sim(
     width: int = typer.Option(640, "--width", help="Depth image width (intrinsics scale with it)."),
     height: int = typer.Option(480, "--height", help="Depth image height."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a recording already in --out."),
+    generator: str = typer.Option(
+        "v1", "--generator", help="Room generator: v1 (the benchmark's rooms) or v2 (more varied rooms and scans, in families)."
+    ),
 ) -> None:
     """Render room SEED along a hand-held trajectory into a ScanNet export, plus gt_voxels.npz,
     gt_mesh.ply, preview.png, label/<i>.png and room.json.
 
-    Example: scfusion sim 0 --out /tmp/room0 --frames 300
+    Example: scfusion sim 0 --out /tmp/room0 --frames 300 (--generator v2 for a v2 room)
     """
     if seed < 0:
         raise UserError(f"sim: SEED must be >= 0 (got {seed})")
+    _check_generator(generator)
     if frames < 1:
         raise UserError(f"--frames must be at least 1 (got {frames})")
     if width < 16 or height < 16:
@@ -36,9 +40,16 @@ def sim(
     _prepare(out, overwrite)
     from sim_sensor.record import record  # pyrender loads only for this command
 
-    summary = record(seed, out, frames=frames, noise=noise, width=width, height=height)
+    summary = record(seed, out, frames=frames, noise=noise, width=width, height=height, generator=generator)
     typer.echo(f"rendered and wrote {summary.frames} frames in {summary.render_seconds:.1f} s ({summary.fps:.1f} frames/s)")
     typer.echo(f"wrote {out} (look at {out / 'preview.png'})")
+
+
+def _check_generator(generator: str) -> None:
+    from sim_sensor.scene import GENERATORS  # light: no renderer
+
+    if generator not in GENERATORS:
+        raise UserError(f"--generator must be one of {', '.join(GENERATORS)} (got {generator!r})")
 
 
 def _prepare(out: Path, overwrite: bool) -> None:
@@ -61,10 +72,13 @@ def bench_sim(
     frames: int = typer.Option(150, "--frames", help="Frames to render."),
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),
+    generator: str = typer.Option("v1", "--generator", help="Room generator: v1 or v2."),
 ) -> None:
     """Simulator speed: room building, trajectory planning, rendering (frames/s), noise, and
     semantic voxelization of 64^3 map-frame sub-maps (ms each)."""
     import time
+
+    _check_generator(generator)
 
     import numpy as np
 
@@ -80,7 +94,7 @@ def bench_sim(
         result = work()
         return time.perf_counter() - start, result
 
-    build_s, scene = timed(lambda: build_scene(seed))
+    build_s, scene = timed(lambda: build_scene(seed, generator))
     plan_s, trajectory = timed(lambda: plan_trajectory(scene, frames))
     camera = DepthCamera(scannet_intrinsics(width, height), width, height, scene)
     first_s, (depth, _) = timed(lambda: camera.render(trajectory.poses[0]))
@@ -92,7 +106,7 @@ def bench_sim(
     centres = trajectory.positions[:: max(1, frames // 20)] @ world_to_map[:3, :3].T
     origins = [np.array([c[0] - 1.6, 0.0, c[2] - 1.6]) for c in centres]
     voxel_s, _ = timed(lambda: [voxelize(scene, o, (64, 64, 64), 0.05, world_to_map) for o in origins])
-    typer.echo(f"room {seed}: {len(scene.primitives)} solids, built in {build_s * 1000:.0f} ms")
+    typer.echo(f"room {seed} ({generator}): {len(scene.primitives)} solids, built in {build_s * 1000:.0f} ms")
     typer.echo(f"trajectory of {frames} frames planned in {plan_s * 1000:.0f} ms")
     typer.echo(f"renderer start and first frame: {first_s * 1000:.0f} ms")
     typer.echo(f"render {width}x{height}: {frames / render_s:.1f} frames/s (depth + class image)")

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from sim_sensor.primitives import Box, Cylinder, Primitive
+from sim_sensor.primitives import Box, Cylinder, Oval, Primitive
 from sim_sensor.rooms import Room
 
 # Everything between these heights is in a walking person's way (the floor and ceiling are not).
@@ -81,6 +81,8 @@ def add_footprints(mask: np.ndarray, raster: FloorRaster, primitives: list[Primi
 def _covers(primitive: Primitive, xy: np.ndarray, grow: float) -> np.ndarray:
     if isinstance(primitive, Cylinder):
         return np.hypot(xy[:, 0] - primitive.center_xy[0], xy[:, 1] - primitive.center_xy[1]) <= primitive.radius + grow
+    if isinstance(primitive, Oval):  # an ellipse grown by a distance is no ellipse: use the exact distance
+        return primitive.distance_xy(xy) <= grow
     assert isinstance(primitive, Box)
     local = (xy - np.asarray(primitive.center[:2])) @ primitive.rotation()[:2, :2]
     return np.all(np.abs(local) <= np.asarray(primitive.half_size[:2]) + grow, axis=1)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -57,11 +58,22 @@ def _cyl(x: float, y: float, z0: float, z1: float, radius: float, label: int) ->
 
 def _legs(rng: Rng, x0: float, x1: float, y0: float, y1: float, z1: float, label: int, size: float) -> list[Primitive]:
     """Four legs under a rectangle, inset by their own size; round or square at random."""
-    round_legs = rng.random() < 0.5
+    return leg_set("round" if rng.random() < 0.5 else "square", x0, x1, y0, y1, z1, label, size)
+
+
+LEG_KINDS = ("square", "round", "panel")
+
+
+def leg_set(kind: str, x0: float, x1: float, y0: float, y1: float, z1: float, label: int, size: float) -> list[Primitive]:
+    """What holds up a rectangle from the floor to z1: four square or round legs inset by their own
+    size, or (`panel`) two solid side panels `size` thick along its depth."""
+    assert kind in LEG_KINDS, f"unknown leg kind {kind!r}"
+    if kind == "panel":
+        return [_box(x0, x0 + size, y0, y1, 0.0, z1, label), _box(x1 - size, x1, y0, y1, 0.0, z1, label)]
     legs: list[Primitive] = []
     for x in (x0 + size, x1 - size):
         for y in (y0 + size, y1 - size):
-            if round_legs:
+            if kind == "round":
                 legs.append(_cyl(x, y, 0.0, z1, 0.6 * size, label))
             else:
                 legs.append(_box(x - 0.5 * size, x + 0.5 * size, y - 0.5 * size, y + 0.5 * size, 0.0, z1, label))
@@ -506,9 +518,12 @@ def dining_group(rng: Rng) -> Piece:
     return combine("dining table", placed, against_wall=False)
 
 
-def _chair_facing(rng: Rng, edge_point: np.ndarray, towards: np.ndarray) -> tuple[Piece, float, float, float]:
-    """A chair pulled out a little from the table edge at `edge_point`, its seat facing `towards`."""
-    the_chair = chair(rng, "dining")
+def _chair_facing(
+    rng: Rng, edge_point: np.ndarray, towards: np.ndarray, make: Callable[[Rng], Piece] | None = None
+) -> tuple[Piece, float, float, float]:
+    """A chair (a dining chair, or what `make` builds) pulled out a little from the table edge at
+    `edge_point`, its seat facing `towards`."""
+    the_chair = chair(rng, "dining") if make is None else make(rng)
     depth = float(the_chair.bounds()[1, 1])
     jitter = float(rng.uniform(-0.12, 0.12))
     origin = edge_point - towards * (float(rng.uniform(0.08, 0.25)) + depth)

@@ -43,6 +43,7 @@ class PlacedPiece:
     name: str
     group: int
     box: tuple[tuple[float, float, float], tuple[float, float, float]]  # world AABB (min, max)
+    yaw: float | None = None  # v2: how the piece is turned (its own +y towards world (-sin, cos)); v1: not kept
 
     @property
     def bounds(self) -> np.ndarray:
@@ -157,6 +158,7 @@ class _Placer:
             0.5 * (lo + hi) for lo, hi in (opening_zone(room, o, 1.2, 0.0) for o in room.openings if o.kind == "door")
         ]
         self.window_zones = [(opening_zone(room, o, 0.5, 0.1), o.z0) for o in room.openings if o.kind == "window"]
+        self.min_open_share = MIN_OPEN_SHARE
 
     def count(self, name: str) -> int:
         return sum(p.name == name for p in self.placed)
@@ -171,20 +173,27 @@ class _Placer:
             if where is None:
                 continue
             yaw, offset = where
-            if not self._fits(_turned_bounds(local_bounds, yaw, offset)):
+            if not self._fits_at(local_bounds, yaw, offset):
                 continue
             parts = [p.moved(yaw, offset) for p in piece.parts]
             blocked = self.blocked.copy()
             add_footprints(blocked, self.raster, [p for p in parts if in_band(p)])
             if not self._walkable(blocked):
                 continue
-            group = len(self.placed)
             self.blocked = blocked
-            self.primitives.extend(with_group(p, group) for p in parts)
-            lo, hi = bounds_of(parts)
-            self.placed.append(PlacedPiece(piece.name, group, (tuple(lo.tolist()), tuple(hi.tolist()))))
+            self._accept(piece, parts, local_bounds, yaw, offset)
             return True
         return False
+
+    def _fits_at(self, local_bounds: np.ndarray, yaw: float, offset: np.ndarray) -> bool:
+        """Whether the piece with these local bounds fits, turned by `yaw` and moved by `offset`."""
+        return self._fits(_turned_bounds(local_bounds, yaw, offset))
+
+    def _accept(self, piece: Piece, parts: list[Primitive], local_bounds: np.ndarray, yaw: float, offset: np.ndarray) -> None:
+        group = len(self.placed)
+        self.primitives.extend(with_group(p, group) for p in parts)
+        lo, hi = bounds_of(parts)
+        self.placed.append(PlacedPiece(piece.name, group, (tuple(lo.tolist()), tuple(hi.tolist()))))
 
     def _candidate(self, piece: Piece, bounds: np.ndarray, rng: np.random.Generator) -> tuple[float, np.ndarray] | None:
         """A yaw (a multiple of 90 degrees) and an offset for the piece: back to a wall, or in the open."""
@@ -243,7 +252,7 @@ class _Placer:
             return False
         sizes = np.bincount(open_floor.ravel())[1:]
         largest = int(np.argmax(sizes)) + 1
-        if sizes.max() * self.raster.cell**2 < max(MIN_OPEN_SHARE * self.room.floor_area, MIN_OPEN_AREA):
+        if sizes.max() * self.raster.cell**2 < max(self.min_open_share * self.room.floor_area, MIN_OPEN_AREA):
             return False
         for point in self.door_points:
             i, j = np.round(self.raster.to_cells(point)).astype(int)

@@ -1,4 +1,5 @@
-"""Labelled solid primitives in the world frame (z up): yaw-oriented boxes and vertical cylinders.
+"""Labelled solid primitives in the world frame (z up): yaw-oriented boxes, vertical cylinders and
+yaw-oriented vertical elliptic cylinders (ovals).
 
 Every room surface and every piece of furniture is one of these, which makes exact
 voxelization (point-in-solid tests) and exact clearance (point-to-solid distances) cheap.
@@ -136,7 +137,104 @@ class Cylinder:
         return self.z_min, self.z_max
 
 
-Primitive = Union[Box, Cylinder]
+@dataclass(frozen=True)
+class Oval:
+    """A vertical elliptic cylinder (an oval table top): semi-axes `radii` along its own x and y,
+    turned by `yaw` about world z, from `z_min` to `z_max`."""
+
+    center_xy: tuple[float, float]
+    z_min: float
+    z_max: float
+    radii: tuple[float, float]
+    label: int
+    yaw: float = 0.0
+    group: int = -1
+
+    def to_local_xy(self, xy: np.ndarray) -> np.ndarray:
+        """World xy (N, 2) in the oval's own frame (centre at the origin)."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return (xy - np.asarray(self.center_xy)) @ np.array([[c, -s], [s, c]])
+
+    def bounds(self) -> np.ndarray:
+        # The extent of a turned ellipse along x is sqrt((a cos)^2 + (b sin)^2), exactly.
+        a, b = self.radii
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        half = np.array([math.hypot(a * c, b * s), math.hypot(a * s, b * c)])
+        xy = np.asarray(self.center_xy)
+        return np.array([[*(xy - half), self.z_min], [*(xy + half), self.z_max]])
+
+    def contains(self, points: np.ndarray, min_half: float = 0.0) -> np.ndarray:
+        # Widened as a cylinder is: both semi-axes at least a voxel's half diagonal.
+        a, b = (max(r, min_half * math.sqrt(2.0)) for r in self.radii)
+        z_mid, z_half = 0.5 * (self.z_min + self.z_max), max(0.5 * (self.z_max - self.z_min), min_half)
+        local = self.to_local_xy(points[:, :2])
+        return ((local[:, 0] / a) ** 2 + (local[:, 1] / b) ** 2 <= 1.0) & (np.abs(points[:, 2] - z_mid) <= z_half)
+
+    def contains_xy(self, xy: np.ndarray) -> np.ndarray:
+        local = self.to_local_xy(xy)
+        return (local[:, 0] / self.radii[0]) ** 2 + (local[:, 1] / self.radii[1]) ** 2 <= 1.0
+
+    def distance_xy(self, xy: np.ndarray) -> np.ndarray:
+        """Distance from each xy point (N, 2) to the filled ellipse (0 inside), to double precision."""
+        return ellipse_distance(np.abs(self.to_local_xy(np.atleast_2d(xy))), *self.radii)
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        d_radial = self.distance_xy(points[:, :2])
+        d_z = np.maximum(np.maximum(self.z_min - points[:, 2], points[:, 2] - self.z_max), 0.0)
+        return np.hypot(d_radial, d_z)
+
+    def to_mesh(self) -> trimesh.Trimesh:
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        transform = np.eye(4)
+        transform[:2, :2] = np.array([[c, -s], [s, c]]) @ np.diag(self.radii)  # stretch a unit cylinder, then turn it
+        transform[:3, 3] = (*self.center_xy, 0.5 * (self.z_min + self.z_max))
+        return trimesh.creation.cylinder(
+            radius=1.0, height=self.z_max - self.z_min, sections=OVAL_SECTIONS, transform=transform
+        )
+
+    def moved(self, rotation_yaw: float, offset: np.ndarray) -> "Oval":
+        c, s = math.cos(rotation_yaw), math.sin(rotation_yaw)
+        x, y = self.center_xy
+        return replace(
+            self,
+            center_xy=(float(c * x - s * y + offset[0]), float(s * x + c * y + offset[1])),
+            z_min=float(self.z_min + offset[2]),
+            z_max=float(self.z_max + offset[2]),
+            yaw=_wrap(self.yaw + rotation_yaw),
+        )
+
+    @property
+    def z_range(self) -> tuple[float, float]:
+        return self.z_min, self.z_max
+
+
+OVAL_SECTIONS = 32  # an oval's mesh is an inscribed polygon; it is bigger than a chair leg's
+_BISECTIONS = 64  # halve the bracket this often: below a double's resolution for room-sized ellipses
+
+
+def ellipse_distance(xy: np.ndarray, a: float, b: float) -> np.ndarray:
+    """Distance from points (N, 2) in the first quadrant of an axis-aligned ellipse's frame to the
+    filled ellipse with semi-axes a, b (0 inside).
+
+    Outside, the nearest point is a^2 x / (t + a^2), b^2 y / (t + b^2) for the one root t > 0 of
+    F(t) = (a x / (t + a^2))^2 + (b y / (t + b^2))^2 - 1, which falls monotonically and is <= 0
+    at t = max(a, b) * |xy|; bisection finds it to full precision (no Newton steps to diverge).
+    """
+    x, y = xy[:, 0], xy[:, 1]
+    outside = (x / a) ** 2 + (y / b) ** 2 > 1.0
+    x, y = x[outside], y[outside]
+    low, high = np.zeros(len(x)), max(a, b) * np.hypot(x, y)
+    for _ in range(_BISECTIONS):
+        t = 0.5 * (low + high)
+        positive = (a * x / (t + a * a)) ** 2 + (b * y / (t + b * b)) ** 2 > 1.0
+        low, high = np.where(positive, t, low), np.where(positive, high, t)
+    t = 0.5 * (low + high)
+    distance = np.zeros(len(xy))
+    distance[outside] = np.hypot(x - a * a * x / (t + a * a), y - b * b * y / (t + b * b))
+    return distance
+
+
+Primitive = Union[Box, Cylinder, Oval]
 
 
 def box_from_bounds(lo: tuple[float, float, float], hi: tuple[float, float, float], label: int) -> Box:

@@ -49,13 +49,14 @@ def record(
     progress: bool = True,
     voxel_size: float | None = None,
     every: int = 1,
+    generator: str = "v1",
 ) -> RecordingSummary:
-    """Render room `seed` along a trajectory of `frames` frames (None: a full scan) into `out_dir`;
-    with `every` > 1 only one frame in `every` is rendered (a skip-frame recording; files keep the
-    trajectory's frame numbers)."""
+    """Render room `seed` of `generator` (v1, v2) along a trajectory of `frames` frames (None: a
+    full scan) into `out_dir`; with `every` > 1 only one frame in `every` is rendered (a skip-frame
+    recording; files keep the trajectory's frame numbers)."""
     out_dir = Path(out_dir)
     voxel_size = voxel_size or MapConfig().voxel_size
-    sequence = simulated_sequence(seed, frames, every=every, noise=noise, width=width, height=height)
+    sequence = simulated_sequence(seed, frames, every=every, noise=noise, width=width, height=height, generator=generator)
     try:
         seconds = _write_frames(sequence, out_dir, progress)
     finally:

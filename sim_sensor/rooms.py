@@ -1,5 +1,5 @@
-"""Room shells from a seed: a rectangular or L-shaped footprint, solid floor, ceiling and walls,
-windows (recessed pane and frame) and doors (a recessed or protruding panel with a casing).
+"""Room shells from a seed: a rectangular, L- or (v2 only) U-shaped footprint, solid floor, ceiling
+and walls, windows (recessed pane and frame) and doors (a recessed or protruding panel with a casing).
 
 World frame: z up, floor surface at z = 0, the interior footprint's bounding box starts at (0, 0).
 """
@@ -12,9 +12,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from scfusion_ti import labels
+from sim_sensor.families import Family, pick
 from sim_sensor.primitives import Box, Primitive, box_from_bounds
 
 CORNER_MARGIN = 0.3  # openings keep this far (plus the wall thickness) from a wall's ends
+DOUBLE_DOOR = 1.1  # doors wider than this (v2 only) have two leaves, split by a stile
 
 
 @dataclass(frozen=True)
@@ -49,7 +51,7 @@ class Room:
 
     @property
     def shape(self) -> str:
-        return "rectangle" if len(self.polygon) == 4 else "L"
+        return {4: "rectangle", 6: "L"}.get(len(self.polygon), "U")
 
     def edge(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """Start vertex and unit direction of wall `index` (the interior is on its left)."""
@@ -161,8 +163,16 @@ def _footprint(rng: np.random.Generator) -> tuple[tuple[tuple[float, float], ...
     return tuple(polygon), tuple(rects)
 
 
-def _door_template(rng: np.random.Generator, room: Room) -> Opening:
-    width = float(rng.uniform(0.8, 1.0))
+def _door_template(
+    rng: np.random.Generator,
+    room: Room,
+    widths: tuple[float, float] = (0.8, 1.0),
+    heights: tuple[float, float] = (2.0, 2.15),
+    frames: tuple[float, float] = (0.05, 0.09),
+    headroom: float = 0.2,
+) -> Opening:
+    """A door not yet on a wall (the defaults are v1's ranges)."""
+    width = float(rng.uniform(*widths))
     recessed = rng.random() < 0.6
     return Opening(
         kind="door",
@@ -170,16 +180,26 @@ def _door_template(rng: np.random.Generator, room: Room) -> Opening:
         u0=0.0,
         u1=width,
         z0=0.0,
-        z1=float(min(rng.uniform(2.0, 2.15), room.height - 0.2)),
+        z1=float(min(rng.uniform(*heights), room.height - headroom)),
         depth=float(rng.uniform(0.02, 0.05) if recessed else -rng.uniform(0.01, 0.03)),
-        frame=float(rng.uniform(0.05, 0.09)),
+        frame=float(rng.uniform(*frames)),
     )
 
 
-def _window_template(rng: np.random.Generator, room: Room, narrow: bool = False) -> Opening:
-    width = float(rng.uniform(0.5, 0.9) if narrow else rng.uniform(0.6, 2.0))
-    sill = float(rng.uniform(0.6, 1.0))
-    top = float(min(sill + rng.uniform(0.8, 1.6), room.height - 0.2))
+def _window_template(
+    rng: np.random.Generator,
+    room: Room,
+    narrow: bool = False,
+    widths: tuple[float, float] = (0.6, 2.0),
+    sills: tuple[float, float] = (0.6, 1.0),
+    tall: tuple[float, float] = (0.8, 1.6),
+    headroom: float = 0.2,
+) -> Opening:
+    """A window not yet on a wall (the defaults are v1's ranges); the sill stays low enough to
+    leave a window at least 0.35 m tall under a low ceiling."""
+    width = float(rng.uniform(0.5, 0.9) if narrow else rng.uniform(*widths))
+    sill = float(min(rng.uniform(*sills), room.height - headroom - 0.35))
+    top = float(min(sill + rng.uniform(*tall), room.height - headroom))
     return Opening(
         kind="window",
         edge=-1,
@@ -212,6 +232,90 @@ def _try_add_opening(room: Room, openings: list[Opening], template: Opening, rng
 def _too_close(a: Opening, b: Opening) -> bool:
     gap = 0.3 + a.frame + b.frame
     return a.edge == b.edge and a.u0 < b.u1 + gap and b.u0 < a.u1 + gap
+
+
+# --- v2 shells (v1's above are left exactly as they were) -------------------------------------
+
+MIN_ARM = 2.0  # the arms of v2's L- and U-shaped rooms are at least this wide, to walk through
+
+
+def make_room_v2(rng: np.random.Generator, family: Family) -> Room:
+    """A random v2 shell in `family`'s style: a rectangular, L- or U-shaped footprint, a ceiling
+    2.2-3.5 m high, one to three doors (some double), windows of varied width and sill height."""
+    polygon, rects = _footprint_v2(rng, family)
+    room = Room(
+        polygon=polygon,
+        rects=rects,
+        height=float(rng.uniform(*family.height)),
+        wall_thickness=float(rng.uniform(0.08, 0.35)),
+        floor_thickness=float(rng.uniform(0.1, 0.3)),
+        ceiling_thickness=float(rng.uniform(0.1, 0.3)),
+        openings=(),
+    )
+    openings: list[Opening] = []
+    doors = 1 + int(rng.random() < 0.3) + int(room.floor_area > 40.0 and rng.random() < 0.4)
+    for _ in range(doors):
+        double = rng.random() < 0.2
+        door = _door_template(rng, room, (1.2, 1.6) if double else (0.7, 1.0), (1.95, 2.3), (0.04, 0.12), 0.15)
+        _try_add_opening(room, openings, door, rng)
+    for _ in range(int(rng.integers(family.windows[0], family.windows[1] + 1))):
+        window = _window_template(rng, room, False, family.window_width, family.sill, (0.35, 2.2), 0.15)
+        _try_add_opening(room, openings, window, rng)
+    # Every room gets a door and a window: narrow ones where the wide ones found no wall.
+    fallbacks = {
+        "door": lambda: _door_template(rng, room, widths=(0.7, 0.8)),
+        "window": lambda: _window_template(rng, room, narrow=True),
+    }
+    for kind, template in fallbacks.items():
+        for _ in range(50):
+            if any(o.kind == kind for o in openings):
+                break
+            _try_add_opening(room, openings, template(), rng)
+    return Room(**{**vars(room), "openings": tuple(openings)})
+
+
+def _footprint_v2(rng: np.random.Generator, family: Family) -> tuple[tuple[tuple[float, float], ...], tuple]:
+    """A rectangle, an L (one corner cut away) or a U (a notch cut into one side), turned and
+    mirrored at random; every arm at least MIN_ARM wide."""
+    shape = pick(rng, family.footprints)
+    lo, hi = family.side
+    if shape == "rectangle":
+        width, depth = (float(v) for v in rng.uniform(lo, hi, size=2))
+        polygon = [(0.0, 0.0), (width, 0.0), (width, depth), (0.0, depth)]
+        rects = [(0.0, 0.0, width, depth)]
+    elif shape == "L":
+        width, depth = (float(v) for v in rng.uniform(max(lo, MIN_ARM + 1.4), max(hi, MIN_ARM + 2.0), size=2))
+        keep_x, keep_y = (float(rng.uniform(MIN_ARM, side - 1.2)) for side in (width, depth))
+        polygon = [(0.0, 0.0), (width, 0.0), (width, keep_y), (keep_x, keep_y), (keep_x, depth), (0.0, depth)]
+        rects = [(0.0, 0.0, width, keep_y), (0.0, keep_y, keep_x, depth)]
+    else:  # U: the notch is cut into the top side, between two arms
+        width = float(rng.uniform(max(lo, 2 * MIN_ARM + 1.2), max(hi, 2 * MIN_ARM + 2.0)))
+        depth = float(rng.uniform(max(lo, MIN_ARM + 1.4), max(hi, MIN_ARM + 2.0)))
+        notch = float(rng.uniform(1.0, min(3.5, width - 2 * MIN_ARM)))
+        x0 = float(rng.uniform(MIN_ARM, width - MIN_ARM - notch))
+        x1, base = x0 + notch, float(rng.uniform(MIN_ARM, depth - 1.0))
+        polygon = [(0.0, 0.0), (width, 0.0), (width, depth), (x1, depth), (x1, base), (x0, base), (x0, depth), (0.0, depth)]
+        rects = [(0.0, 0.0, width, base), (0.0, base, x0, depth), (x1, base, width, depth)]
+    return _oriented(polygon, rects, width, depth, rng)
+
+
+def _oriented(polygon: list, rects: list, width: float, depth: float, rng: np.random.Generator) -> tuple[tuple, tuple]:
+    """The footprint mirrored in x and y and transposed at random (all eight turns and mirror
+    images of the rectangle it fills), the polygon kept counter-clockwise."""
+    flip_x, flip_y, swap = (bool(rng.random() < 0.5) for _ in range(3))
+
+    def moved(x: float, y: float) -> tuple[float, float]:
+        x, y = (width - x if flip_x else x), (depth - y if flip_y else y)
+        return (y, x) if swap else (x, y)
+
+    points = [moved(x, y) for x, y in polygon]
+    if flip_x ^ flip_y ^ swap:  # an odd number of mirrorings reverses the winding
+        points = points[::-1]
+    boxes = []
+    for x0, y0, x1, y1 in rects:
+        (ax, ay), (bx, by) = moved(x0, y0), moved(x1, y1)
+        boxes.append((min(ax, bx), min(ay, by), max(ax, bx), max(ay, by)))
+    return tuple(points), tuple(boxes)
 
 
 # --- solids ----------------------------------------------------------------------------------
@@ -294,15 +398,20 @@ def _window_solids(room: Room, o: Opening) -> list[Primitive]:
 
 
 def _door_solids(room: Room, o: Opening) -> list[Primitive]:
-    """A closed door: a panel filling the opening from `o.depth` to the wall's outer face, and a casing."""
+    """A closed door: a panel filling the opening from `o.depth` to the wall's outer face, and a
+    casing; a double door (wider than DOUBLE_DOOR, v2 only) also has a stile between its leaves."""
     e, t, f, wall = o.edge, room.wall_thickness, o.frame, labels.WALL
     casing = (-0.015, 0.0)
-    return [
+    parts = [
         _wall_box(room, e, (o.u0, o.u1), (o.depth, t), (0.0, o.z1), wall),
         _wall_box(room, e, (o.u0 - f, o.u0), casing, (0.0, o.z1 + f), wall),
         _wall_box(room, e, (o.u1, o.u1 + f), casing, (0.0, o.z1 + f), wall),
         _wall_box(room, e, (o.u0, o.u1), casing, (o.z1, o.z1 + f), wall),
     ]
+    if o.u1 - o.u0 > DOUBLE_DOOR:
+        mid = 0.5 * (o.u0 + o.u1)
+        parts.append(_wall_box(room, e, (mid - 0.02, mid + 0.02), (min(o.depth, 0.0) - 0.015, o.depth), (0.0, o.z1), wall))
+    return parts
 
 
 def opening_zone(room: Room, opening: Opening, depth: float, pad: float) -> tuple[np.ndarray, np.ndarray]:

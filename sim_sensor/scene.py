@@ -1,4 +1,9 @@
-"""A procedural room from a seed: the labelled solids, and their labelled triangle mesh."""
+"""A procedural room from a seed: the labelled solids, and their labelled triangle mesh.
+
+Two generators make rooms: "v1" (the default, frozen: the benchmark rooms and the shipped
+training data depend on it) and "v2" (more varied: U-shapes, many more kinds of furniture at any
+yaw, named families). The same seed and generator always give the same room.
+"""
 
 from __future__ import annotations
 
@@ -8,12 +13,20 @@ import numpy as np
 import trimesh
 
 from scfusion_ti import labels
+from sim_sensor.families import FAMILIES, FAMILY_NAMES
 from sim_sensor.placement import PlacedPiece, furnish
+from sim_sensor.placement_v2 import furnish_v2
 from sim_sensor.primitives import Primitive, bounds_of
-from sim_sensor.rooms import Room, make_room, shell_primitives
+from sim_sensor.rooms import Room, make_room, make_room_v2, shell_primitives
 
 # Independent random streams per stage, so that changing one stage leaves the others as they were.
-ROOM_STREAM, FURNITURE_STREAM, TRAJECTORY_STREAM, NOISE_STREAM = 1, 2, 3, 4
+ROOM_STREAM, FURNITURE_STREAM, TRAJECTORY_STREAM, NOISE_STREAM, FAMILY_STREAM = 1, 2, 3, 4, 5
+GENERATORS = ("v1", "v2")
+
+
+def stream(seed: int, stage: int, generator: str = "v1") -> np.random.Generator:
+    """The random stream of one stage of room `seed`; v2's streams are unrelated to v1's."""
+    return np.random.default_rng((seed, stage) if generator == "v1" else (seed, stage, GENERATORS.index(generator)))
 
 
 @dataclass(frozen=True)
@@ -23,6 +36,8 @@ class Scene:
     room_type: str
     primitives: tuple[Primitive, ...]  # the shell (group -1) then the furniture (group >= 0)
     pieces: tuple[PlacedPiece, ...]
+    generator: str = "v1"
+    family: str | None = None  # v2 rooms' family (sim_sensor.families); v1 rooms have none
 
     def bounds(self) -> np.ndarray:
         """World AABB [[min], [max]] of every solid."""
@@ -32,30 +47,63 @@ class Scene:
         return {p.label for p in self.primitives}
 
     def to_json(self) -> dict:
-        return {
+        """The room as JSON; v1 rooms exactly as before v2 existed (no generator: read it as v1),
+        v2 rooms add their generator, family and each piece's yaw."""
+        info = {
             "seed": self.seed,
             "room_type": self.room_type,
             "room": self.room.to_json(),
-            "pieces": [
-                {"name": p.name, "group": p.group, "bounds": np.round(p.bounds, 4).tolist()} for p in self.pieces
-            ],
+            "pieces": [_piece_json(p) for p in self.pieces],
             "labels": sorted(labels.NAMES[i] for i in self.labels_present()),
         }
+        if self.generator != "v1":
+            info.update(generator=self.generator, family=self.family)
+        return info
 
 
-def build_scene(seed: int) -> Scene:
-    """The room of `seed`: the same seed always gives the same room."""
+def _piece_json(piece: PlacedPiece) -> dict:
+    info = {"name": piece.name, "group": piece.group, "bounds": np.round(piece.bounds, 4).tolist()}
+    if piece.yaw is not None:
+        info["yaw"] = round(piece.yaw, 4)
+    return info
+
+
+def build_scene(seed: int, generator: str = "v1") -> Scene:
+    """The room of `seed` made by `generator` ("v1" or "v2"): the same seed and generator always
+    give the same room."""
     if seed < 0:
         raise ValueError(f"room seed must be >= 0 (got {seed})")
-    room = make_room(np.random.default_rng((seed, ROOM_STREAM)))
-    room_type, furniture, pieces = furnish(room, np.random.default_rng((seed, FURNITURE_STREAM)))
+    check_generator(generator)
+    if generator == "v1":
+        room = make_room(stream(seed, ROOM_STREAM))
+        room_type, furniture, pieces = furnish(room, stream(seed, FURNITURE_STREAM))
+        family = None
+    else:
+        family = family_of(seed)
+        room = make_room_v2(stream(seed, ROOM_STREAM, generator), FAMILIES[family])
+        room_type, furniture, pieces = furnish_v2(room, stream(seed, FURNITURE_STREAM, generator), FAMILIES[family])
     return Scene(
         seed=seed,
         room=room,
         room_type=room_type,
         primitives=tuple(shell_primitives(room)) + tuple(furniture),
         pieces=tuple(pieces),
+        generator=generator,
+        family=family,
     )
+
+
+def family_of(seed: int) -> str:
+    """The family of v2 room `seed`, without building the room (for splitting seeds by family)."""
+    if seed < 0:
+        raise ValueError(f"room seed must be >= 0 (got {seed})")
+    rng = stream(seed, FAMILY_STREAM, "v2")
+    return FAMILY_NAMES[int(rng.integers(len(FAMILY_NAMES)))]
+
+
+def check_generator(generator: str) -> None:
+    if generator not in GENERATORS:
+        raise ValueError(f"unknown room generator {generator!r} (choose from {', '.join(GENERATORS)})")
 
 
 @dataclass(frozen=True)

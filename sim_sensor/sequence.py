@@ -78,11 +78,12 @@ def simulated_sequence(
     width: int = 640,
     height: int = 480,
     camera: DepthCamera | None = None,
+    generator: str = "v1",
 ) -> SimulatedSequence:
-    """Room `seed`, a trajectory of `trajectory_frames` (None: a full scan, two rounds of the room),
-    ScanNet intrinsics scaled to width x height (or `camera`, reused across rooms), Kinect
-    noise if asked; renders nothing yet."""
-    scene = build_scene(seed)
+    """Room `seed` of `generator`, a trajectory of `trajectory_frames` (None: a full scan, two
+    rounds of the room), ScanNet intrinsics scaled to width x height (or `camera`, reused across
+    rooms), Kinect noise if asked; renders nothing yet."""
+    scene = build_scene(seed, generator)
     trajectory = plan_trajectory(scene, trajectory_frames)
     camera = camera or DepthCamera(scannet_intrinsics(width, height), width, height)
     return SimulatedSequence(scene, trajectory, camera, every=every, noise=KinectNoise() if noise else None)

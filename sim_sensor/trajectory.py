@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from scipy import ndimage
@@ -65,9 +66,14 @@ def default_frames(scene: Scene) -> int:
 
 def plan_trajectory(scene: Scene, frames: int | None = None) -> Trajectory:
     """`frames` poses at 30 Hz for the room (None: a full scan); the same scene and length give
-    the same poses, and a longer trajectory begins with the shorter one."""
+    the same poses, and a longer trajectory begins with the shorter one. v2 rooms get v2's more
+    varied scans (trajectory_v2.py); v1 rooms the walk this module plans."""
     if frames is not None and frames < 1:
         raise ValueError(f"a trajectory needs at least one frame (got {frames})")
+    if scene.generator != "v1":
+        from sim_sensor.trajectory_v2 import plan_trajectory_v2  # it builds on this module
+
+        return plan_trajectory_v2(scene, frames)
     rng = np.random.default_rng((scene.seed, TRAJECTORY_STREAM))
     loop = walk_loop(scene, float(rng.choice([0.6, 0.7, 0.8])))
     if rng.random() < 0.5:
@@ -95,24 +101,36 @@ def plan_trajectory(scene: Scene, frames: int | None = None) -> Trajectory:
 # --- the loop ------------------------------------------------------------------------------------
 
 
-def walk_loop(scene: Scene, preferred_clearance: float = 0.7) -> np.ndarray:
-    """(M, 2) closed loop (first point not repeated) about 5 cm apart through the free floor,
-    `preferred_clearance` from obstacles or, where the room is too tight for that, less."""
+def plan_field(scene: Scene) -> tuple[FloorRaster, np.ndarray]:
+    """The planning raster over the room and the clearance (m) from each of its cells to the obstacles."""
     raster = floor_raster(scene.room, PLAN_CELL, margin=0.3)
-    field = clearance(obstacle_mask(scene.room, raster, scene.primitives), raster)
+    return raster, clearance(obstacle_mask(scene.room, raster, scene.primitives), raster)
+
+
+def walk_loop(
+    scene: Scene,
+    preferred_clearance: float = 0.7,
+    keep: Callable[[np.ndarray], np.ndarray] | None = None,
+    coverage_wanted: float = LOOP_COVERAGE,
+) -> np.ndarray:
+    """(M, 2) closed loop (first point not repeated) about 5 cm apart through the free floor,
+    `preferred_clearance` from obstacles or, where the room is too tight for that, less; only
+    through the floor where `keep` (of (..., 2) points) holds, if given."""
+    raster, field = plan_field(scene)
     walkable = _largest(field >= LOOP_LEVELS[-1])
     if not walkable.any():
         raise RuntimeError(f"room {scene.seed}: no walkable floor")
     lower = [lv for lv in LOOP_LEVELS if lv < preferred_clearance]
     higher = [lv for lv in reversed(LOOP_LEVELS) if lv > preferred_clearance]
+    allowed = walkable if keep is None else walkable & keep(raster.centres())
     best: tuple[float, np.ndarray] | None = None
     for level in [preferred_clearance, *lower, *higher]:
         for rounding in LOOP_ROUNDING:
-            region, coverage = _loop_region(field, raster, walkable, level, rounding)
+            region, coverage = _loop_region(field, raster, walkable, level, rounding, allowed)
             if region is None:
                 continue
             loop = _loop_around(region, field, raster)
-            if loop is not None and coverage >= LOOP_COVERAGE:
+            if loop is not None and coverage >= coverage_wanted:
                 return loop
             if loop is not None and (best is None or coverage > best[0]):
                 best = (coverage, loop)
@@ -133,11 +151,11 @@ def _loop_around(region: np.ndarray, field: np.ndarray, raster: FloorRaster) -> 
 
 
 def _loop_region(
-    field: np.ndarray, raster: FloorRaster, walkable: np.ndarray, level: float, rounding: float
+    field: np.ndarray, raster: FloorRaster, walkable: np.ndarray, level: float, rounding: float, allowed: np.ndarray
 ) -> tuple[np.ndarray | None, float]:
-    """The free floor at least `level` from obstacles with its narrow spikes removed (an opening
-    by a disk of radius `rounding`), and the share of the walkable floor within reach of it."""
-    core = _largest(walkable & (field >= level))
+    """The `allowed` free floor at least `level` from obstacles with its narrow spikes removed (an
+    opening by a disk of radius `rounding`), and the share of the walkable floor within reach of it."""
+    core = _largest(allowed & (field >= level))
     if not core.any():
         return None, 0.0
     eroded = ndimage.distance_transform_edt(core) * raster.cell > rounding
@@ -194,17 +212,33 @@ class _LoopPath:
     def at(self, distance: np.ndarray) -> np.ndarray:
         return self._spline(np.mod(distance, self.perimeter))
 
+    def direction(self, distance: np.ndarray) -> np.ndarray:
+        """Unit tangents (N, 2) at the distances."""
+        tangent = self._spline(np.mod(distance, self.perimeter), 1)
+        return tangent / np.linalg.norm(tangent, axis=-1, keepdims=True)
+
 
 # --- where it looks, how fast it walks -----------------------------------------------------------
 
 
 def _yaw_along(path: _LoopPath, distance: np.ndarray, target: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Unwrapped yaw at each travelled distance: towards `target`, smoothed, plus side swings."""
-    # Whole steps per lap, so that the periodic residual below closes up exactly.
-    samples = int(math.ceil(path.perimeter / STEP))
-    lap, lap_step = np.linspace(0.0, path.perimeter, samples, endpoint=False, retstep=True)
+    lap, lap_step = _lap(path)
     towards = target - path.at(np.append(lap, path.perimeter))
-    raw = np.unwrap(np.arctan2(towards[:, 1], towards[:, 0]))
+    return _yaw_following(path, distance, np.unwrap(np.arctan2(towards[:, 1], towards[:, 0])), lap, lap_step, rng)
+
+
+def _lap(path: _LoopPath) -> tuple[np.ndarray, float]:
+    """Distances along one lap, and their spacing: whole steps per lap, so that periodic residuals close up exactly."""
+    samples = int(math.ceil(path.perimeter / STEP))
+    return np.linspace(0.0, path.perimeter, samples, endpoint=False, retstep=True)
+
+
+def _yaw_following(
+    path: _LoopPath, distance: np.ndarray, raw: np.ndarray, lap: np.ndarray, lap_step: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Unwrapped yaw at each travelled distance that follows `raw` (the unwrapped yaw wanted at the
+    lap's distances and once more at its end), smoothed, plus side swings."""
     # Back at the start the view has turned a whole number of times (once round a loop that encloses the target).
     turns = round((raw[-1] - raw[0]) / (2 * math.pi))
     raw = raw[:-1]
@@ -246,7 +280,12 @@ def _swings(distance: np.ndarray, budget: float, rng: np.random.Generator) -> np
 
 
 def _curvature(path: _LoopPath, distance: np.ndarray) -> np.ndarray:
-    velocity = np.gradient(path.at(distance), STEP, axis=0)
+    return _curvature_of(path.at(distance))
+
+
+def _curvature_of(xy: np.ndarray) -> np.ndarray:
+    """Curvature (1/m) of a path sampled every STEP metres."""
+    velocity = np.gradient(xy, STEP, axis=0)
     acceleration = np.gradient(velocity, STEP, axis=0)
     cross = np.abs(velocity[:, 0] * acceleration[:, 1] - velocity[:, 1] * acceleration[:, 0])
     return cross / np.maximum(np.linalg.norm(velocity, axis=1) ** 3, 1e-9)
@@ -272,20 +311,27 @@ def _speed_along(distance: np.ndarray, yaw: np.ndarray, curvature: np.ndarray, r
 
 def _poses(xy: np.ndarray, yaw: np.ndarray, times: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Camera-to-world poses (OpenCV axes) from positions, yaw, and slow height, pitch and roll changes."""
+    height = float(rng.uniform(1.33, 1.55)) + _wave(rng, times, float(rng.uniform(0.03, 0.12)), (12.0, 25.0))
+    pitch = float(rng.uniform(-0.38, -0.12)) + _wave(rng, times, float(rng.uniform(0.05, 0.15)), (8.0, 16.0))
+    roll = _wave(rng, times, float(rng.uniform(0.0, 0.04)), (5.0, 10.0))
+    return camera_poses(xy, height, yaw, pitch, roll)
 
-    def wave(amplitude: float, period_range: tuple[float, float]) -> np.ndarray:
-        period = float(rng.uniform(*period_range))
-        return amplitude * np.sin(2 * math.pi * times / period + rng.uniform(0, 2 * math.pi))
 
-    height = float(rng.uniform(1.33, 1.55)) + wave(float(rng.uniform(0.03, 0.12)), (12.0, 25.0))
-    pitch = float(rng.uniform(-0.38, -0.12)) + wave(float(rng.uniform(0.05, 0.15)), (8.0, 16.0))
-    roll = wave(float(rng.uniform(0.0, 0.04)), (5.0, 10.0))
+def _wave(rng: np.random.Generator, times: np.ndarray, amplitude: float, period_range: tuple[float, float]) -> np.ndarray:
+    """A sinusoid of `amplitude` over `times`, with a random period in `period_range` and a random phase."""
+    period = float(rng.uniform(*period_range))
+    return amplitude * np.sin(2 * math.pi * times / period + rng.uniform(0, 2 * math.pi))
+
+
+def camera_poses(xy: np.ndarray, height: np.ndarray, yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) camera-to-world poses (OpenCV axes) at positions (xy, height), looking along
+    `yaw` (about z, from x), `pitch` (up positive) and turned by `roll` about the optical axis."""
     forward = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], axis=1)
     level_right = np.stack([np.sin(yaw), -np.cos(yaw), np.zeros_like(yaw)], axis=1)
     level_down = np.cross(forward, level_right)
     right = np.cos(roll)[:, None] * level_right + np.sin(roll)[:, None] * level_down
     down = -np.sin(roll)[:, None] * level_right + np.cos(roll)[:, None] * level_down
-    poses = np.tile(np.eye(4), (len(times), 1, 1))
+    poses = np.tile(np.eye(4), (len(yaw), 1, 1))
     poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2] = right, down, forward
     poses[:, :2, 3], poses[:, 2, 3] = xy, height
     return poses

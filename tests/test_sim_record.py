@@ -17,7 +17,7 @@ from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.scannet import ScanNetReader
 from sim_sensor import cache, record
 from sim_sensor.camera import scannet_intrinsics
-from sim_sensor.scene import build_scene
+from sim_sensor.scene import build_scene, family_of
 from sim_sensor.trajectory import plan_trajectory
 from sim_sensor.voxelize import voxelize_room
 
@@ -87,6 +87,37 @@ def test_cache_renders_once_and_atomically(tmp_path: Path, monkeypatch: pytest.M
         cache.recording_for(-1)
 
 
+def test_cache_keys_keep_v1_names_and_tell_v2_rooms_apart(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The names v1 recordings had before v2 existed: caches made then stay valid.
+    assert cache.recording_key(3, 20, False, 160, 120) == "v1_room3_20f_clean_160x120"
+    assert cache.recording_key(3, None, True, 640, 480, 200, "v1") == "v1_room3_full_every200_noisy_640x480"
+    assert cache.recording_key(3, 20, False, 160, 120, generator="v2") == "v1_v2rooms_room3_20f_clean_160x120"
+    monkeypatch.setenv("SCFUSION_CACHE", str(tmp_path))
+    generators: list[str] = []
+
+    def fake_record(seed: int, out: Path, **options) -> None:
+        generators.append(options["generator"])
+        (Path(out) / "room.json").write_text("{}")
+
+    monkeypatch.setattr(cache, "record", fake_record)
+    v1, v2 = (cache.recording_for(3, 20, noise=False, width=WIDTH, height=HEIGHT, generator=g) for g in ("v1", "v2"))
+    assert v1 != v2 and generators == ["v1", "v2"]
+    with pytest.raises(UserError, match="generator"):
+        cache.recording_for(3, 20, generator="v3")
+
+
+def test_a_v2_recording_names_its_generator_and_family(tmp_path: Path) -> None:
+    record.record(2, tmp_path, frames=3, noise=False, width=WIDTH, height=HEIGHT, progress=False, generator="v2")
+    room = json.loads((tmp_path / "room.json").read_text())
+    assert room["generator"] == "v2" and room["family"] == family_of(2) and room["frames"] == 3
+    with np.load(tmp_path / "gt_voxels.npz") as saved:
+        np.testing.assert_array_equal(saved["label"], voxelize_room(build_scene(2, "v2"), 0.05)[0])
+    poses = plan_trajectory(build_scene(2, "v2"), 3).poses
+    frames = list(ScanNetReader(tmp_path))
+    assert [f.index for f in frames] == [0, 1, 2]
+    np.testing.assert_allclose(frames[2].pose, poses[2], atol=1e-8)
+
+
 def test_sim_command_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
     from runners.cli import app
 
@@ -95,6 +126,9 @@ def test_sim_command_refuses_bad_input_in_one_line(tmp_path: Path) -> None:
     assert isinstance(result.exception, UserError) and "SEED" in str(result.exception)
     result = runner.invoke(app, ["sim", "1", "--out", str(tmp_path / "x"), "--frames", "0"])
     assert isinstance(result.exception, UserError) and "--frames" in str(result.exception)
+    result = runner.invoke(app, ["sim", "1", "--out", str(tmp_path / "x"), "--generator", "v3"])
+    assert isinstance(result.exception, UserError) and "--generator" in str(result.exception)
+    assert not (tmp_path / "x").exists()
     taken = tmp_path / "taken"
     (taken / "depth").mkdir(parents=True)
     result = runner.invoke(app, ["sim", "1", "--out", str(taken)])

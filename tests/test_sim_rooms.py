@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import collections
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,8 +14,14 @@ from sim_sensor import furniture as fu
 from sim_sensor.freespace import clearance, floor_raster, obstacle_mask
 from sim_sensor.primitives import Box, Cylinder
 from sim_sensor.scene import Scene, build_scene, scene_mesh
+from sim_sensor.trajectory import plan_trajectory
+from sim_sensor.voxelize import voxelize_room
 
 SEEDS = range(40)
+# v1's rooms as the code made them before v2 was added (benchmark rooms and shipped training data
+# depend on them): for every seed here a checksum of the solids' bounds, for a few every solid's
+# bounds, label, group and kind, the pieces, and every 10th pose of a 300-frame trajectory.
+V1_ROOMS = Path(__file__).parent / "data" / "v1_rooms.npz"
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +81,28 @@ def test_rooms_leave_an_open_walkable_area(scenes: list[Scene]) -> None:
         open_area = (field >= 0.5).sum() * 0.05**2
         assert open_area >= min(3.0, 0.3 * scene.room.floor_area), scene.seed
         assert open_area <= 0.85 * scene.room.floor_area  # furnished, not empty
+
+
+def test_v1_rooms_are_unchanged(scenes: list[Scene]) -> None:
+    with np.load(V1_ROOMS) as recorded:
+        expected = {key: recorded[key] for key in recorded.files}
+    weights = np.arange(1, 7).reshape(2, 3)
+    for scene in scenes:
+        bounds = np.array([p.bounds() for p in scene.primitives])
+        count, checksum = expected["checksums"][scene.seed]
+        assert len(scene.primitives) == count and float((bounds * weights).sum()) == pytest.approx(checksum, rel=1e-12, abs=1e-9)
+        if f"bounds_{scene.seed}" not in expected:
+            continue
+        np.testing.assert_allclose(bounds, expected[f"bounds_{scene.seed}"], rtol=0, atol=1e-9)
+        assert [p.label for p in scene.primitives] == expected[f"labels_{scene.seed}"].tolist()
+        assert [p.group for p in scene.primitives] == expected[f"groups_{scene.seed}"].tolist()
+        assert [type(p).__name__ for p in scene.primitives] == expected[f"kinds_{scene.seed}"].tolist()
+        assert [p.name for p in scene.pieces] + [scene.room_type] == expected[f"pieces_{scene.seed}"].tolist()
+        poses = plan_trajectory(scene, 300).poses[::10]
+        np.testing.assert_allclose(poses, expected[f"poses_{scene.seed}"], rtol=0, atol=1e-9)
+        assert scene.generator == "v1" and scene.family is None and "generator" not in scene.to_json()
+    grid, _ = voxelize_room(scenes[2], 0.05)
+    np.testing.assert_array_equal(np.bincount(grid.ravel(), minlength=labels.NUM_CLASSES), expected["voxel_counts_2"])
 
 
 def test_same_seed_same_room_and_different_seeds_differ() -> None:

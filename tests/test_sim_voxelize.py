@@ -9,7 +9,7 @@ import pytest
 
 from scfusion_ti import labels
 from scfusion_ti.geometry import world_to_map_for_up
-from sim_sensor.primitives import Box, Cylinder
+from sim_sensor.primitives import Box, Cylinder, Oval
 from sim_sensor.scene import build_scene
 from sim_sensor.voxelize import room_grid, voxelize, voxelize_room
 
@@ -78,6 +78,71 @@ def test_yawed_box_and_cylinder_volumes() -> None:
     cylinder_volume = (grid == labels.OBJECTS).sum() * VOXEL**3
     assert box_volume == pytest.approx(1.2 * 0.5 * 0.8, rel=0.08)
     assert math.pi * (0.35 - VOXEL) ** 2 * 0.85 <= cylinder_volume <= math.pi * (0.35 + VOXEL) ** 2 * 0.95
+
+
+def _ellipse_perimeter(a: float, b: float) -> float:
+    """Ramanujan's second approximation (relative error below 1e-9 for these ratios)."""
+    h = ((a - b) / (a + b)) ** 2
+    return math.pi * (a + b) * (1 + 3 * h / (10 + math.sqrt(4 - 3 * h)))
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.4, math.radians(90), 2.5])
+def test_oval_fills_its_analytic_volume(yaw: float) -> None:
+    """Voxel centres inside the oval: their cells cover it shrunk by a cell's half diagonal and lie
+    within it grown by as much (Steiner: area of an ellipse grown by r = area + perimeter r + pi r^2)."""
+    a, b, z0, z1 = 0.7, 0.35, 0.1, 0.8
+    oval = Oval(center_xy=(0.31, -0.22), z_min=z0, z_max=z1, radii=(a, b), label=labels.TABLE, yaw=yaw)
+    grid = voxelize([oval], np.array([-1.0, -1.0, 0.0]), (40, 40, 20), VOXEL)
+    volume = (grid == labels.TABLE).sum() * VOXEL**3
+    r, area, perimeter = VOXEL * math.sqrt(0.5), math.pi * a * b, _ellipse_perimeter(a, b)
+    assert (area - perimeter * r) * (z1 - z0 - VOXEL) <= volume <= (area + perimeter * r + math.pi * r * r) * (z1 - z0 + VOXEL)
+    assert volume == pytest.approx(area * (z1 - z0), rel=0.05)
+
+
+def test_turned_solids_voxelize_exactly() -> None:
+    """Every voxel whose centre lies in a yawed box, a cylinder or a yawed oval gets its label and
+    no other does: the bounding boxes that limit the search never cut a solid short."""
+    rng = np.random.default_rng(3)
+    origin, shape = np.array([-1.2, -1.1, -0.05]), (48, 44, 24)
+    axes = [origin[k] + (np.arange(shape[k]) + 0.5) * VOXEL for k in range(3)]
+    centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    for _ in range(6):
+        centre = rng.uniform(-0.3, 0.3, size=2)
+        solids = [
+            Box(center=(*centre, 0.5), half_size=tuple(rng.uniform(0.02, 0.6, size=3)), label=labels.BED, yaw=float(rng.uniform(-3, 3))),
+            Cylinder(center_xy=tuple(centre), z_min=0.1, z_max=0.9, radius=float(rng.uniform(0.01, 0.5)), label=labels.CHAIR),
+            Oval(center_xy=tuple(centre), z_min=0.2, z_max=0.7, radii=tuple(rng.uniform(0.02, 0.7, size=2)),
+                 label=labels.TABLE, yaw=float(rng.uniform(-3, 3))),
+        ]
+        for solid in solids:
+            grid = voxelize([solid], origin, shape, VOXEL)
+            expected = solid.contains(centres, min_half=0.5 * VOXEL).reshape(shape)
+            np.testing.assert_array_equal(grid == solid.label, expected)
+            assert expected.any()
+
+
+def test_oval_distance_bounds_and_mesh() -> None:
+    oval = Oval(center_xy=(1.0, 2.0), z_min=0.2, z_max=0.9, radii=(0.8, 0.35), label=labels.TABLE, yaw=0.7)
+    angles = np.linspace(0, 2 * math.pi, 200_001)
+    c, s = math.cos(0.7), math.sin(0.7)
+    local = np.stack([0.8 * np.cos(angles), 0.35 * np.sin(angles)], axis=1)
+    outline = local @ np.array([[c, s], [-s, c]]) + np.array([1.0, 2.0])
+    points = np.random.default_rng(1).uniform([-0.5, 0.5], [2.5, 3.5], size=(500, 2))
+    nearest = np.min(np.linalg.norm(points[:, None] - outline[None, ::50], axis=2), axis=1)
+    inside = oval.contains_xy(points)
+    assert inside.any() and (~inside).any()
+    np.testing.assert_allclose(oval.distance_xy(points)[~inside], nearest[~inside], atol=2e-4)
+    assert np.all(oval.distance_xy(points)[inside] == 0.0)
+    above = np.c_[points, np.full(len(points), 1.2)]
+    np.testing.assert_allclose(oval.distance(above), np.hypot(oval.distance_xy(points), 0.3))
+    bounds = oval.bounds()
+    np.testing.assert_allclose(bounds[:, :2], [outline.min(axis=0), outline.max(axis=0)], atol=1e-9)  # tight
+    mesh = oval.to_mesh()
+    assert np.all(mesh.vertices >= bounds[0] - 1e-9) and np.all(mesh.vertices <= bounds[1] + 1e-9)
+    assert mesh.volume == pytest.approx(math.pi * 0.8 * 0.35 * 0.7, rel=0.01)
+    moved = oval.moved(math.pi / 2, np.array([1.0, 0.0, 0.5]))
+    assert moved.center_xy == pytest.approx((-1.0, 1.0)) and moved.yaw == pytest.approx(0.7 + math.pi / 2)
+    assert moved.z_range == pytest.approx((0.7, 1.4))
 
 
 def test_overlap_priority_does_not_depend_on_order() -> None:
