@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.table import Table
 
 from runners.options import ConfigFile, Every, SetOverrides, UpAxis, reader_options, resolve_config
-from runners.run_cmd import BackendFlags, CheckpointOption, NoCRF
+from runners.run_cmd import BackendFlags, CheckpointOption, CRFSwitch
 from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.registry import open_source
 
@@ -40,7 +40,7 @@ def profile(
     rate: float = typer.Option(30.0, "--rate", min=1.0, help="Sensor rate in Hz."),
     every: int = Every,
     up: Optional[str] = UpAxis,
-    no_crf: bool = NoCRF,
+    crf: Optional[bool] = CRFSwitch,
     checkpoint: Optional[Path] = CheckpointOption,
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
@@ -60,7 +60,7 @@ def profile(
     voxels = list(voxel or DEFAULT_VOXELS)
     if any(v <= 0 for v in voxels):
         raise UserError("--voxel: voxel sizes must be > 0")
-    config = resolve_config(config_file, overrides, *BackendFlags(no_crf=no_crf, checkpoint=checkpoint).overrides(),
+    config = resolve_config(config_file, overrides, *BackendFlags(crf=crf, checkpoint=checkpoint).overrides(),
                             "pipeline.completion=true", "pipeline.sync_completion=false")
     reader = open_source(source, reader_options(up, every, frames, None, None))
     if reader.first_valid_pose() is None:

@@ -54,7 +54,7 @@ class BackendFlags:
     """The back-end flags of `scfusion run` (and `scfusion profile`)."""
 
     no_completion: bool = False
-    no_crf: bool = False
+    crf: Optional[bool] = None  # None: the config's crf.enabled
     sync_completion: bool = False
     fusion: Optional[Fusion] = None
     covering: Optional[Covering] = None
@@ -62,7 +62,7 @@ class BackendFlags:
 
     def overrides(self) -> list[str]:
         more = ["pipeline.completion=false"] if self.no_completion else []
-        more += ["crf.enabled=false"] if self.no_crf else []
+        more += [f"crf.enabled={str(self.crf).lower()}"] if self.crf is not None else []
         more += ["pipeline.sync_completion=true"] if self.sync_completion else []
         more += [f"fusion.mode={self.fusion.value}"] if self.fusion is not None else []
         more += [f"submap.covering={self.covering.value}"] if self.covering is not None else []
@@ -101,7 +101,10 @@ SimFrames = typer.Option(
     "or 'full' for a whole scan of the room; rendered once into the cache."
 )
 NoCompletion = typer.Option(False, "--no-completion", help="Mapping only: no semantic completion.")
-NoCRF = typer.Option(False, "--no-crf", help="Skip the CRF regularisation of completed sub-maps.")
+CRFSwitch = typer.Option(
+    None, "--crf/--no-crf", help="Regularise completed sub-maps with the dense CRF, or not (default: crf.enabled, off: "
+    "on 30 Hz streams it lowers the mean IoU, see docs/RESULTS.md; it helps on sparse, skip-frame input)."
+)
 SyncCompletion = typer.Option(
     False, "--sync-completion", help="Complete every due sub-map before the next frame: deterministic, "
     "not real time (tests and benchmark tables)."
@@ -121,7 +124,7 @@ def run(
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the run outputs already in --out."),
     no_completion: bool = NoCompletion,
-    no_crf: bool = NoCRF,
+    crf: Optional[bool] = CRFSwitch,
     sync_completion: bool = SyncCompletion,
     fusion: Optional[Fusion] = FusionOption,
     covering: Optional[Covering] = CoveringOption,
@@ -164,7 +167,7 @@ def run(
     from scfusion_ti.run.report import mode_text, rate_text
     from scfusion_ti.run.run_pipeline import RunPipeline
 
-    backend = BackendFlags(no_completion, no_crf, sync_completion, fusion, covering, checkpoint)
+    backend = BackendFlags(no_completion, crf, sync_completion, fusion, covering, checkpoint)
     config = resolve_config(config_file, overrides, *_flag_overrides(backend, arch, threads))
     length = parse_sim_frames(sim_frames, source)
     reader = open_source(source, reader_options(up, every, frames, intrinsics, trajectory), frames=length)

@@ -126,12 +126,16 @@ class FusionConfig(_Section):
 class CRFConfig(_Section):
     """Dense CRF regularisation (paper section 3.2.4; unary and write-back: crf.py's docstring).
 
-    The defaults were chosen on validation rooms 900..939 (docs/RESULTS.md, "CRF selection"): the
-    network's softmax and the map's confidence per completion in the unary, unlabelled occupied voxels
-    as nodes, kernel weight 0.1, the bounded write-back. DESIGN.md section 5's CRF is
+    Off by default: on validation rooms it helps on skip-frame input but costs accuracy on 30 Hz
+    streams, whatever we tried (docs/RESULTS.md, "CRF selection"). Its defaults, for when it is on,
+    were chosen on skip-frame validation rooms 900..939: the network's softmax and the map's
+    confidence per completion in the unary, unlabelled occupied voxels as nodes, kernel weight 0.1,
+    the bounded write-back. DESIGN.md section 5's CRF is
     `confidence_unit: null, network_weight: 0, unlabelled_nodes: false, write_back: scale, weight: 3`."""
 
-    enabled: bool = True
+    enabled: bool = Field(
+        False, description="off by default: on 30 Hz streams no setting tried beat the map without it (docs/RESULTS.md)"
+    )
     p_min: float = Field(0.1, gt=0, lt=1)
     unary_max: float = Field(0.999, gt=0, lt=1)
     sigma: float = Field(2.0, gt=0, description="Gaussian kernel, voxels")
@@ -150,6 +154,11 @@ class CRFConfig(_Section):
     )
     unlabelled_nodes: bool = Field(
         True, description="occupied voxels without a label are CRF nodes too, with a uniform map unary"
+    )
+    unlabelled_max_empty: float = Field(
+        1.0, gt=0, le=1,
+        description="with unlabelled_nodes and the network's softmax: only unlabelled voxels whose softmax of empty "
+        "is below this are nodes; 1: all",
     )
     write_back: Literal["scale", "bounded"] = Field(
         "bounded",

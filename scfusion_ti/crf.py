@@ -1,7 +1,9 @@
 """Dense CRF regularisation of one sub-map's labels (DESIGN.md section 5; paper section 3.2.4).
 
 Nodes are the voxels the caller marks occupied whose label is not 0 (empty is not a CRF label) and,
-with `config.unlabelled_nodes`, also the occupied voxels without a label. Each node i takes one of
+with `config.unlabelled_nodes`, also the occupied voxels without a label (where the network's
+softmax is at hand, only those it calls empty with probability below `unlabelled_max_empty`: an
+occupied voxel the network is sure is empty is more often depth noise than a missed surface). Each node i takes one of
 the L = 11 semantic labels l = 1..11. The energy minimised is the fully connected Potts CRF of
 Kraehenbuehl and Koltun (2011) with one Gaussian kernel on voxel coordinates:
 
@@ -212,11 +214,11 @@ def regularize(
         assert network_softmax.shape == (NUM_SEMANTIC + 1, *labels.shape), (
             f"network_softmax must be (12, X, Y, Z) = {(NUM_SEMANTIC + 1, *labels.shape)}"
         )
-    nodes = node_mask if config.unlabelled_nodes else node_mask & (labels != 0)
+    nodes = _nodes(labels, node_mask, config, network_softmax)
     new_labels = labels.copy()
     new_weight = label_weight.copy()
     marginals_out = np.zeros(labels.shape + (NUM_SEMANTIC,), np.float32) if return_marginals else None
-    if not (nodes & (labels != 0)).any() and not use_network:
+    if not nodes.any() or (not (nodes & (labels != 0)).any() and not use_network):
         # No node carries any evidence: nothing can be regularised (unlabelled nodes stay so).
         return CRFResult(new_labels, new_weight, nodes & (labels != 0), marginals_out)
 
@@ -251,6 +253,19 @@ def regularize(
     if marginals_out is not None:
         marginals_out[crop][crop_nodes] = label_marginals
     return CRFResult(new_labels, new_weight, nodes, marginals_out)
+
+
+def _nodes(labels: np.ndarray, node_mask: np.ndarray, config: CRFConfig, network_softmax: np.ndarray | None) -> np.ndarray:
+    """The labelled occupied voxels and, with config.unlabelled_nodes, the unlabelled occupied ones
+    whose network probability of empty is below config.unlabelled_max_empty (all of them where no
+    softmax is at hand)."""
+    labelled = node_mask & (labels != 0)
+    if not config.unlabelled_nodes:
+        return labelled
+    unlabelled = node_mask & (labels == 0)
+    if network_softmax is not None and config.unlabelled_max_empty < 1.0:
+        unlabelled &= network_softmax[0] < config.unlabelled_max_empty
+    return labelled | unlabelled
 
 
 def _write_back_rule(

@@ -31,7 +31,8 @@ def test_every_method_runs_on_the_same_frames_with_sync_completion(tmp_path: Pat
         assert frames == ("full", "200")
     flags = {job.method.key: job.run_arguments(tmp_path, None) for job in jobs if job.seed == 3}
     assert "--no-completion" in flags["mapping"] and "naive" in flags["naive"] and "--no-crf" in flags["ours_no_crf"]
-    assert "grid" in flags["ours_grid"] and not {"--no-crf", "--no-completion"} & set(flags["ours"])
+    assert "grid" in flags["ours_grid"] and "--crf" in flags["ours"] and "--crf" in flags["ours_grid"]
+    assert not {"--no-crf", "--no-completion"} & set(flags["ours"])
     assert len({job.folder(tmp_path) for job in jobs}) == len(jobs)
     # A sensitivity setting reaches every method's run alike.
     for job in jobs:

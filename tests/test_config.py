@@ -22,6 +22,7 @@ def test_defaults_match_design_constants() -> None:
     # The CRF's unary, kernel weight and write-back were chosen on validation rooms (docs/RESULTS.md).
     assert (config.crf.weight, config.crf.network_weight, config.crf.confidence_unit) == (0.1, 1.0, 1.0)
     assert config.crf.unlabelled_nodes and config.crf.write_back == "bounded"
+    assert not config.crf.enabled  # no setting beat the map without it on 30 Hz streams
     assert config.submap_metres == pytest.approx(3.2)
     assert config.map.grid_blocks == (64, 16, 64)
 

@@ -324,3 +324,19 @@ def test_relabel_margin_keeps_labels_without_a_clear_majority(rng):
     clear = q.max(axis=1) - own >= 0.5
     np.testing.assert_array_equal(strict.labels[labelled] != labels[labelled], clear)
     assert 0 < clear.sum() < (loose.labels[labelled] != labels[labelled]).sum()
+
+
+def test_unlabelled_voxels_the_network_is_sure_are_empty_are_no_nodes():
+    labels, weight, nodes = uniform_region_with_one_odd_voxel(odd_weight=0.0)
+    labels[4, 4, 4] = labels[2, 2, 2] = 0
+    softmax = np.full((NUM_SEMANTIC + 1, *labels.shape), 0.01, np.float32)
+    softmax[3] = 0.89  # label 3 where labelled
+    softmax[:, 4, 4, 4], softmax[0, 4, 4, 4], softmax[3, 4, 4, 4] = 0.005, 0.9, 0.045  # sure it is empty
+    softmax[:, 2, 2, 2], softmax[0, 2, 2, 2], softmax[3, 2, 2, 2] = 0.02, 0.6, 0.2  # unsure
+    config = CRFConfig(unlabelled_nodes=True, unlabelled_max_empty=0.7)
+    result = regularize(labels, weight, nodes, config, W_MAX, network_softmax=softmax)
+    assert not result.nodes[4, 4, 4] and result.labels[4, 4, 4] == 0 and result.weight[4, 4, 4] == 0
+    assert result.nodes[2, 2, 2] and result.labels[2, 2, 2] == 3
+    everything = regularize(labels, weight, nodes, config.model_copy(update={"unlabelled_max_empty": 1.0}), W_MAX,
+                            network_softmax=softmax)
+    assert everything.labels[4, 4, 4] == 3

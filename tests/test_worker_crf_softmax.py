@@ -60,7 +60,7 @@ def run_jobs(config: CRFConfig, completer, crf_ticket_number: int) -> tuple[Netw
     return network_done, crf_done
 
 
-CONFIG = CRFConfig(network_weight=1.0, confidence_unit=1.0, weight=0.1)
+CONFIG = CRFConfig(enabled=True, network_weight=1.0, confidence_unit=1.0, weight=0.1)
 
 
 def test_the_crf_of_the_box_just_completed_uses_its_softmax():
@@ -87,5 +87,5 @@ def test_another_boxs_crf_never_gets_that_softmax():
 @pytest.mark.parametrize("network_weight", [0.0, 1.0])
 def test_the_softmax_is_asked_for_only_when_the_crf_uses_it(network_weight):
     completer = SoftmaxCompleter()
-    run_jobs(CRFConfig(network_weight=network_weight), completer, crf_ticket_number=0)
+    run_jobs(CRFConfig(enabled=True, network_weight=network_weight), completer, crf_ticket_number=0)
     assert completer.asked_for_softmax == [network_weight > 0]

@@ -1,7 +1,7 @@
 """The completion worker: a thread that runs the network and the CRF with torch, never Taichi.
 
 Jobs come in through one FIFO queue and outcomes go out through another, in the same order. When the
-CRF's unary uses the network (crf.network_weight > 0), the worker keeps the softmax of the box it
+CRF uses the network's softmax (crf.network_weight > 0, or crf.unlabelled_max_empty < 1), the worker keeps the softmax of the box it
 completed last, for that box's CRF job, which the owner submits right after fusing it (before the
 next network job); it never leaves the worker thread. Any
 exception of a job (a broken checkpoint, a fake completer in a test, a prediction of the wrong
@@ -68,7 +68,9 @@ class CompletionWorker:
         self._outcomes: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._serve, name="completion-worker", daemon=True)
         # The softmax of the box completed last, (ticket number, (12, S, S, S)), for its CRF job.
-        self._wants_softmax = crf_config.enabled and crf_config.network_weight > 0 and _takes_softmax(completer)
+        uses_softmax = crf_config.network_weight > 0 or (
+            crf_config.unlabelled_nodes and crf_config.unlabelled_max_empty < 1.0)
+        self._wants_softmax = crf_config.enabled and uses_softmax and _takes_softmax(completer)
         self._last_softmax: tuple[int, np.ndarray] | None = None
 
     def start(self) -> None:

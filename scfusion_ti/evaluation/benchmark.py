@@ -2,10 +2,12 @@
 
 Every method runs with `--sync-completion` on exactly the same frames of a room:
 (a) mapping only, (b) naive fusion of single predictions (the paper's "ForkNet+Fusion"),
-(c) ours without CRF, (d) ours, (e) ours with the grid covering. Two protocols: skip-frame input
-(one frame in 200 of a full-length scan, as the paper's scene evaluation) and the full 30 Hz stream;
-a third, "live", replays the stream at 30 Hz with asynchronous completion, which is what a user gets
-(one run at a time, since runs in parallel would take each other's CPU).
+(c) ours without CRF (the default since the CRF selection), (d) ours with the CRF, (e) ours with
+the CRF and the grid covering; the CRF is switched explicitly, so a method means the same whatever
+crf.enabled's default. Two protocols: skip-frame input (one frame in 200 of a full-length scan, as
+the paper's scene evaluation) and the full 30 Hz stream; a third, "live", replays the stream at
+30 Hz with asynchronous completion, which is what a user gets (one run at a time, since runs in
+parallel would take each other's CPU).
 Scores over many rooms come from confusion matrices summed over the rooms (SSCNet's convention).
 """
 
@@ -33,9 +35,9 @@ class Method:
 METHODS: tuple[Method, ...] = (
     Method("mapping", "Mapping only", ("--no-completion",)),
     Method("naive", "Naive fusion (ForkNet+Fusion)", ("--fusion", "naive")),
-    Method("ours_no_crf", "Ours w/o CRF", ("--no-crf",)),
-    Method("ours", "Ours", ()),
-    Method("ours_grid", "Ours, grid covering", ("--covering", "grid")),
+    Method("ours_no_crf", "Ours w/o CRF (default)", ("--no-crf",)),
+    Method("ours", "Ours, CRF", ("--crf",)),
+    Method("ours_grid", "Ours, CRF, grid covering", ("--crf", "--covering", "grid")),
 )
 METHODS_BY_KEY = {method.key: method for method in METHODS}
 
