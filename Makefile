@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[dev]"
 	touch $(STAMP)
 
-# sim:0 at the sensor rate with completion and CRF on (the first time also renders the room, ~1 min).
+# sim:0 at the sensor rate with completion on (the first time also renders the room, ~1 min).
 demo: $(STAMP)
 	$(BIN)/scfusion run sim:0 --rate 30 --overwrite --out runs/demo
 

@@ -42,7 +42,8 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def config() -> Config:
-    return load_config(overrides=["pipeline.sync_completion=true", PIPELINE_MAP])
+    # The whole system, the CRF included (off by default).
+    return load_config(overrides=["pipeline.sync_completion=true", "crf.enabled=true", PIPELINE_MAP])
 
 
 @pytest.fixture(scope="module")

@@ -41,7 +41,7 @@ def room_sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_a_completed_run_writes_every_output_and_times_every_stage(room_sequence: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    done = scfusion_process("run", str(room_sequence), "--sync-completion", "--out", str(out), "--no-progress")
+    done = scfusion_process("run", str(room_sequence), "--sync-completion", "--crf", "--out", str(out), "--no-progress")
     assert done.returncode == 0, done.stderr
     assert "Semantic scene completion" in done.stdout and "sub-maps completed" in done.stdout
     assert "views.png" in done.stdout and "latency.png" in done.stdout

@@ -76,4 +76,5 @@ def test_timings_list_every_stage_with_zeros_for_those_that_are_off() -> None:
     rows = runtime_rows(timings, stages_off(mapping_only))
     assert [row[0] for row in rows][-1] == PER_FRAME_TITLE
     assert rows[1][1:] == ["5.000", "1.000", "5.900", "2"] and rows[5][1] == "off"
-    assert stages_off(Config()) == set() and stages_off(replace(Config(), crf={"enabled": False})) == {"crf"}
+    assert stages_off(replace(Config(), crf={"enabled": True})) == set()
+    assert stages_off(Config()) == {"crf"}  # the CRF is off by default
