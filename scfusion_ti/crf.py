@@ -187,6 +187,12 @@ def mean_field(
     return marginals
 
 
+def needs_network_softmax(config: CRFConfig) -> bool:
+    """Whether `regularize` with this config reads the network's softmax: for the network term of the
+    unary, or to choose the unlabelled nodes (the completion worker keeps the softmax only then)."""
+    return config.network_weight > 0 or (config.unlabelled_nodes and config.unlabelled_max_empty < 1.0)
+
+
 def regularize(
     labels: np.ndarray,
     label_weight: np.ndarray,

@@ -72,10 +72,9 @@ class Box:
 
     def moved(self, rotation_yaw: float, offset: np.ndarray) -> "Box":
         """This box rotated by `rotation_yaw` about the world z axis through the origin, then shifted."""
-        c, s = math.cos(rotation_yaw), math.sin(rotation_yaw)
         x, y, z = self.center
-        center = (c * x - s * y + offset[0], s * x + c * y + offset[1], z + offset[2])
-        return replace(self, center=tuple(float(v) for v in center), yaw=_wrap(self.yaw + rotation_yaw))
+        center = (*_turned_xy(x, y, rotation_yaw, offset), float(z + offset[2]))
+        return replace(self, center=center, yaw=_wrap(self.yaw + rotation_yaw))
 
     @property
     def z_range(self) -> tuple[float, float]:
@@ -123,14 +122,7 @@ class Cylinder:
         )
 
     def moved(self, rotation_yaw: float, offset: np.ndarray) -> "Cylinder":
-        c, s = math.cos(rotation_yaw), math.sin(rotation_yaw)
-        x, y = self.center_xy
-        return replace(
-            self,
-            center_xy=(float(c * x - s * y + offset[0]), float(s * x + c * y + offset[1])),
-            z_min=float(self.z_min + offset[2]),
-            z_max=float(self.z_max + offset[2]),
-        )
+        return _moved_vertical(self, rotation_yaw, offset)
 
     @property
     def z_range(self) -> tuple[float, float]:
@@ -193,15 +185,7 @@ class Oval:
         )
 
     def moved(self, rotation_yaw: float, offset: np.ndarray) -> "Oval":
-        c, s = math.cos(rotation_yaw), math.sin(rotation_yaw)
-        x, y = self.center_xy
-        return replace(
-            self,
-            center_xy=(float(c * x - s * y + offset[0]), float(s * x + c * y + offset[1])),
-            z_min=float(self.z_min + offset[2]),
-            z_max=float(self.z_max + offset[2]),
-            yaw=_wrap(self.yaw + rotation_yaw),
-        )
+        return _moved_vertical(self, rotation_yaw, offset, yaw=_wrap(self.yaw + rotation_yaw))
 
     @property
     def z_range(self) -> tuple[float, float]:
@@ -262,6 +246,23 @@ def bounds_of(primitives: list[Primitive] | tuple[Primitive, ...]) -> np.ndarray
     """The world AABB [[min], [max]] of several primitives."""
     all_bounds = np.array([p.bounds() for p in primitives])
     return np.array([all_bounds[:, 0].min(axis=0), all_bounds[:, 1].max(axis=0)])
+
+
+def _turned_xy(x: float, y: float, rotation_yaw: float, offset: np.ndarray) -> tuple[float, float]:
+    """(x, y) rotated by `rotation_yaw` about the world z axis through the origin, then shifted by offset's xy."""
+    c, s = math.cos(rotation_yaw), math.sin(rotation_yaw)
+    return float(c * x - s * y + offset[0]), float(s * x + c * y + offset[1])
+
+
+def _moved_vertical(primitive, rotation_yaw: float, offset: np.ndarray, **changes):
+    """A vertical primitive (centre_xy, z_min, z_max: cylinder, oval) turned and shifted as `Box.moved`."""
+    return replace(
+        primitive,
+        center_xy=_turned_xy(*primitive.center_xy, rotation_yaw, offset),
+        z_min=float(primitive.z_min + offset[2]),
+        z_max=float(primitive.z_max + offset[2]),
+        **changes,
+    )
 
 
 def _wrap(angle: float) -> float:

@@ -68,9 +68,8 @@ class CompletionWorker:
         self._outcomes: queue.Queue = queue.Queue()
         self._thread = threading.Thread(target=self._serve, name="completion-worker", daemon=True)
         # The softmax of the box completed last, (ticket number, (12, S, S, S)), for its CRF job.
-        uses_softmax = crf_config.network_weight > 0 or (
-            crf_config.unlabelled_nodes and crf_config.unlabelled_max_empty < 1.0)
-        self._wants_softmax = crf_config.enabled and uses_softmax and _takes_softmax(completer)
+        self._wants_softmax = (crf_config.enabled and crf.needs_network_softmax(crf_config)
+                               and _takes_softmax(completer))
         self._last_softmax: tuple[int, np.ndarray] | None = None
 
     def start(self) -> None:
