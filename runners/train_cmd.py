@@ -37,7 +37,7 @@ def train(
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: cpu); may change on --resume."),
     threads: int = typer.Option(0, "--threads", help="torch threads (0: torch's default)."),
     precision: Optional[str] = typer.Option(
-        None, "--precision", help="bf16 (autocast; ~2.4x faster on CPUs with AMX) or fp32 (default: bf16)."
+        None, "--precision", help="auto (default: bf16 where the CPU has AMX/AVX512-BF16 or on CUDA, else fp32), bf16 (autocast) or fp32."
     ),
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
@@ -79,7 +79,8 @@ def train(
         typer.echo(f"interrupted; {out / 'last.pt'} saved, continue with --resume", err=True)
         raise typer.Exit(130)
     best = "n/a" if result.best_val_miou == float("-inf") else f"{result.best_val_miou:.3f}"
-    typer.echo(f"step {result.step}: best val mean IoU {best}; wrote {out}", err=True)
+    dropped = f" ({result.dropped_steps} steps dropped: gradients not finite)" if result.dropped_steps else ""
+    typer.echo(f"step {result.step}: best val mean IoU {best}; wrote {out}{dropped}", err=True)
 
 
 def register(app: typer.Typer) -> None:

@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from scfusion_ti.completion.crops import CropSampler
 from scfusion_ti.completion.losses import discriminator_gan_loss
 from scfusion_ti.completion.synthetic import blocky_submaps
-from scfusion_ti.completion.trainer import Trainer
+from scfusion_ti.completion.trainer import Trainer, resolved_precision
 
 
 def test_generator_adversarial_term_leaves_discriminator_gradients_alone() -> None:
@@ -58,12 +58,43 @@ def test_a_crop_without_augmentation_is_a_window_of_one_submap() -> None:
 
 def test_bf16_autocast_step_tracks_the_float32_step() -> None:
     """Mixed precision changes rounding, not the optimisation: the same seeded step gives nearly the
-    same loss, and the weights stay float32."""
+    same loss, and the weights stay float32. (The generator only: on CPUs without native bf16 the
+    discriminator's emulated bf16 gradients are garbage, which is why `auto` avoids bf16 there.)"""
     inputs, target = CropSampler(blocky_submaps(2, 32, seed=1), 24, seed=0).sample(2)
     losses = {}
     for precision in ("fp32", "bf16"):
-        trainer = Trainer("full", 0.125, lr=1e-3, betas=(0.5, 0.9), seed=0, precision=precision)
-        losses[precision] = [trainer.step([(inputs, target)]).nll for _ in range(3)]
+        trainer = Trainer("gated", 0.125, lr=1e-3, betas=(0.5, 0.9), seed=0, precision=precision)
+        steps = [trainer.step([(inputs, target)]) for _ in range(3)]
+        assert all(step.applied for step in steps)
+        losses[precision] = [step.nll for step in steps]
         assert all(p.dtype == torch.float32 for p in trainer.generator.parameters())
     np.testing.assert_allclose(losses["bf16"], losses["fp32"], rtol=0.05)
     assert losses["bf16"][-1] < losses["bf16"][0]
+
+
+def test_auto_precision_takes_bf16_only_where_the_cpu_computes_it_natively() -> None:
+    # An AVX-512 CPU without the bf16 extensions emulates bf16 slowly and, in torch 2.13, returned
+    # garbage conv3d weight gradients in the discriminator: auto must pick fp32 there.
+    assert resolved_precision("auto", "cpu", cpu_flags={"avx512f", "avx512bw", "avx512vl"}) == "fp32"
+    assert resolved_precision("auto", "cpu", cpu_flags={"avx512f", "amx_bf16", "amx_tile"}) == "bf16"
+    assert resolved_precision("auto", "cpu", cpu_flags={"avx512_bf16"}) == "bf16"
+    assert resolved_precision("fp32", "cpu", cpu_flags={"amx_bf16"}) == "fp32"
+    assert resolved_precision("bf16", "cpu", cpu_flags=set()) == "bf16"
+
+
+def test_a_step_with_non_finite_gradients_leaves_weights_and_optimiser_untouched() -> None:
+    inputs, target = CropSampler(blocky_submaps(2, 32, seed=1), 16, seed=0).sample(2)
+    trainer = Trainer("gated", 0.125, lr=1e-3, betas=(0.9, 0.999), seed=0)
+    first = next(trainer.generator.parameters())
+    before = {k: v.clone() for k, v in trainer.generator.state_dict().items()}
+    hook = first.register_hook(lambda grad: torch.full_like(grad, float("inf")))
+    losses = trainer.step([(inputs, target)])
+    assert not losses.applied and np.isfinite(losses.nll)
+    for name, tensor in trainer.generator.state_dict().items():
+        assert torch.equal(tensor, before[name]), name
+    assert trainer.generator_optimiser.state_dict()["state"] == {}  # Adam took no step
+
+    hook.remove()
+    assert trainer.step([(inputs, target)]).applied
+    assert not torch.equal(first.detach(), before[next(iter(before))])
+    assert all(torch.isfinite(p).all() for p in trainer.generator.parameters())

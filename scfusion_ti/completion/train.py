@@ -60,7 +60,7 @@ class TrainOptions:
     val_every: int = 50  # optimiser steps between validations (0: only at the end)
     val_limit: int = 32  # validation sub-maps (the split's first ones)
     device: str = "cpu"  # or "cuda"
-    precision: str = "bf16"  # forward passes under bfloat16 autocast, or "fp32"
+    precision: str = "auto"  # bf16 (autocast) where the hardware has it natively, else fp32
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -82,7 +82,7 @@ class TrainOptions:
         if self.val_every < 0 or self.val_limit < 0:
             raise UserError("--val-every and --val-limit must not be negative")
         if self.precision not in PRECISIONS:
-            raise UserError(f"--precision: expected {' or '.join(PRECISIONS)} (got '{self.precision}')")
+            raise UserError(f"--precision: expected {', '.join(PRECISIONS)} (got '{self.precision}')")
         if self.device not in ("cpu", "cuda"):
             raise UserError(f"--device: expected cpu or cuda (got '{self.device}')")
         if self.device == "cuda" and not torch.cuda.is_available():
@@ -112,6 +112,7 @@ class TrainResult:
     best_val_miou: float
     last_val_miou: float
     out_dir: Path
+    dropped_steps: int = 0  # steps of this sitting whose gradients were not finite (not applied)
 
 
 def validate(trainer: Trainer, val: SubmapBatch) -> float:
@@ -211,7 +212,7 @@ class _Run:
 
 
 # What may change between sittings without changing what is trained.
-SITTING_OPTIONS = ("device", "val_every", "val_limit")
+SITTING_OPTIONS = ("device", "precision", "val_every", "val_limit")
 
 
 def _resumed_options(stored: dict[str, Any], given: Mapping[str, Any], out_dir: Path) -> TrainOptions:
@@ -275,6 +276,7 @@ def train_model(data_dir: Path | str, out_dir: Path | str, options: Mapping[str,
     bar = tqdm(total=budget.steps, initial=run.step, desc=f"train {run.options.variant} w{run.options.width:g}",
                unit="step", disable=not progress, dynamic_ncols=True)
     last_val = math.nan
+    dropped = 0
 
     def finished() -> bool:
         over_time = budget.minutes is not None and time.perf_counter() - start >= budget.minutes * 60
@@ -283,6 +285,9 @@ def train_model(data_dir: Path | str, out_dir: Path | str, options: Mapping[str,
     try:
         while not finished():
             losses = run.one_step()
+            if not losses.applied:
+                dropped += 1
+                log.warning("step %d: gradients not finite, update dropped (weights unchanged)", run.step)
             done = finished()
             val = math.nan
             if (run.options.val_every and run.step % run.options.val_every == 0) or done:
@@ -309,4 +314,4 @@ def train_model(data_dir: Path | str, out_dir: Path | str, options: Mapping[str,
         run.save(BEST)
     plot_training_curve(out_dir / LOG, out_dir / CURVE,
                         title=f"{run.options.variant}, width {run.options.width:g}, data {run.manifest.sha256[:12]}")
-    return TrainResult(run.step, run.best, last_val, out_dir)
+    return TrainResult(run.step, run.best, last_val, out_dir, dropped)

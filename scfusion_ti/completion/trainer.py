@@ -7,11 +7,19 @@ generator's adversarial term does not leak gradients into the discriminator.
 
 Precision `bf16` runs the networks' forward passes under torch.autocast with bfloat16 (weights,
 optimiser state and losses stay float32): on a CPU with AMX it trains about 2.4x faster than
-float32 (measured on this project's 2-core Xeon); `fp32` is exact float32.
+float32 (measured on this project's 2-core Xeon); `fp32` is exact float32. `auto` (the default)
+picks bf16 only where the hardware computes it natively (a CUDA device with bf16, a CPU with
+AMX-BF16 or AVX512-BF16). On an AVX-512 CPU without them, oneDNN's emulated bf16 is slower than
+float32 (6.5 vs 5.0 s per micro-batch) and its conv3d weight gradient for small channels-last
+inputs (the discriminator's fourth layer) returned garbage of order 1e35 in torch 2.13.
+
+A step whose gradients are not finite is not applied (the weights and the optimisers' state stay
+as they were) and is reported in StepLosses.applied, so one bad batch cannot poison a run.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -37,7 +45,28 @@ OPTIMISER_PRESETS: dict[str, tuple[float, tuple[float, float]]] = {
     "paper": (1e-3, (0.9, 0.999)),
     "authors": (1e-4, (0.5, 0.9)),
 }
-PRECISIONS = ("fp32", "bf16")
+log = logging.getLogger("scfusion")
+PRECISIONS = ("auto", "fp32", "bf16")
+NATIVE_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as handle:
+            return {flag for line in handle if line.startswith("flags") for flag in line.split(":", 1)[1].split()}
+    except OSError:
+        return set()
+
+
+def resolved_precision(precision: str, device: str, cpu_flags: set[str] | None = None) -> str:
+    """`auto` -> bf16 where the device computes bfloat16 natively, else fp32; others unchanged."""
+    assert precision in PRECISIONS, f"precision must be one of {PRECISIONS}"
+    if precision != "auto":
+        return precision
+    if torch.device(device).type == "cuda":
+        return "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "fp32"
+    flags = _cpu_flags() if cpu_flags is None else cpu_flags
+    return "bf16" if any(flag in flags for flag in NATIVE_BF16_CPU_FLAGS) else "fp32"
 
 
 @dataclass(frozen=True)
@@ -46,6 +75,7 @@ class StepLosses:
     nll: float
     gan_generator: float = math.nan
     gan_discriminator: float = math.nan
+    applied: bool = True  # False: the gradients were not finite and the step was dropped
 
 
 @contextmanager
@@ -64,10 +94,12 @@ class Trainer:
     def __init__(self, variant: str, width: float, lr: float, betas: tuple[float, float],
                  gan_weight: float = GAN_WEIGHT, seed: int = 0, device: str = "cpu",
                  precision: str = "fp32") -> None:
-        assert precision in PRECISIONS, f"precision must be one of {PRECISIONS}"
         torch.manual_seed(seed)
         self.device = torch.device(device)
-        self.precision = precision
+        self.precision = resolved_precision(precision, device)
+        if self.precision == "bf16" and resolved_precision("auto", device) != "bf16":
+            log.warning("bf16 on a device without native bfloat16: slower than fp32, and steps with "
+                        "non-finite gradients will be dropped (--precision auto avoids it)")
         self.generator = CompletionNet(variant, width).to(self.device)
         self.discriminator = PatchDiscriminator(width).to(self.device) if variant == "full" else None
         self.gan_weight = gan_weight
@@ -90,13 +122,22 @@ class Trainer:
         for inputs, target in micro_batches:
             sums += self._accumulate(torch.from_numpy(inputs).to(self.device),
                                      torch.from_numpy(target).to(self.device), share)
-        self.generator_optimiser.step()
-        if self.discriminator_optimiser is not None:
-            self.discriminator_optimiser.step()
+        applied = self._gradients_finite()
+        if applied:
+            self.generator_optimiser.step()
+            if self.discriminator_optimiser is not None:
+                self.discriminator_optimiser.step()
         loss, nll, gan_g, gan_d = sums * share
         if self.discriminator is None:
-            return StepLosses(loss, nll)
-        return StepLosses(loss, nll, gan_g, gan_d)
+            return StepLosses(loss, nll, applied=applied)
+        return StepLosses(loss, nll, gan_g, gan_d, applied=applied)
+
+    def _gradients_finite(self) -> bool:
+        # The norm of all gradients also catches finite values too large to square (Adam's second
+        # moment would overflow to inf and turn the weights into NaN).
+        modules = [self.generator] + ([self.discriminator] if self.discriminator is not None else [])
+        norms = [p.grad.detach().float().norm() for m in modules for p in m.parameters() if p.grad is not None]
+        return bool(torch.isfinite(torch.stack(norms).norm())) if norms else True
 
     def _autocast(self) -> torch.autocast:
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
