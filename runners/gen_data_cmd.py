@@ -19,6 +19,9 @@ log = logging.getLogger("scfusion")
 
 # Seeds below this are the demo's (`sim:0`) and the scene benchmark's; training data stays above.
 RESERVED_SEEDS = 1000
+# The v2 family training never sees: small, low, cluttered rooms with bunk beds and stools
+# (sim_sensor.families), the proportions least like the other families'.
+DEFAULT_HELDOUT_FAMILY = "compact"
 
 
 def gen_data(
@@ -35,6 +38,14 @@ def gen_data(
         None, "--frames", help="Trajectory length in frames at 30 Hz (default: a full-length scan of the room)."
     ),
     submaps_per_room: int = typer.Option(12, "--submaps-per-room", help="At most this many sub-maps per room."),
+    generator: str = typer.Option(
+        "v2", "--generator", help="Room generator: v2 (five families of varied rooms) or v1 (the benchmark's rooms)."
+    ),
+    heldout_family: Optional[str] = typer.Option(
+        None, "--heldout-family",
+        help=f"v2 only: the family whose rooms go to a 'heldout' split that training never sees "
+        f"(default: {DEFAULT_HELDOUT_FAMILY}; 'none' keeps every family in train/val/test).",
+    ),
     val_fraction: float = typer.Option(0.1, "--val-fraction", help="Share of rooms in the val split (by seed)."),
     test_fraction: float = typer.Option(0.1, "--test-fraction", help="Share of rooms in the test split (by seed)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace data already in --out."),
@@ -50,17 +61,38 @@ def gen_data(
     Example: scfusion gen-data --rooms 240 --out data/submaps_v1 --workers 2
     """
     _check_arguments(rooms, workers, first_seed, every, frames, submaps_per_room, val_fraction, test_fraction)
+    heldout = _heldout_family(generator, heldout_family)
     config = resolve_config(config_file, overrides)
     _prepare(out, overwrite)
     from scfusion_ti.completion.datagen import RoomSettings, generate_dataset
 
     command = _command_line(rooms, first_seed, every, frames, submaps_per_room, val_fraction, test_fraction,
-                            config_file, overrides)
-    settings = RoomSettings(every=every, trajectory_frames=frames, submaps_per_room=submaps_per_room)
+                            config_file, overrides, generator, heldout)
+    settings = RoomSettings(every=every, trajectory_frames=frames, submaps_per_room=submaps_per_room,
+                            generator=generator)
     seeds = list(range(first_seed, first_seed + rooms))
     summary = generate_dataset(out, seeds, config, settings, workers, val_fraction, test_fraction, command,
-                               progress=progress)
+                               progress=progress, heldout_family=heldout)
     _report(summary)
+
+
+def _heldout_family(generator: str, heldout_family: Optional[str]) -> Optional[str]:
+    """The held-out family to use: None for v1 rooms or 'none'; a UserError for an unknown name."""
+    from sim_sensor.families import FAMILY_NAMES
+    from sim_sensor.scene import GENERATORS
+
+    if generator not in GENERATORS:
+        raise UserError(f"--generator: unknown '{generator}' (expected {', '.join(GENERATORS)})")
+    if generator == "v1":
+        if heldout_family not in (None, "none"):
+            raise UserError("--heldout-family needs --generator v2 (v1 rooms have no families)")
+        return None
+    name = DEFAULT_HELDOUT_FAMILY if heldout_family is None else heldout_family
+    if name == "none":
+        return None
+    if name not in FAMILY_NAMES:
+        raise UserError(f"--heldout-family: unknown '{name}' (expected one of {', '.join(FAMILY_NAMES)} or none)")
+    return name
 
 
 def _check_arguments(rooms: int, workers: int, first_seed: int, every: int, frames: Optional[int],
@@ -101,13 +133,14 @@ def _prepare(out: Path, overwrite: bool) -> None:
 
 def _command_line(rooms: int, first_seed: int, every: int, frames: Optional[int], submaps_per_room: int,
                   val_fraction: float, test_fraction: float, config_file: Optional[Path],
-                  overrides: Optional[list[str]]) -> str:
+                  overrides: Optional[list[str]], generator: str, heldout_family: Optional[str]) -> str:
     """The command with every option that shapes the data spelled out, so that it reproduces the data
     even if defaults change. --out and --workers are left out: the manifest's hash is the data's
     identity, and neither where it was written nor how many workers wrote it changes a byte."""
     words = ["scfusion", "gen-data", "--rooms", rooms, "--first-seed", first_seed,
              "--every", every, "--submaps-per-room", submaps_per_room, "--val-fraction", val_fraction,
-             "--test-fraction", test_fraction]
+             "--test-fraction", test_fraction, "--generator", generator]
+    words += ["--heldout-family", heldout_family or "none"] if generator != "v1" else []
     words += ["--frames", frames] if frames is not None else []
     words += ["--config", config_file] if config_file is not None else []
     for assignment in overrides or []:

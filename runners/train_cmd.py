@@ -33,6 +33,10 @@ def train(
     augment: Optional[bool] = typer.Option(
         None, "--augment/--no-augment", help="Horizontal flips and x/z swap (default: on)."
     ),
+    balance: Optional[float] = typer.Option(
+        None, "--balance",
+        help="Share of crops centred on a voxel of a rare class: window, chair, table, tv, objects (default: 0.5).",
+    ),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out (its step, optimiser, RNG)."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: cpu); may change on --resume."),
     threads: int = typer.Option(0, "--threads", help="torch threads (0: torch's default)."),
@@ -64,7 +68,7 @@ def train(
         for key, value in dict(
             variant=variant, width=width, crop=crop, crop_height=crop_height, seed=seed, optimiser=optimiser, lr=lr,
             batch_size=batch_size, accumulation=accumulation, val_every=val_every,
-            val_limit=val_limit, augment=augment, device=device, precision=precision,
+            val_limit=val_limit, augment=augment, balance=balance, device=device, precision=precision,
         ).items()
         if value is not None
     }

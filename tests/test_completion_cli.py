@@ -143,3 +143,11 @@ def test_user_mistakes_are_one_line_errors(data16: Path, tmp_path: Path) -> None
                            str(data16)], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
     assert done.returncode == 2
     assert done.stderr.strip().count("\n") == 0 and "not a readable checkpoint" in done.stderr
+
+
+def test_a_run_from_before_balanced_sampling_resumes_uniform(tmp_path: Path) -> None:
+    from scfusion_ti.completion.train import TrainOptions, _resumed_options
+
+    saved = {"options": {"variant": "gated", "width": 0.25, "crop": 16}}  # no "balance" key
+    assert _resumed_options(saved, {}, tmp_path).balance == 0.0
+    assert TrainOptions().balance == 0.5

@@ -8,8 +8,10 @@ import torch.nn.functional as F
 
 from scfusion_ti.completion.crops import CropSampler
 from scfusion_ti.completion.losses import discriminator_gan_loss
+from scfusion_ti.completion.shards import SubmapBatch, make_batch
 from scfusion_ti.completion.synthetic import blocky_submaps
 from scfusion_ti.completion.trainer import Trainer, resolved_precision
+from scfusion_ti.labels import FLOOR, TV, WALL
 
 
 def test_generator_adversarial_term_leaves_discriminator_gradients_alone() -> None:
@@ -98,3 +100,36 @@ def test_a_step_with_non_finite_gradients_leaves_weights_and_optimiser_untouched
     assert trainer.step([(inputs, target)]).applied
     assert not torch.equal(first.detach(), before[next(iter(before))])
     assert all(torch.isfinite(p).all() for p in trainer.generator.parameters())
+
+
+def _one_tv_block(count: int = 4, size: int = 32) -> SubmapBatch:
+    """`count` wall-and-floor sub-maps; only the last holds a tv: 2 x 2 x 2 voxels in a corner."""
+    target = np.zeros((count, size, size, size), np.uint8)
+    target[:, :, :2] = FLOOR
+    target[:, 0] = WALL
+    target[-1, size - 2:, 10:12, size - 2:] = TV
+    occupancy = np.where(target > 0, 1.0, -1.0).astype(np.float16)
+    return make_batch(occupancy, np.zeros_like(target), target, np.arange(count, dtype=np.int64),
+                      np.zeros((count, 3)))
+
+
+def test_balanced_crops_are_centred_on_rare_classes() -> None:
+    data = _one_tv_block()
+    balanced = CropSampler(data, 16, seed=3, augment=False, crop_height=16, balance=1.0)
+    _, targets = balanced.sample(64)
+    assert all((t == TV).any() for t in targets)  # every crop holds the only tv
+    # Uniform crops: the tv is in 1 sub-map of 4, and a 16^3 window of a 32^3 one covers the corner
+    # block with probability (1/17)^2 (x, z) * 7/17 (y: starts 0..16, block at 10, 11): about 0.04 %.
+    _, targets = CropSampler(data, 16, seed=3, augment=False, crop_height=16).sample(64)
+    assert not any((t == TV).any() for t in targets)
+    # Half and half: about half of the crops hold the tv.
+    _, targets = CropSampler(data, 16, seed=3, augment=False, crop_height=16, balance=0.5).sample(400)
+    assert 0.4 < np.mean([(t == TV).any() for t in targets]) < 0.6
+
+
+def test_balance_without_rare_classes_samples_uniformly() -> None:
+    data = _one_tv_block()
+    data = make_batch(data.occupancy, data.unknown, np.where(data.target == TV, WALL, data.target).astype(np.uint8),
+                      data.room_seed, data.origin)
+    inputs, targets = CropSampler(data, 16, seed=3, balance=1.0).sample(4)
+    assert inputs.shape == (4, 2, 16, 32, 16) and not (targets == TV).any()

@@ -21,7 +21,7 @@ from scfusion_ti.labels import FLOOR
 from scfusion_ti.mapping import OccupancyMap
 from sim_sensor.camera import SCANNET_SIZE, DepthCamera, scannet_intrinsics
 from sim_sensor.noise import KinectNoise
-from sim_sensor.scene import build_scene
+from sim_sensor.scene import build_scene, family_of
 from sim_sensor.sequence import SimulatedSequence
 from sim_sensor.trajectory import plan_trajectory
 from sim_sensor.voxelize import voxelize
@@ -33,6 +33,7 @@ FIRST_SEED, ROOMS = 1000, 3
 FRACTIONS = ["--val-fraction", "0.3", "--test-fraction", "0.3"]
 EXPECTED_SPLITS = {"val": [1000], "train": [1001], "test": [1002]}
 TINY = ["--frames", FRAMES, "--every", EVERY, "--submaps-per-room", 3, "--set", f"submap.size={SIZE}", "--no-progress"]
+V1 = ["--generator", "v1"]  # the references below build v1 rooms
 
 
 def _invoke(*args: object):
@@ -41,7 +42,7 @@ def _invoke(*args: object):
 
 def _generate(out: Path, rooms: int, workers: int) -> Path:
     result = _invoke("--rooms", rooms, "--out", out, "--workers", workers, "--first-seed", FIRST_SEED,
-                     *FRACTIONS, *TINY)
+                     *FRACTIONS, *TINY, *V1)
     assert result.exit_code == 0, f"{result.output}\n{result.exception!r}"
     return out
 
@@ -186,3 +187,36 @@ def test_refuses_to_overwrite_data(two_workers: Path) -> None:
     result = _invoke("--rooms", 1, "--out", two_workers)
     assert isinstance(result.exception, UserError) and "--overwrite" in str(result.exception)
     assert read_manifest(two_workers).counts["train"] > 0
+
+
+def test_v2_rooms_of_the_heldout_family_form_their_own_split(tmp_path: Path) -> None:
+    # Rooms 1003..1005 are classic, loft and compact (sim_sensor.scene.family_of).
+    seeds = [1003, 1004, 1005]
+    assert [family_of(seed) for seed in seeds] == ["classic", "loft", "compact"]
+    out = tmp_path / "v2"
+    result = _invoke("--rooms", 3, "--out", out, "--first-seed", seeds[0], "--generator", "v2",
+                     "--heldout-family", "compact", *FRACTIONS, *TINY)
+    assert result.exit_code == 0, f"{result.output}\n{result.exception!r}"
+    manifest = read_manifest(out)
+    assert manifest.rooms["heldout"] == [1005]
+    assert sorted(manifest.rooms["train"] + manifest.rooms["val"] + manifest.rooms["test"]) == [1003, 1004]
+    assert manifest.generator["room_generator"] == "v2" and manifest.generator["heldout_family"] == "compact"
+    assert "--generator v2 --heldout-family compact" in manifest.generator["command"]
+    heldout = load_split(manifest, "heldout")
+    assert manifest.counts["heldout"] == len(heldout) > 0 and set(heldout.room_seed) == {1005}
+    # The targets are v2 room 1005's voxelized ground truth (and not v1 room 1005's).
+    to_map = world_to_map_for_up("z")
+    v2, v1 = build_scene(1005, "v2"), build_scene(1005)
+    for origin, target in zip(heldout.origin, heldout.target):
+        np.testing.assert_array_equal(voxelize(v2, origin, (SIZE,) * 3, 0.05, to_map), target)
+    assert any(not np.array_equal(voxelize(v1, o, (SIZE,) * 3, 0.05, to_map), t)
+               for o, t in zip(heldout.origin, heldout.target))
+
+
+def test_heldout_family_needs_v2_and_a_known_family(tmp_path: Path) -> None:
+    for args, message in ((["--generator", "v1", "--heldout-family", "compact"], "needs --generator v2"),
+                          (["--heldout-family", "attic"], "unknown 'attic'"),
+                          (["--generator", "v3"], "unknown 'v3'")):
+        result = _invoke("--rooms", 1, "--out", tmp_path / "data", *args)
+        assert isinstance(result.exception, UserError) and message in str(result.exception), result.output
+        assert not (tmp_path / "data").exists()

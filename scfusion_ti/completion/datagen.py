@@ -38,6 +38,7 @@ from tqdm import tqdm
 
 from scfusion_ti import __version__
 from scfusion_ti.completion.shards import (
+    HELDOUT_SPLIT,
     MANIFEST_NAME,
     SPLITS,
     SubmapBatch,
@@ -56,7 +57,8 @@ from sim_sensor.camera import SCANNET_SIZE, DepthCamera, scannet_intrinsics
 from sim_sensor.noise import KinectNoise
 from sim_sensor.record import SIMULATOR_VERSION
 from sim_sensor.rooms import Room
-from sim_sensor.scene import Scene, build_scene
+from sim_sensor.families import FAMILY_NAMES
+from sim_sensor.scene import GENERATORS, Scene, build_scene, family_of
 from sim_sensor.sequence import SimulatedSequence
 from sim_sensor.trajectory import plan_trajectory
 from sim_sensor.voxelize import voxelize
@@ -78,15 +80,18 @@ SAMPLING_STREAM, SPLIT_STREAM = 11, 12
 
 @dataclass(frozen=True)
 class RoomSettings:
-    """What one room contributes. trajectory_frames None: a full-length scan."""
+    """What one room contributes. trajectory_frames None: a full-length scan. generator: the room
+    generator of sim_sensor (v1, the benchmark's rooms, or v2, five families of varied rooms)."""
 
     every: int = 200
     trajectory_frames: int | None = None
     submaps_per_room: int = 12
     random_boxes: int = RANDOM_BOXES
+    generator: str = "v1"
 
     def __post_init__(self) -> None:
         assert self.every >= 1 and self.submaps_per_room >= 1 and self.random_boxes >= 0, "bad room settings"
+        assert self.generator in GENERATORS, f"generator must be one of {GENERATORS}"
         assert self.trajectory_frames is None or self.trajectory_frames >= 1, "trajectory_frames must be >= 1"
 
 
@@ -158,7 +163,7 @@ def room_submaps(seed: int, config: Config, settings: RoomSettings, camera: Dept
     started = time.perf_counter()
     clock = _StageClock()
     with clock("build"):
-        scene = build_scene(seed)
+        scene = build_scene(seed, settings.generator)
         try:
             trajectory = plan_trajectory(scene, settings.trajectory_frames)
         except RuntimeError as error:  # the planner's documented failure: no loop through this room
@@ -305,6 +310,13 @@ def split_of(seed: int, val_fraction: float, test_fraction: float) -> str:
     return "val" if draw < test_fraction + val_fraction else "train"
 
 
+def room_split(seed: int, val_fraction: float, test_fraction: float, heldout_family: str | None = None) -> str:
+    """split_of, but a v2 room of `heldout_family` goes to HELDOUT_SPLIT."""
+    if heldout_family is not None and family_of(seed) == heldout_family:
+        return HELDOUT_SPLIT
+    return split_of(seed, val_fraction, test_fraction)
+
+
 # --- the data set -------------------------------------------------------------------------------
 
 
@@ -349,7 +361,7 @@ class _ShardWriter:
 
     def __init__(self, folder: Path, shard_submaps: int, tallies: dict[str, SplitTally]) -> None:
         self.folder, self.shard_submaps, self.tallies = folder, shard_submaps, tallies
-        self.pending: dict[str, list[SubmapBatch]] = {split: [] for split in SPLITS}
+        self.pending: dict[str, list[SubmapBatch]] = {split: [] for split in tallies}
         self.next_index = 0
 
     def add(self, split: str, batch: SubmapBatch) -> None:
@@ -361,7 +373,7 @@ class _ShardWriter:
             self._write(split, merged.take(slice(0, self.shard_submaps)))
 
     def flush(self) -> None:
-        for split in SPLITS:
+        for split in self.pending:
             parts = [part for part in self.pending[split] if len(part)]
             if parts:
                 self._write(split, _concatenate(parts))
@@ -390,15 +402,21 @@ def generate_dataset(
     command: str,
     shard_submaps: int = SHARD_SUBMAPS,
     progress: bool = True,
+    heldout_family: str | None = None,
 ) -> DatasetSummary:
     """Generate rooms `seeds` in `workers` processes into the folder `out` (which must hold no
     data yet) and write the manifest last; rooms whose trajectory cannot be planned are skipped,
-    with a warning, and listed in the manifest's generator."""
+    with a warning, and listed in the manifest's generator. heldout_family (v2 rooms only): the
+    rooms of that family go to the split HELDOUT_SPLIT instead of train / val / test, so training
+    never sees the family and its split measures generalisation."""
     assert workers >= 1 and shard_submaps >= 1 and len(seeds) >= 1, "need rooms, workers and a shard size"
     assert len(set(seeds)) == len(seeds), "room seeds must be distinct"
+    assert heldout_family is None or (settings.generator == "v2" and heldout_family in FAMILY_NAMES), \
+        f"a held-out family needs v2 rooms and one of {FAMILY_NAMES}"
     out = Path(out)
     start = time.perf_counter()
-    tallies = {split: SplitTally() for split in SPLITS}
+    split_names = SPLITS + ((HELDOUT_SPLIT,) if heldout_family is not None else ())
+    tallies = {split: SplitTally() for split in split_names}
     writer = _ShardWriter(out, shard_submaps, tallies)
     failed: dict[int, str] = {}
     rooms: dict[int, dict[str, Any]] = {}
@@ -408,17 +426,18 @@ def generate_dataset(
             log.warning("room %d skipped: %s", room.seed, room.failure)
             failed[room.seed] = room.failure
             continue
-        split = split_of(room.seed, val_fraction, test_fraction)
+        split = room_split(room.seed, val_fraction, test_fraction, heldout_family)
         tallies[split].rooms.append(room.seed)
         tallies[split].add(room.batch)
         writer.add(split, room.batch)
     writer.flush()
-    generator = _generator_record(command, config, settings, seeds, val_fraction, test_fraction, failed)
+    generator = _generator_record(command, config, settings, seeds, val_fraction, test_fraction, failed,
+                                  heldout_family)
     sha = write_manifest(
         out, config.submap.size, config.map.voxel_size,
-        splits={split: tallies[split].shards for split in SPLITS},
-        rooms={split: tallies[split].rooms for split in SPLITS},
-        counts={split: tallies[split].submaps for split in SPLITS},
+        splits={split: tally.shards for split, tally in tallies.items()},
+        rooms={split: tally.rooms for split, tally in tallies.items()},
+        counts={split: tally.submaps for split, tally in tallies.items()},
         generator=generator,
     )
     summary = DatasetSummary(out, sha, tallies, failed, rooms, time.perf_counter() - start)
@@ -458,11 +477,14 @@ def _run_room(job: tuple[int, RoomSettings]) -> RoomSubmaps:
 
 
 def _generator_record(command: str, config: Config, settings: RoomSettings, seeds: Sequence[int],
-                      val_fraction: float, test_fraction: float, failed: dict[int, str]) -> dict[str, Any]:
+                      val_fraction: float, test_fraction: float, failed: dict[int, str],
+                      heldout_family: str | None) -> dict[str, Any]:
     return {
         "command": command,
         "scfusion_version": __version__,
         "simulator_version": SIMULATOR_VERSION,
+        "room_generator": settings.generator,
+        "heldout_family": heldout_family,
         "seeds": [int(seed) for seed in seeds],
         "every": settings.every,
         "trajectory_frames": settings.trajectory_frames,

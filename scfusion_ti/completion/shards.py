@@ -22,7 +22,9 @@ from scfusion_ti.labels import NUM_CLASSES
 
 FORMAT = "scfusion-submaps"
 VERSION = 1
-SPLITS: tuple[str, ...] = ("train", "val", "test")
+SPLITS: tuple[str, ...] = ("train", "val", "test")  # every manifest has them
+HELDOUT_SPLIT = "heldout"  # optional: rooms of a generator family that training never sees
+OPTIONAL_SPLITS: tuple[str, ...] = (HELDOUT_SPLIT,)
 MANIFEST_NAME = "manifest.json"
 _ARRAY_DTYPES = {
     "occupancy": np.float16,
@@ -145,18 +147,23 @@ class Manifest:
 def manifest_bytes(submap_size: int, voxel_size: float, splits: Mapping[str, Sequence[str]],
                    rooms: Mapping[str, Sequence[int]], counts: Mapping[str, int],
                    generator: Mapping[str, Any]) -> bytes:
-    """The manifest's exact bytes (their SHA-256 is the data's identity): fixed key order, indented."""
+    """The manifest's exact bytes (their SHA-256 is the data's identity): fixed key order, indented.
+    An optional split appears only where given, so manifests without one keep their bytes."""
     for split in SPLITS:
         if split not in splits or split not in rooms or split not in counts:
             raise ValueError(f"the manifest needs the '{split}' split in splits, rooms and counts")
+    unknown = set(splits) - set(SPLITS) - set(OPTIONAL_SPLITS)
+    if unknown:
+        raise ValueError(f"unknown splits {sorted(unknown)} (expected {SPLITS + OPTIONAL_SPLITS})")
+    names = SPLITS + tuple(split for split in OPTIONAL_SPLITS if split in splits)
     document = {
         "format": FORMAT,
         "version": VERSION,
         "submap_size": int(submap_size),
         "voxel_size": float(voxel_size),
-        "splits": {split: [str(name) for name in splits[split]] for split in SPLITS},
-        "rooms": {split: [int(seed) for seed in rooms[split]] for split in SPLITS},
-        "counts": {split: int(counts[split]) for split in SPLITS},
+        "splits": {split: [str(name) for name in splits[split]] for split in names},
+        "rooms": {split: [int(seed) for seed in rooms[split]] for split in names},
+        "counts": {split: int(counts[split]) for split in names},
         "generator": dict(generator),
     }
     return (json.dumps(document, indent=2) + "\n").encode()
@@ -167,8 +174,8 @@ def write_manifest(folder: Path | str, submap_size: int, voxel_size: float,
                    counts: Mapping[str, int], generator: Mapping[str, Any]) -> str:
     """Write `manifest.json`; returns its SHA-256. Splits are disjoint by room seed."""
     seen: dict[int, str] = {}
-    for split in SPLITS:
-        for seed in rooms.get(split, ()):
+    for split in rooms:
+        for seed in rooms[split]:
             if int(seed) in seen and seen[int(seed)] != split:
                 raise ValueError(f"room {seed} is in both '{seen[int(seed)]}' and '{split}'")
             seen[int(seed)] = split

@@ -57,6 +57,7 @@ class TrainOptions:
     gan_weight: float = GAN_WEIGHT
     seed: int = 0
     augment: bool = True
+    balance: float = 0.5  # share of crops centred on a rare-class voxel (completion.crops)
     val_every: int = 50  # optimiser steps between validations (0: only at the end)
     val_limit: int = 32  # validation sub-maps (the split's first ones)
     device: str = "cpu"  # or "cuda"
@@ -77,6 +78,8 @@ class TrainOptions:
         for name in ("batch_size", "accumulation"):
             if getattr(self, name) < 1:
                 raise UserError(f"{name} must be at least 1 (got {getattr(self, name)})")
+        if not 0.0 <= self.balance <= 1.0:
+            raise UserError(f"--balance must be in [0, 1] (got {self.balance})")
         if self.lr is not None and self.lr <= 0:
             raise UserError(f"--lr must be > 0 (got {self.lr})")
         if self.val_every < 0 or self.val_limit < 0:
@@ -148,7 +151,7 @@ class _Run:
                                self.options.gan_weight, self.options.seed, self.options.device,
                                self.options.precision)
         self.sampler = CropSampler(self.train, self.options.crop, self.options.seed, self.options.augment,
-                                   self.options.crop_height)
+                                   self.options.crop_height, self.options.balance)
         self.step, self.elapsed, self.best = 0, 0.0, -math.inf
         if stored:
             self._restore(stored)
@@ -222,6 +225,7 @@ def _resumed_options(stored: dict[str, Any], given: Mapping[str, Any], out_dir: 
         raise UserError(f"{out_dir / LAST}: training state lacks its options")
     known = {f.name for f in fields(TrainOptions)}
     kept = {k: v for k, v in saved.items() if k in known}
+    kept.setdefault("balance", 0.0)  # runs from before balanced sampling sampled uniformly
     for name, value in given.items():
         if name not in known:
             raise ValueError(f"unknown training option '{name}'")
