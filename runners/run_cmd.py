@@ -24,7 +24,8 @@ from runners.options import (
 )
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.folder import discard_failed_run, prepare_run_folder
-from scfusion_ti.sensor.registry import SIM_DEFAULT_FRAMES, open_source, sim_seed
+from scfusion_ti.sensor.registry import open_source
+from sim_sensor.source import SIM_DEFAULT_FRAMES, sim_seed
 
 # Taichi loads only when a run starts: the CLI imports every command at start-up.
 if TYPE_CHECKING:

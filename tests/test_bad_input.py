@@ -16,6 +16,9 @@ from scfusion_ti.sensor.depth_png import png_problem
 from scfusion_ti.sensor.registry import open_source
 from scfusion_ti.sensor.skips import SkipReason
 from sequence_builders import build_redwood, build_scannet, build_tum, camera_pose, raw_depth, write_matrix, write_png
+from sim_sensor.source import register as register_sim_source
+
+register_sim_source()  # the `sim:SEED` scheme, as runners/__init__.py does for the CLI
 
 
 def warnings_of(caplog: pytest.LogCaptureFixture) -> list[str]:

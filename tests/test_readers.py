@@ -18,6 +18,9 @@ from scfusion_ti.sensor.scannet import ScanNetReader
 from scfusion_ti.sensor.skips import SkipReason
 from scfusion_ti.sensor.tum import TumReader
 from sequence_builders import SCANNET_INTRINSICS, build_redwood, build_scannet, build_tum, camera_pose, raw_depth
+from sim_sensor.source import register as register_sim_source
+
+register_sim_source()  # the `sim:SEED` scheme, as runners/__init__.py does for the CLI
 
 
 def log_poses_by_hand(path: Path) -> list[np.ndarray]:

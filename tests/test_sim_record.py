@@ -18,8 +18,11 @@ from scfusion_ti.sensor.scannet import ScanNetReader
 from sim_sensor import cache, record
 from sim_sensor.camera import scannet_intrinsics
 from sim_sensor.scene import build_scene, family_of
+from sim_sensor.source import register as register_sim_source
 from sim_sensor.trajectory import plan_trajectory
 from sim_sensor.voxelize import voxelize_room
+
+register_sim_source()  # the `sim:SEED` scheme, as runners/__init__.py does for the CLI
 
 SEED, FRAMES, WIDTH, HEIGHT = 4, 5, 160, 120
 

@@ -1,10 +1,13 @@
-"""Which reader opens a source: an explicit registry of formats, detected from the folder's layout."""
+"""Which reader opens a source: an explicit registry of folder formats, detected from the folder's
+layout, and of source schemes (`NAME:SPEC`) that higher layers register, e.g. the simulator's
+`sim:SEED` (sim_sensor.source.register): the sensor layer never imports them."""
 
 from __future__ import annotations
 
-import dataclasses
 import logging
+import re
 from pathlib import Path
+from typing import Callable
 
 from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.base import ReaderOptions, SequenceReader
@@ -19,10 +22,27 @@ READERS: dict[str, type[SequenceReader]] = {
     "redwood": RedwoodReader,
 }
 
+# scheme name -> opener(source, options, **scheme_options); filled by register_scheme.
+SchemeOpener = Callable[..., SequenceReader]
+SCHEMES: dict[str, SchemeOpener] = {}
+_SCHEME_PATTERN = re.compile(r"^([a-z][a-z0-9_]*):")
+
 log = logging.getLogger("scfusion")
 
-SIM_PREFIX = "sim:"
-SIM_DEFAULT_FRAMES = 900
+
+def register_scheme(name: str, opener: SchemeOpener) -> None:
+    """Let open_source hand `NAME:...` sources to `opener` (registering the same opener again is a no-op)."""
+    if not re.fullmatch(r"[a-z][a-z0-9_]*", name):
+        raise ValueError(f"a scheme name is lower-case letters, digits and _ (got {name!r})")
+    if SCHEMES.get(name, opener) is not opener:
+        raise ValueError(f"source scheme '{name}:' is already registered to another opener")
+    SCHEMES[name] = opener
+
+
+def source_scheme(source: str | Path) -> str | None:
+    """The scheme of a `NAME:...` source string, None for a path."""
+    match = _SCHEME_PATTERN.match(source) if isinstance(source, str) else None
+    return match.group(1) if match else None
 
 
 def detect_format(root: Path, options: ReaderOptions) -> str:
@@ -40,36 +60,21 @@ def detect_format(root: Path, options: ReaderOptions) -> str:
     )
 
 
-def sim_seed(source: str) -> int | None:
-    """The seed of a `sim:SEED` source, None for a path, a UserError for a malformed one."""
-    if not source.startswith(SIM_PREFIX):
-        return None
-    text = source[len(SIM_PREFIX) :]
-    if not text.isdigit():
-        raise UserError(f"{source}: expected sim:SEED with a non-negative integer seed")
-    return int(text)
-
-
 def open_source(
     source: str | Path,
     options: ReaderOptions = ReaderOptions(),
-    *,
-    frames: int | None = SIM_DEFAULT_FRAMES,
-    noise: bool = True,
+    **scheme_options: object,
 ) -> SequenceReader:
-    """A reader for a recorded folder (format detected) or for `sim:SEED`, the simulator's recording
-    of procedural room SEED (recorded once and cached; a ScanNet export).
-
-    frames, noise: the trajectory length (None: a full scan) and depth noise of a sim recording (not
-    --frames, which selects from it). A sim recording renders only the frames that --every selects.
-    """
-    seed = sim_seed(source) if isinstance(source, str) else None
-    if seed is not None:
-        from sim_sensor.cache import recording_for  # the simulator (pyrender) loads only when asked for
-
-        folder = recording_for(seed, frames, noise, every=options.every)
-        return ScanNetReader(Path(folder), dataclasses.replace(options, every=1))
+    """A reader for a recorded folder (format detected) or for a registered scheme's source, e.g.
+    `sim:SEED` once sim_sensor.source.register() ran. scheme_options go to the scheme's opener
+    (for sim: frames, noise; see sim_sensor.source.open_sim); a folder takes none."""
+    scheme = source_scheme(source)
+    if scheme in SCHEMES:
+        return SCHEMES[scheme](source, options, **scheme_options)
     root = Path(source)
+    if scheme is not None and not root.exists():
+        known = ", ".join(f"{name}:" for name in SCHEMES) or "none registered"
+        raise UserError(f"{source}: unknown source scheme '{scheme}:' and no such folder (schemes: {known})")
     name = detect_format(root, options)
     if options.trajectory is not None and name != "redwood":
         log.warning("--trajectory applies to Redwood folders only; ignored for this %s folder", name)

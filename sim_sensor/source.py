@@ -1,0 +1,48 @@
+"""`sim:SEED` as a source scheme of scfusion_ti.sensor.registry: the simulator's recording of
+procedural room SEED (recorded once and cached as a ScanNet export, read by the ScanNet reader).
+
+The sensor layer knows nothing of the simulator; the simulator registers itself with `register()`,
+which the command line (runners/cli.py) and anyone using `sim:` from Python call once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from scfusion_ti.errors import UserError
+from scfusion_ti.sensor.base import ReaderOptions, SequenceReader
+from scfusion_ti.sensor.registry import register_scheme
+from scfusion_ti.sensor.scannet import ScanNetReader
+
+SIM_SCHEME = "sim"
+SIM_PREFIX = SIM_SCHEME + ":"
+SIM_DEFAULT_FRAMES = 900  # 30 s at 30 Hz
+
+
+def sim_seed(source: str | Path) -> int | None:
+    """The seed of a `sim:SEED` source, None for anything else, a UserError for a malformed one."""
+    if not isinstance(source, str) or not source.startswith(SIM_PREFIX):
+        return None
+    text = source[len(SIM_PREFIX):]
+    if not text.isdigit():
+        raise UserError(f"{source}: expected sim:SEED with a non-negative integer seed")
+    return int(text)
+
+
+def open_sim(source: str, options: ReaderOptions, *, frames: int | None = SIM_DEFAULT_FRAMES,
+             noise: bool = True) -> SequenceReader:
+    """The reader of `sim:SEED`. frames, noise: the trajectory length (None: a full scan) and the
+    depth noise of the recording (not --frames, which selects from it). Only the frames that
+    options.every selects are rendered."""
+    seed = sim_seed(source)
+    assert seed is not None, "open_sim is called for sim: sources only"
+    from sim_sensor.cache import recording_for  # the renderer (pyrender) loads only when asked for
+
+    folder = recording_for(seed, frames, noise, every=options.every)
+    return ScanNetReader(Path(folder), dataclasses.replace(options, every=1))
+
+
+def register() -> None:
+    """Make `sim:SEED` a source of scfusion_ti.sensor.registry.open_source (idempotent)."""
+    register_scheme(SIM_SCHEME, open_sim)
