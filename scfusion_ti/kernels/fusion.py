@@ -13,7 +13,7 @@ import taichi as ti
 
 from scfusion_ti.kernels.mapping import ensure_block_active
 from scfusion_ti.kernels.submap import (
-    block_in_grid, blocks_spanned, observed_empty, occupied, overlap, run_in_block, voxel_allocated,
+    block_in_grid, blocks_spanned, box_run, observed_empty, occupied, overlap,
 )
 
 # Slots of the counts array.
@@ -93,9 +93,8 @@ def fuse_gated(
         discarded = 0
         k = 0
         while k < size:
-            start = anchor + ti.Vector([i, j, k])
-            run = run_in_block(m, start[2], size - k)
-            if voxel_allocated(m, start):
+            start, run, allocated = box_run(m, anchor, i, j, k, size)
+            if allocated:
                 for r in range(run):
                     g = start + ti.Vector([0, 0, r])
                     m.completion_stamp[g] = stamp
@@ -132,9 +131,8 @@ def fuse_naive(
         labelled = 0
         k = 0
         while k < size:
-            start = anchor + ti.Vector([i, j, k])
-            run = run_in_block(m, start[2], size - k)
-            if voxel_allocated(m, start):
+            start, run, allocated = box_run(m, anchor, i, j, k, size)
+            if allocated:
                 for r in range(run):
                     g = start + ti.Vector([0, 0, r])
                     predicted = labels[i, j, k + r]
@@ -163,9 +161,7 @@ def read_label_snapshot(
     for i, j in ti.ndrange(size, size):
         k = 0
         while k < size:
-            start = anchor + ti.Vector([i, j, k])
-            run = run_in_block(m, start[2], size - k)
-            allocated = voxel_allocated(m, start)
+            start, run, allocated = box_run(m, anchor, i, j, k, size)
             for r in range(run):
                 label = ti.u8(0)
                 weight = 0.0
@@ -202,18 +198,15 @@ def write_back_labels(
         skipped = 0
         k = 0
         while k < size:
-            start = anchor + ti.Vector([i, j, k])
-            run = run_in_block(m, start[2], size - k)
-            allocated = voxel_allocated(m, start)
+            start, run, allocated = box_run(m, anchor, i, j, k, size)
             for r in range(run):
                 if nodes[i, j, k + r] != 0:
+                    g = start + ti.Vector([0, 0, r])
                     unchanged = False
                     if allocated:
-                        g = start + ti.Vector([0, 0, r])
                         if m.label[g] == snapshot_labels[i, j, k + r]:
                             unchanged = m.label_weight[g] == snapshot_weight[i, j, k + r]
                     if unchanged:
-                        g = start + ti.Vector([0, 0, r])
                         m.label[g] = new_labels[i, j, k + r]
                         m.label_weight[g] = new_weight[i, j, k + r]
                         written += 1

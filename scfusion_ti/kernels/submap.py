@@ -86,6 +86,15 @@ def run_in_block(m: ti.template(), z: ti.i32, remaining: ti.i32) -> ti.i32:
     return ti.min(m.block_size - (z - (z // m.block_size) * m.block_size), remaining)
 
 
+@ti.func
+def box_run(m: ti.template(), anchor: ti.math.ivec3, i: ti.i32, j: ti.i32, k: ti.i32, size: ti.i32):
+    """The run of row (i, j) of a box that starts at box index k: (its first voxel's map index,
+    its length, whether its block is allocated). The walk every box kernel does per row:
+    `k = 0; while k < size: start, run, allocated = box_run(...); ...; k += run`."""
+    start = anchor + ti.Vector([i, j, k])
+    return start, run_in_block(m, start[2], size - k), voxel_allocated(m, start)
+
+
 # --- staleness -----------------------------------------------------------------------------------
 
 
@@ -168,9 +177,7 @@ def extract_network_input(
     for i, j in ti.ndrange(size, size):
         k = 0
         while k < size:
-            start = anchor + ti.Vector([i, j, k])
-            run = run_in_block(m, start[2], size - k)
-            allocated = voxel_allocated(m, start)
+            start, run, allocated = box_run(m, anchor, i, j, k, size)
             for r in range(run):
                 occupancy = 0.0
                 unknown = 1.0
