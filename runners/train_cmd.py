@@ -7,7 +7,8 @@ from typing import Any, Optional
 
 import typer
 
-from runners.options import ConfigFile, SetOverrides, resolve_config
+from runners.options import ConfigFile, SetOverrides
+from scfusion_ti.cli_support import resolve_config
 
 
 def train(
@@ -32,6 +33,10 @@ def train(
     val_limit: Optional[int] = typer.Option(None, "--val-limit", help="Validation sub-maps (default: 32)."),
     augment: Optional[bool] = typer.Option(
         None, "--augment/--no-augment", help="Horizontal flips and x/z swap (default: on)."
+    ),
+    init: Optional[Path] = typer.Option(
+        None, "--init", help="Start the generator from this checkpoint's weights (same width), e.g. the shipped "
+        "scfusion_ti/weights/completion.pt; a resumed run keeps its own weights.",
     ),
     balance: Optional[float] = typer.Option(
         None, "--balance",
@@ -68,7 +73,7 @@ def train(
         for key, value in dict(
             variant=variant, width=width, crop=crop, crop_height=crop_height, seed=seed, optimiser=optimiser, lr=lr,
             batch_size=batch_size, accumulation=accumulation, val_every=val_every,
-            val_limit=val_limit, augment=augment, balance=balance, device=device, precision=precision,
+            val_limit=val_limit, augment=augment, balance=balance, init=None if init is None else str(init), device=device, precision=precision,
         ).items()
         if value is not None
     }

@@ -151,3 +151,26 @@ def test_a_run_from_before_balanced_sampling_resumes_uniform(tmp_path: Path) -> 
     saved = {"options": {"variant": "gated", "width": 0.25, "crop": 16}}  # no "balance" key
     assert _resumed_options(saved, {}, tmp_path).balance == 0.0
     assert TrainOptions().balance == 0.5
+
+
+def test_init_starts_the_generator_from_a_checkpoint(data16: Path, tmp_path: Path) -> None:
+    from scfusion_ti.completion.train import _Run
+
+    first = tmp_path / "first"
+    _ok("train", data16, "--out", first, "--steps", "2", *TINY)
+    start = load_checkpoint(first / "last.pt").network.state_dict()
+    (tmp_path / "second").mkdir()
+    run = _Run(data16, tmp_path / "second", {"width": 0.25, "crop": 16, "init": str(first / "last.pt")}, {}, False)
+    for name, tensor in run.trainer.generator.state_dict().items():
+        assert torch.equal(tensor, start[name]), name
+    assert run.trainer.generator_optimiser.state_dict()["state"] == {}  # the optimiser starts fresh
+
+    def error(*args: object) -> str:
+        result = _invoke("train", data16, "--steps", "1", "--crop", "16", *args)
+        assert isinstance(result.exception, UserError), result.output
+        return str(result.exception)
+
+    assert "width 0.25, 0.5 was asked for" in error("--out", tmp_path / "w", "--init", first / "last.pt", "--width", "0.5")
+    assert "--init checkpoint not found" in error("--out", tmp_path / "m", "--init", tmp_path / "none.pt")
+    assert "cannot start a 'base' run" in error("--out", tmp_path / "b", "--init", first / "last.pt", "--width", "0.25",
+                                               "--variant", "base")

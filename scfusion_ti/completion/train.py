@@ -58,6 +58,7 @@ class TrainOptions:
     seed: int = 0
     augment: bool = True
     balance: float = 0.5  # share of crops centred on a rare-class voxel (completion.crops)
+    init: str | None = None  # a checkpoint whose generator weights a fresh run starts from (fine-tuning)
     val_every: int = 50  # optimiser steps between validations (0: only at the end)
     val_limit: int = 32  # validation sub-maps (the split's first ones)
     device: str = "cpu"  # or "cuda"
@@ -155,6 +156,20 @@ class _Run:
         self.step, self.elapsed, self.best = 0, 0.0, -math.inf
         if stored:
             self._restore(stored)
+        elif self.options.init is not None:
+            self._start_from(Path(self.options.init))
+
+    def _start_from(self, path: Path) -> None:
+        """The generator's weights from checkpoint `path` (same width; `full` trains a `gated`
+        generator, so it may start from one); optimiser and discriminator start fresh."""
+        if not path.is_file():
+            raise UserError(f"{path}: --init checkpoint not found")
+        generator_variant = "gated" if self.options.variant == "full" else self.options.variant
+        loaded = load_checkpoint(path, width=self.options.width)
+        if loaded.info.variant not in (self.options.variant, generator_variant):
+            raise UserError(f"{path}: a '{loaded.info.variant}' network cannot start a '{self.options.variant}' run")
+        self.trainer.generator.load_state_dict(loaded.network.state_dict())
+        log.info("generator starts from %s (step %d, data %s)", path, loaded.info.step, loaded.info.data_sha256[:12])
 
     def _stored_training(self, resume: bool) -> dict[str, Any] | None:
         last = self.out_dir / LAST
