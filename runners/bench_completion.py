@@ -1,32 +1,22 @@
-"""`scfusion bench completion`: forward time of the completion network per 64^3 sub-map.
-
-Every width is timed in the same run as the reference, width 1.0, so the printed ratios compare
-like with like on a busy machine; the plain module forward (fast path off) is timed as well.
-"""
+"""`scfusion bench completion`: forward time of the completion network per 64^3 sub-map, every width
+against width 1.0 in the same run (the timing itself: scfusion_ti/bench/completion.py)."""
 
 from __future__ import annotations
 
 import os
-import statistics
-import time
 from typing import Optional
 
 import typer
 
-DEFAULT_WIDTHS = (0.5, 0.4, 0.375, 0.3, 0.25)
-
-
-def _time_forward(completer, submap, repeats: int, warmup: int) -> tuple[float, float, float]:
-    """(median wall ms, min wall ms, median process-CPU ms) of Completer.complete."""
-    for _ in range(warmup):
-        completer.complete(submap)
-    wall, cpu = [], []
-    for _ in range(repeats):
-        start_wall, start_cpu = time.perf_counter(), time.process_time()
-        completer.complete(submap)
-        wall.append((time.perf_counter() - start_wall) * 1000)
-        cpu.append((time.process_time() - start_cpu) * 1000)
-    return statistics.median(wall), min(wall), statistics.median(cpu)
+from scfusion_ti.bench.completion import (
+    check_settings,
+    sample_submap,
+    set_torch_threads,
+    time_plain,
+    time_widths,
+    widest_within,
+    widths_to_time,
+)
 
 
 def completion(
@@ -45,46 +35,29 @@ def completion(
 
     Example: scfusion bench completion --threads 2 --width 0.4 --width 0.375
     """
-    import torch
-
-    from scfusion_ti.completion.layers import set_fast_inference
-    from scfusion_ti.completion.network import CompletionNet, count_parameters, scaled
-    from scfusion_ti.completion.predictor import Completer
-    from scfusion_ti.completion.synthetic import blocky_submaps
-    from scfusion_ti.errors import UserError
-
-    if threads < 1 or repeats < 1 or warmup < 0 or size < 16 or size % 2:
-        raise UserError("bench completion: --threads and --repeats >= 1, --warmup >= 0, --size even and >= 16")
-    torch.set_num_threads(threads)
-    widths = [1.0] + [w for w in (width or DEFAULT_WIDTHS) if w != 1.0]
-    submap = blocky_submaps(1, size, seed=0).network_input(0)
-    typer.echo(f"completion forward, {variant}, {size}^3 sub-map, torch {torch.__version__}, "
-               f"{torch.get_num_threads()} thread(s) of {os.cpu_count()} CPUs, "
+    check_settings(threads, repeats, warmup, size)
+    torch_version, threads_in_effect = set_torch_threads(threads)
+    widths = widths_to_time(width)
+    submap = sample_submap(size)
+    typer.echo(f"completion forward, {variant}, {size}^3 sub-map, torch {torch_version}, "
+               f"{threads_in_effect} thread(s) of {os.cpu_count()} CPUs, "
                f"median of {repeats} after {warmup} warm-up")
     typer.echo("| width | channels | parameters | median ms | min ms | CPU ms | vs width 1.0 |")
     typer.echo("|---|---|---|---|---|---|---|")
-    rows: list[tuple[str, float]] = []
-    reference = None
-    torch.manual_seed(0)
-    for w in widths:
-        net = CompletionNet(variant, w)
-        median, fastest, cpu = _time_forward(Completer(net), submap, repeats, warmup)
-        reference = median if reference is None else reference
-        channels = "/".join(str(scaled(c, w)) for c in (16, 32, 64, 128))
-        typer.echo(f"| {w:g} | {channels} | {count_parameters(net):,} | {median:.0f} | {fastest:.0f} | {cpu:.0f} | "
-                   f"{median / reference:.3f} |")
-        rows.append((f"{w:g}", median))
+    timings = []
+    for row in time_widths(variant, widths, submap, repeats, warmup):
+        timings.append(row)
+        reference = timings[0].timing.median_ms
+        t = row.timing
+        channels = "/".join(str(c) for c in row.channels)
+        typer.echo(f"| {row.width:g} | {channels} | {row.parameters:,} | {t.median_ms:.0f} | {t.min_ms:.0f} | "
+                   f"{t.cpu_ms:.0f} | {t.median_ms / reference:.3f} |")
     if plain:
-        set_fast_inference(False)
-        try:
-            median, fastest, cpu = _time_forward(Completer(CompletionNet(variant, 1.0)), submap, repeats, warmup)
-        finally:
-            set_fast_inference(True)
-        typer.echo(f"| 1 (plain modules, fast path off) | - | - | {median:.0f} | {fastest:.0f} | {cpu:.0f} | "
-                   f"{median / reference:.3f} |")
-    within = [(float(w), ms) for w, ms in rows if ms <= budget_ms]
-    if within:
-        best = max(within)
+        t = time_plain(variant, submap, repeats, warmup)
+        typer.echo(f"| 1 (plain modules, fast path off) | - | - | {t.median_ms:.0f} | {t.min_ms:.0f} | {t.cpu_ms:.0f} | "
+                   f"{t.median_ms / timings[0].timing.median_ms:.3f} |")
+    best = widest_within(timings, budget_ms)
+    if best is not None:
         typer.echo(f"widest width within {budget_ms:g} ms: {best[0]:g} ({best[1]:.0f} ms, {threads} thread(s))")
     else:
         typer.echo(f"no timed width within {budget_ms:g} ms at {threads} thread(s)")

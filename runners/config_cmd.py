@@ -7,7 +7,8 @@ from typing import Optional
 
 import typer
 
-from runners.options import ConfigFile, SetOverrides, resolve_config
+from runners.options import ConfigFile, SetOverrides
+from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.config import config_to_yaml
 
 config_app = typer.Typer(help="Show the configuration.", no_args_is_help=True)

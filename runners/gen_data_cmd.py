@@ -9,7 +9,8 @@ from typing import TYPE_CHECKING, Optional
 
 import typer
 
-from runners.options import ConfigFile, SetOverrides, resolve_config
+from runners.options import ConfigFile, SetOverrides
+from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
 
 if TYPE_CHECKING:

@@ -11,7 +11,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from runners.options import Every, Frames, Intrinsics, Trajectory, UpAxis, reader_options
+from runners.options import Every, Frames, Intrinsics, Trajectory, UpAxis
+from scfusion_ti.cli_support import reader_options
 from scfusion_ti.sensor.base import SequenceReader
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.sensor.registry import open_source

@@ -11,8 +11,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from runners.options import ConfigFile, Every, SetOverrides, UpAxis, reader_options, resolve_config
+from runners.options import ConfigFile, Every, SetOverrides, UpAxis
 from runners.run_cmd import BackendFlags, CheckpointOption, CRFSwitch
+from scfusion_ti.cli_support import reader_options, resolve_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.registry import open_source
 

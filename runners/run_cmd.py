@@ -19,9 +19,8 @@ from runners.options import (
     SetOverrides,
     Trajectory,
     UpAxis,
-    reader_options,
-    resolve_config,
 )
+from scfusion_ti.cli_support import reader_options, resolve_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.folder import discard_failed_run, prepare_run_folder
 from scfusion_ti.sensor.registry import open_source

@@ -14,7 +14,8 @@ from typing import Optional
 
 import typer
 
-from runners.options import SetOverrides, resolve_config
+from runners.options import SetOverrides
+from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
 
 # Held-out rooms the reported tables use; a sweep never runs on them.

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runners.benchmark_cmd import _update_results
+from scfusion_ti.bench.scene import update_results
 from scfusion_ti.evaluation.benchmark import (
     METHODS,
     PROTOCOLS_BY_KEY,
@@ -64,9 +64,9 @@ def test_rooms_add_up_as_summed_confusions(tmp_path: Path, rng: np.random.Genera
 def test_results_section_is_replaced_not_duplicated(tmp_path: Path) -> None:
     results = tmp_path / "RESULTS.md"
     results.write_text("# Results\n\nintro\n")
-    _update_results(results, "skip", "first table\n")
-    _update_results(results, "stream", "stream table\n")
-    _update_results(results, "skip", "second table\n")
+    update_results(results, "skip", "first table\n")
+    update_results(results, "stream", "stream table\n")
+    update_results(results, "skip", "second table\n")
     text = results.read_text()
     assert text.startswith("# Results\n\nintro\n")
     assert "second table" in text and "first table" not in text and text.count("benchmark:skip:begin") == 1

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dense_map import box_slices, read_dense, voxel_mask, write_dense
 from scfusion_ti.config import Config, load_config
 from scfusion_ti.crf import CRFResult, merge_write_back, regularize
 from scfusion_ti.fusion import fuse_submap, read_crf_snapshot, write_back_crf
 from scfusion_ti.geometry import world_to_map_for_up
 from scfusion_ti.mapping import OccupancyMap
+from scfusion_ti.testing.dense_map import box_slices, read_dense, voxel_mask, write_dense
 
 SIZE = 16
 ORIGIN = np.array([-0.8, -0.4, -0.8])

@@ -15,11 +15,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dense_map import box_slices, read_dense, voxel_mask, write_dense
 from scfusion_ti.config import Config, load_config
 from scfusion_ti.fusion import FusionCounts, fuse_submap
 from scfusion_ti.geometry import world_to_map_for_up
 from scfusion_ti.mapping import OccupancyMap
+from scfusion_ti.testing.dense_map import box_slices, read_dense, voxel_mask, write_dense
 
 SIZE = 16
 ORIGIN = np.array([-0.8, -0.4, -0.8])

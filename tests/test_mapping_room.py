@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from analytic_room import Room, box_room, orbit_trajectory
 from scfusion_ti.config import Config
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import intrinsics_matrix, world_to_map_for_up
@@ -25,6 +24,7 @@ from scfusion_ti.mapping.mesh import (
     write_mesh_ply,
     write_points_ply,
 )
+from scfusion_ti.testing.analytic_room import Room, box_room, orbit_trajectory
 
 WIDTH, HEIGHT = 160, 120
 K = intrinsics_matrix(577.87 / 4, 577.87 / 4, (WIDTH - 1) / 2, (HEIGHT - 1) / 2)

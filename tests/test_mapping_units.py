@@ -9,12 +9,12 @@ import warnings
 import numpy as np
 import pytest
 
-from analytic_room import WORLD_UP, box_room
 from scfusion_ti.config import Config, load_config
 from scfusion_ti.geometry import intrinsics_matrix, look_at, world_to_map_for_up
 from scfusion_ti.mapping import OccupancyMap, OutOfExtentWarning
 from scfusion_ti.mapping.block_data import FIELD_DTYPES
 from scfusion_ti.mapping.placement import origin_around_camera
+from scfusion_ti.testing.analytic_room import WORLD_UP, box_room
 
 WIDTH, HEIGHT = 160, 120
 K = intrinsics_matrix(577.87 / 4, 577.87 / 4, (WIDTH - 1) / 2, (HEIGHT - 1) / 2)

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from runners import bench_frontend
+from scfusion_ti.bench.frontend import import_open3d
 from scfusion_ti.errors import UserError
 from test_run_command import scfusion_process, write_room_sequence
 
@@ -15,7 +15,7 @@ from test_run_command import scfusion_process, write_room_sequence
 def test_missing_open3d_is_a_one_line_hint(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "open3d", None)  # makes `import open3d` raise ImportError
     with pytest.raises(UserError) as raised:
-        bench_frontend.import_open3d(0)
+        import_open3d(0)
     message = str(raised.value)
     assert "\n" not in message and "pip install" in message and "[bench]" in message and "libusb" in message
 

@@ -18,12 +18,12 @@ import pytest
 import trimesh
 import yaml
 
-from analytic_room import box_room, orbit_trajectory
 from scfusion_ti.geometry import intrinsics_matrix
 from scfusion_ti.mapping.export import MAP_NPZ_KEYS
 from scfusion_ti.pipeline import STAGES
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.sensor.scannet_writer import ScanNetWriter
+from scfusion_ti.testing.analytic_room import box_room, orbit_trajectory
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 WIDTH, HEIGHT, FRAMES = 160, 120, 10

@@ -17,7 +17,6 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from analytic_room import box_room, orbit_trajectory
 from runners import run_cmd
 from runners.cli import app
 from scfusion_ti.config import Config, replace
@@ -28,6 +27,7 @@ from scfusion_ti.run.loop import run_frames
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.sensor.playback import SensorPlayback
 from scfusion_ti.sensor.scannet import ScanNetReader
+from scfusion_ti.testing.analytic_room import box_room, orbit_trajectory
 from test_run_command import HEIGHT, RUN_FILES, WIDTH, K, check_timings_schema, write_room_sequence
 
 MAPPING_ONLY = replace(Config(), pipeline={"completion": False})

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from analytic_room import box_room, orbit_trajectory
-from dense_map import write_dense
 from scfusion_ti.config import Config, load_config
 from scfusion_ti.geometry import intrinsics_matrix, world_to_map_for_up
 from scfusion_ti.mapping import OccupancyMap
 from scfusion_ti.submap import cover_frustum, estimate_floor_height, floor_voxel_index, resolve_floor_height
+from scfusion_ti.testing.analytic_room import box_room, orbit_trajectory
+from scfusion_ti.testing.dense_map import write_dense
 
 WIDTH, HEIGHT = 640, 480
 K = intrinsics_matrix(577.87, 577.87, 319.5, 239.5)

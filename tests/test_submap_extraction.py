@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from analytic_room import box_room, orbit_trajectory
-from dense_map import read_dense, voxel_mask, write_dense
 from scfusion_ti.config import Config, load_config
 from scfusion_ti.geometry import intrinsics_matrix, world_to_map_for_up
 from scfusion_ti.mapping import OccupancyMap
 from scfusion_ti.submap import extract_submap
+from scfusion_ti.testing.analytic_room import box_room, orbit_trajectory
+from scfusion_ti.testing.dense_map import read_dense, voxel_mask, write_dense
 
 WIDTH, HEIGHT = 160, 120
 K = intrinsics_matrix(577.87 / 4, 577.87 / 4, (WIDTH - 1) / 2, (HEIGHT - 1) / 2)

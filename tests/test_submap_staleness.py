@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dense_map import box_slices, voxel_mask, write_dense
 from scfusion_ti.config import Config, load_config
 from scfusion_ti.geometry import world_to_map_for_up
 from scfusion_ti.mapping import OccupancyMap
 from scfusion_ti.submap import BoxStaleness, DueQueue, measure_staleness, pop_still_due, queue_due_boxes
+from scfusion_ti.testing.dense_map import box_slices, voxel_mask, write_dense
 
 ORIGIN = np.array([-3.2, -0.4, -3.2])
 TAU_T = 30

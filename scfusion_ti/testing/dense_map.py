@@ -1,7 +1,10 @@
-"""Hand-built maps for the sub-map and fusion tests: the whole extent as dense numpy arrays, written
-into and read back from an OccupancyMap block by block (through its write_blocks / read_blocks)."""
+"""Hand-built maps as dense numpy arrays over the whole extent, written into and read back from an
+OccupancyMap block by block (through its write_blocks / read_blocks), and the slicing that places a
+box in an extent. Importing this module imports Taichi (through the map)."""
 
 from __future__ import annotations
+
+from typing import Sequence
 
 import numpy as np
 
@@ -45,9 +48,15 @@ def read_dense(occupancy_map: OccupancyMap) -> tuple[dict[str, np.ndarray], np.n
         _by_block(array, occupancy_map.block_size)[data.blocks[:, 0], data.blocks[:, 1], data.blocks[:, 2]] = (
             data.fields[name]
         )
+    return fields, allocated_blocks(occupancy_map, data.blocks)
+
+
+def allocated_blocks(occupancy_map: OccupancyMap, blocks: np.ndarray | None = None) -> np.ndarray:
+    """bool over the block grid: the given block indices, by default the map's active blocks."""
+    blocks = occupancy_map.active_blocks() if blocks is None else blocks
     allocated = np.zeros(occupancy_map.grid_blocks, bool)
-    allocated[tuple(data.blocks.T)] = True
-    return fields, allocated
+    allocated[tuple(np.asarray(blocks, np.int64).reshape(-1, 3).T)] = True
+    return allocated
 
 
 def voxel_mask(allocated_blocks: np.ndarray, block_size: int) -> np.ndarray:
@@ -55,12 +64,16 @@ def voxel_mask(allocated_blocks: np.ndarray, block_size: int) -> np.ndarray:
     return allocated_blocks.repeat(block_size, 0).repeat(block_size, 1).repeat(block_size, 2)
 
 
-def box_slices(anchor, size: int, shape: tuple[int, int, int]) -> tuple[tuple[slice, ...], tuple[slice, ...]]:
-    """(slices into the extent, slices into the box) of the part of the box inside the extent."""
+def box_slices(
+    anchor: Sequence[int] | np.ndarray, size: int | Sequence[int], shape: Sequence[int]
+) -> tuple[tuple[slice, ...], tuple[slice, ...]]:
+    """(slices into the extent, slices into the box) of the part of the box inside the extent; the box
+    starts at `anchor` (extent voxels) and is `size` on every side, or (sx, sy, sz)."""
+    sizes = np.broadcast_to(np.asarray(size, np.int64), (3,))
     in_map, in_box = [], []
-    for a, n in zip(np.asarray(anchor, int), shape):
-        low, high = max(a, 0), min(a + size, n)
+    for a, s, n in zip(np.asarray(anchor, np.int64), sizes, shape):
+        low, high = max(int(a), 0), min(int(a + s), int(n))
         high = max(high, low)
         in_map.append(slice(low, high))
-        in_box.append(slice(low - a, high - a))
+        in_box.append(slice(int(low - a), int(high - a)))
     return tuple(in_map), tuple(in_box)

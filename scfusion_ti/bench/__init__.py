@@ -1,0 +1,12 @@
+"""The benchmarks' logic, one module per benchmark; arrays, dataclasses and dicts in and out, no
+command-line code (the typer entry points of the command line parse, call in here and print).
+
+- backend: per-box timings of the back-end's operations against references in the same run
+  (`scfusion bench backend`), on the map of room_scan;
+- frontend: our input processing + mapping against Open3D's TSDF integration (`scfusion bench frontend`);
+- completion: the completion network's forward time per width (`scfusion bench completion`);
+- scene: the paper's table 2 on held-out simulated rooms (`scfusion benchmark`).
+
+Torch, Taichi and Open3D are imported inside the functions that need them: the CLI imports these
+modules at start-up for their defaults.
+"""

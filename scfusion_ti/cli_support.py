@@ -1,0 +1,45 @@
+"""Command-line text turned into library objects: the layered config of --config, --set and a
+command's own flags, and the reader options of --up, --every, --frames, --intrinsics and
+--trajectory. No typer here: the command line defines the options and calls these, and so can
+anything else that takes the same text."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+from scfusion_ti.config import Config, load_config
+from scfusion_ti.errors import UserError
+from scfusion_ti.sensor.base import ReaderOptions
+
+
+def resolve_config(config_file: Optional[Path], overrides: Optional[list[str]], *more: str) -> Config:
+    """The defaults, then the file, then each --set, then the subcommand's own flags (`more`)."""
+    return load_config(config_file, [*(overrides or []), *more])
+
+
+def parse_intrinsics(text: Optional[str]) -> Optional[tuple[float, float, float, float]]:
+    """'fx,fy,cx,cy' as four floats; None stays None."""
+    if text is None:
+        return None
+    fields = [field.strip() for field in text.split(",")]
+    try:
+        values = tuple(float(field) for field in fields)
+    except ValueError:
+        values = ()
+    if len(values) != 4:
+        raise UserError(f"--intrinsics: expected four numbers fx,fy,cx,cy (got '{text}')")
+    return values  # type: ignore[return-value]
+
+
+def reader_options(
+    up: Optional[str],
+    every: int,
+    frames: Optional[int],
+    intrinsics: Optional[str],
+    trajectory: Optional[Path],
+) -> ReaderOptions:
+    """The ReaderOptions of the --up, --every, --frames, --intrinsics and --trajectory flags."""
+    return ReaderOptions(
+        up=up, every=every, frames=frames, intrinsics=parse_intrinsics(intrinsics), trajectory=trajectory
+    )
