@@ -14,7 +14,7 @@ from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
 
 if TYPE_CHECKING:
-    from scfusion_ti.completion.datagen import DatasetSummary
+    from scfusion_ti.datagen import DatasetSummary
 
 log = logging.getLogger("scfusion")
 
@@ -65,7 +65,7 @@ def gen_data(
     heldout = _heldout_family(generator, heldout_family)
     config = resolve_config(config_file, overrides)
     _prepare(out, overwrite)
-    from scfusion_ti.completion.datagen import RoomSettings, generate_dataset
+    from scfusion_ti.datagen import RoomSettings, generate_dataset
 
     command = _command_line(rooms, first_seed, every, frames, submaps_per_room, val_fraction, test_fraction,
                             config_file, overrides, generator, heldout)
@@ -117,7 +117,7 @@ def _check_arguments(rooms: int, workers: int, first_seed: int, every: int, fram
 
 
 def _prepare(out: Path, overwrite: bool) -> None:
-    from scfusion_ti.completion.datagen import existing_data
+    from scfusion_ti.datagen import existing_data
 
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder")

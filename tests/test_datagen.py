@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from runners.cli import app
-from scfusion_ti.completion.datagen import passes_filters
+from scfusion_ti.datagen import passes_filters
 from scfusion_ti.completion.shards import SPLITS, SubmapBatch, load_split, read_manifest, read_shard
 from scfusion_ti.config import load_config
 from scfusion_ti.errors import UserError
