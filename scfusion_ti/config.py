@@ -96,6 +96,9 @@ class SensorModelConfig(_Section):
             raise ValueError("sigma_min_voxels must not exceed sigma_max_voxels")
         if self.weight_max > 255:
             raise ValueError(f"weight_max must fit the map's uint8 depth weight (got {self.weight_max})")
+        for name in ("weight_increment", "weight_max"):
+            if not float(getattr(self, name)).is_integer():
+                raise ValueError(f"{name} must be a whole number for the uint8 depth weight (got {getattr(self, name)})")
         return self
 
 
@@ -223,6 +226,13 @@ class Config(_Section):
         if self.submap.size % self.map.block_size != 0:
             raise ValueError(
                 f"submap.size ({self.submap.size}) must be a multiple of map.block_size ({self.map.block_size})"
+            )
+        weight = self.fusion.completion_weight
+        if not (float(weight).is_integer() and weight < self.sensor_model.observed_weight):
+            # A completed voxel gets this uint8 depth weight and must not count as observed by depth.
+            raise ValueError(
+                f"fusion.completion_weight ({weight}) must be a whole number below "
+                f"sensor_model.observed_weight ({self.sensor_model.observed_weight})"
             )
         return self
 

@@ -63,6 +63,9 @@ def test_set_parses_lists_and_null() -> None:
         ("nosection.key=1", "nosection"),
         ("submap.tau_s=1.5", "submap.tau_s"),
         ("submap.covering=octree", "submap.covering"),
+        ("sensor_model.weight_increment=1.5", "weight_increment"),
+        ("fusion.completion_weight=2", "fusion.completion_weight"),  # not below observed_weight 2
+        ("fusion.completion_weight=0.5", "fusion.completion_weight"),  # not a whole number
     ],
 )
 def test_invalid_values_name_the_key(assignment: str, named_key: str) -> None:

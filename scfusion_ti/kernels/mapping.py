@@ -48,11 +48,8 @@ class SensorConstants:
 
     @classmethod
     def from_config(cls, config: Config) -> "SensorConstants":
-        model = config.sensor_model
+        model = config.sensor_model  # whole-number weights: checked by SensorModelConfig
         voxel = config.map.voxel_size
-        for name in ("weight_increment", "weight_max"):
-            value = getattr(model, name)
-            assert float(value).is_integer(), f"sensor_model.{name} must be a whole number for the uint8 weight"
         return cls(
             mu=model.mu,
             sigma_min=model.sigma_min_voxels * voxel,
