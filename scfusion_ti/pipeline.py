@@ -89,12 +89,13 @@ class SCFusion:
         from scfusion_ti.backend.scheduler import CompletionScheduler
         from scfusion_ti.backend.worker import CompletionWorker
 
+        # One source of truth: the worker and every stage the scheduler runs read this object's config.
         settings = self.config
         worker = CompletionWorker(completer, settings.crf, settings.fusion.label_weight_max, settings.submap.size,
                                   settings.pipeline.torch_threads, settings.pipeline.worker_niceness)
         worker.start()
-        return CompletionScheduler(settings, self.map, worker, self.timer, FloorTracker(floor_height),
-                                   self.backend_stats)
+        floor = FloorTracker(settings.map.floor_height, floor_height)
+        return CompletionScheduler(settings, self.map, worker, self.timer, floor, self.backend_stats)
 
     @classmethod
     def around_first_camera(
@@ -175,8 +176,8 @@ class SCFusion:
         return self.map.export()
 
     def close(self) -> None:
-        """Stop the completion worker (after its current job) and give the map's memory back to
-        Taichi; the object is unusable afterwards."""
+        """Stop the completion worker (after its current job) and give the map's storage back to the
+        process's pool (mapping/pool.py); the object is unusable afterwards."""
         self.stop_worker()
         self.map.release()
 

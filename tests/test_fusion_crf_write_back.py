@@ -52,7 +52,7 @@ def box_of(array: np.ndarray, anchor, fill) -> np.ndarray:
 def test_snapshot_matches_numpy(occupancy_map, anchor):
     random_labelled_map(occupancy_map, np.random.default_rng(1))
     fields, blocks = read_dense(occupancy_map)
-    snapshot = read_crf_snapshot(occupancy_map, np.array(anchor))
+    snapshot = read_crf_snapshot(occupancy_map, np.array(anchor), SIZE)
     allocated = voxel_mask(blocks, occupancy_map.block_size)
     occupied = allocated & (fields["depth_weight"] > 0) & (fields["log_odds"] > 0)  # labelled or not
     np.testing.assert_array_equal(snapshot.labels, box_of(fields["label"], anchor, 0))
@@ -75,7 +75,7 @@ def test_write_back_agrees_with_merge_write_back(occupancy_map, anchor):
     rng = np.random.default_rng(2)
     random_labelled_map(occupancy_map, rng)
     anchor = np.array(anchor)
-    snapshot = read_crf_snapshot(occupancy_map, anchor)
+    snapshot = read_crf_snapshot(occupancy_map, anchor, SIZE)
     result = random_result(snapshot, rng)
     # The map moves on between snapshot and write-back: some labels, some weights change.
     fields, blocks = read_dense(occupancy_map)
@@ -111,8 +111,8 @@ def test_write_back_skips_a_voxel_fused_in_between(occupancy_map, config):
     rng = np.random.default_rng(4)
     labels = rng.choice(np.array([3, 5, 10], np.uint8), size=(SIZE,) * 3)
     confidence = rng.uniform(0.3, 1.0, size=(SIZE,) * 3).astype(np.float32)
-    fuse_submap(occupancy_map, anchor, labels, confidence, frame=1)
-    snapshot = read_crf_snapshot(occupancy_map, anchor)
+    fuse_submap(occupancy_map, anchor, labels, confidence, frame=1, settings=config.fusion)
+    snapshot = read_crf_snapshot(occupancy_map, anchor, SIZE)
     assert snapshot.node_mask.all()
     result = regularize(snapshot.labels, snapshot.label_weight, snapshot.node_mask, config.crf,
                         config.fusion.label_weight_max)
@@ -120,7 +120,8 @@ def test_write_back_skips_a_voxel_fused_in_between(occupancy_map, config):
     touched = (3, 4, 5)
     second = np.zeros((SIZE,) * 3, np.uint8)
     second[touched] = 11
-    fuse_submap(occupancy_map, anchor, second, np.full((SIZE,) * 3, 0.9, np.float32), frame=2)
+    fuse_submap(occupancy_map, anchor, second, np.full((SIZE,) * 3, 0.9, np.float32), frame=2,
+                settings=config.fusion)
     touched_before, _ = read_dense(occupancy_map)
     in_map = tuple(a + t for a, t in zip(anchor, touched))
     kept_label, kept_weight = touched_before["label"][in_map], touched_before["label_weight"][in_map]
@@ -149,8 +150,8 @@ def test_a_later_completion_can_still_correct_what_the_crf_relabelled(occupancy_
     labels = np.full((SIZE,) * 3, 3, np.uint8)
     confidence = np.full((SIZE,) * 3, 0.9, np.float32)
     labels[odd], confidence[odd] = 8, 0.35
-    fuse_submap(occupancy_map, anchor, labels, confidence, frame=1)
-    snapshot = read_crf_snapshot(occupancy_map, anchor)
+    fuse_submap(occupancy_map, anchor, labels, confidence, frame=1, settings=config.fusion)
+    snapshot = read_crf_snapshot(occupancy_map, anchor, SIZE)
     crf_config = config.crf.model_copy(update={"write_back": write_back, "confidence_unit": 1.0, "weight": 1.0})
     result = regularize(snapshot.labels, snapshot.label_weight, snapshot.node_mask, crf_config,
                         config.fusion.label_weight_max)
@@ -161,7 +162,8 @@ def test_a_later_completion_can_still_correct_what_the_crf_relabelled(occupancy_
 
     again = np.zeros((SIZE,) * 3, np.uint8)
     again[odd] = 8
-    fuse_submap(occupancy_map, anchor, again, np.full((SIZE,) * 3, 0.9, np.float32), frame=2)
+    fuse_submap(occupancy_map, anchor, again, np.full((SIZE,) * 3, 0.9, np.float32), frame=2,
+                settings=config.fusion)
     after, _ = read_dense(occupancy_map)
     if write_back == "bounded":
         assert relabelled["label_weight"][in_map] <= np.float32(0.35)

@@ -77,10 +77,10 @@ OTHER_FIELDS = ("log_odds", "depth_weight", "label", "label_weight", "naive_labe
 # --- each rule on its own ----------------------------------------------------------------------------
 
 
-def test_predicted_empty_fuses_nothing_but_the_stamp(occupancy_map):
+def test_predicted_empty_fuses_nothing_but_the_stamp(occupancy_map, config):
     before = uniform_map(occupancy_map, 3.0, 6, label=5, label_weight=2.0)
     labels, confidence = prediction(0, 0.9)
-    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME)
+    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion)
     after, _ = read_dense(occupancy_map)
     assert counts == FusionCounts(0, 0, 0, 0)
     assert_unchanged(before, after, OTHER_FIELDS)
@@ -89,20 +89,20 @@ def test_predicted_empty_fuses_nothing_but_the_stamp(occupancy_map):
 
 
 @pytest.mark.parametrize("log_odds", [-5.0, 0.0], ids=["free", "L=0"])
-def test_map_empty_voxels_are_discarded(occupancy_map, log_odds):
+def test_map_empty_voxels_are_discarded(occupancy_map, config, log_odds):
     before = uniform_map(occupancy_map, log_odds, 4, label=3, label_weight=2.0)
     labels, confidence = prediction(5, 0.9)
-    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME)
+    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion)
     after, _ = read_dense(occupancy_map)
     assert counts == FusionCounts(labelled=0, completed=0, discarded=SIZE**3, blocks_allocated=0)
     assert_unchanged(before, after, OTHER_FIELDS)
 
 
-def test_unknown_voxels_become_occupied_but_not_observed(occupancy_map):
+def test_unknown_voxels_become_occupied_but_not_observed(occupancy_map, config):
     before = uniform_map(occupancy_map, 0.0, 0)
     labels, confidence = prediction(7, 0.6)
     labels[:, : SIZE // 2] = 0  # the lower half predicted empty
-    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME)
+    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion)
     after, _ = read_dense(occupancy_map)
     half = SIZE**3 // 2
     assert counts == FusionCounts(labelled=half, completed=half, discarded=0, blocks_allocated=0)
@@ -117,10 +117,10 @@ def test_unknown_voxels_become_occupied_but_not_observed(occupancy_map):
 
 
 @pytest.mark.parametrize("log_odds, weight", [(3.0, 6), (COMPLETION_LOG_ODDS, 1)], ids=["observed", "completed"])
-def test_occupied_voxels_get_labels_but_keep_occupancy(occupancy_map, log_odds, weight):
+def test_occupied_voxels_get_labels_but_keep_occupancy(occupancy_map, config, log_odds, weight):
     before = uniform_map(occupancy_map, log_odds, weight, label=5, label_weight=4.0)
     labels, confidence = prediction(5, 0.5)
-    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME)
+    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion)
     after, _ = read_dense(occupancy_map)
     assert counts == FusionCounts(labelled=SIZE**3, completed=0, discarded=0, blocks_allocated=0)
     assert_unchanged(before, after, ("log_odds", "depth_weight", "label", "naive_label"))
@@ -142,7 +142,7 @@ LABEL_CASES = {
 
 
 @pytest.mark.parametrize("weight", [6, 0], ids=["occupied", "unknown"])
-def test_label_fusion_equations(occupancy_map, weight):
+def test_label_fusion_equations(occupancy_map, config, weight):
     """One voxel per case, all in one box, in occupied or in unknown voxels."""
     shape = occupancy_map.shape
     fields = {"log_odds": np.full(shape, 3.0 if weight else 0.0, np.float32),
@@ -154,7 +154,7 @@ def test_label_fusion_equations(occupancy_map, weight):
         fields["label"][8 + n, 8, 8], fields["label_weight"][8 + n, 8, 8] = label, w
         labels[n, 0, 0], confidence[n, 0, 0] = predicted, c
     write_dense(occupancy_map, fields, np.ones(occupancy_map.grid_blocks, bool))
-    counts = fuse_submap(occupancy_map, anchor, labels, confidence, FRAME)
+    counts = fuse_submap(occupancy_map, anchor, labels, confidence, FRAME, config.fusion)
     after, _ = read_dense(occupancy_map)
     assert counts.labelled == len(LABEL_CASES) and counts.completed == (0 if weight else len(LABEL_CASES))
     for n, (name, (_, (label, w))) in enumerate(LABEL_CASES.items()):
@@ -162,7 +162,7 @@ def test_label_fusion_equations(occupancy_map, weight):
         assert after["label_weight"][8 + n, 8, 8] == pytest.approx(w, abs=1e-6), name
 
 
-def test_blocks_allocated_where_the_prediction_fills_unreached_space(occupancy_map):
+def test_blocks_allocated_where_the_prediction_fills_unreached_space(occupancy_map, config):
     """Map: only block (0, 1, 2) allocated. Box from (-4, 4, 20), partly outside the extent in x and
     z, overlaps blocks x 0..1, y 0..2, z 2..3 of the grid. Predicted occupied: the box's voxel
     x in [0, 8) of the box (map x -4..3: block x 0 and outside), y in [4, 12) (map y 8..15: block
@@ -173,7 +173,7 @@ def test_blocks_allocated_where_the_prediction_fills_unreached_space(occupancy_m
     labels, confidence = prediction(0, 0.8)
     labels[0:8, 4:12, :] = 10
     anchor = np.array([-4, 4, 20])
-    counts = fuse_submap(occupancy_map, anchor, labels, confidence, FRAME)
+    counts = fuse_submap(occupancy_map, anchor, labels, confidence, FRAME, config.fusion)
     after, blocks = read_dense(occupancy_map)
     expected_blocks = allocated.copy()
     expected_blocks[0, 1, 3] = True  # block (0, 1, 2) was allocated already
@@ -271,7 +271,7 @@ def test_fusion_matches_numpy_on_random_maps(occupancy_map, config, mode):
         write_dense(occupancy_map, random_fields(rng, occupancy_map.shape), allocated)
         before, blocks = read_dense(occupancy_map)
         labels, confidence = random_prediction(rng, 0.4)
-        counts = fuse_submap(occupancy_map, np.array(anchor), labels, confidence, FRAME, mode=mode)
+        counts = fuse_submap(occupancy_map, np.array(anchor), labels, confidence, FRAME, config.fusion, mode=mode)
         after, blocks_after = read_dense(occupancy_map)
         expected, expected_blocks, expected_counts = reference_fusion(
             before, blocks, np.array(anchor), labels, confidence, FRAME, mode, config)
@@ -282,12 +282,12 @@ def test_fusion_matches_numpy_on_random_maps(occupancy_map, config, mode):
             np.testing.assert_array_equal(after[name], expected[name], err_msg=name)
 
 
-def test_naive_mode_writes_only_naive_label(occupancy_map):
+def test_naive_mode_writes_only_naive_label(occupancy_map, config):
     rng = np.random.default_rng(8)
     write_dense(occupancy_map, random_fields(rng, occupancy_map.shape), np.ones(occupancy_map.grid_blocks, bool))
     before, _ = read_dense(occupancy_map)
     labels, _ = random_prediction(rng, 0.5)
-    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, None, FRAME, mode="naive")
+    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, None, FRAME, config.fusion, mode="naive")
     after, _ = read_dense(occupancy_map)
     assert_unchanged(before, after, ("log_odds", "depth_weight", "label", "label_weight"))
     box = (slice(8, 24),) * 3
@@ -310,14 +310,14 @@ def test_naive_mode_writes_only_naive_label(occupancy_map):
     mode=st.sampled_from(["gated", "naive"]),
 )
 def test_fusion_never_changes_occupancy_observed_by_depth(
-    occupancy_map, seed, state_weights, allocated_fraction, anchor, occupied_fraction, mode
+    occupancy_map, config, seed, state_weights, allocated_fraction, anchor, occupied_fraction, mode
 ):
     rng = np.random.default_rng(seed)
     allocated = rng.random(occupancy_map.grid_blocks) < allocated_fraction
     write_dense(occupancy_map, random_fields(rng, occupancy_map.shape, state_weights), allocated)
     before, _ = read_dense(occupancy_map)
     labels, confidence = random_prediction(rng, occupied_fraction)
-    fuse_submap(occupancy_map, np.array(anchor), labels, confidence, FRAME, mode=mode)
+    fuse_submap(occupancy_map, np.array(anchor), labels, confidence, FRAME, config.fusion, mode=mode)
     after, _ = read_dense(occupancy_map)
     observed = before["depth_weight"] >= 2
     np.testing.assert_array_equal(after["log_odds"][observed], before["log_odds"][observed])

@@ -4,13 +4,13 @@ weights: completion fills space depth never observed and agrees with the room's 
 always give the same map.
 
 Room 7 (a test seed, never a training seed >= 1000), 60 frames of 160x120 noisy depth (one in five
-of a 10 s walk). One map serves every run (placed anew in between, `shared_maps`): Taichi never
-gives a pointer SNode's memory back, so a test process holds only about a dozen maps.
+of a 10 s walk). One map serves every run (placed anew in between).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -23,12 +23,9 @@ from scfusion_ti.mapping import STATE_OCCUPIED, OccupancyMap
 from scfusion_ti.pipeline import COMPLETION, CRF, SUBMAP_EXTRACTION, SUBMAP_FUSION, SCFusion
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.sensor.scannet import ScanNetReader
-from shared_maps import PIPELINE_MAP, placed_map, skip_unless_in_own_process
 
 SEED, TRAJECTORY_FRAMES, EVERY = 7, 300, 5
 COMPLETION_LOG_ODDS = math.log2(0.51 / 0.49)
-
-skip_unless_in_own_process()
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +40,8 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def config() -> Config:
     # The whole system, the CRF included (off by default).
-    return load_config(overrides=["pipeline.sync_completion=true", "crf.enabled=true", PIPELINE_MAP])
+    return load_config(overrides=["pipeline.sync_completion=true", "crf.enabled=true",
+                                  "map.extent=[12.8, 6.4, 12.8]"])
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +60,10 @@ def completer(config: Config) -> Completer:
 
 
 @pytest.fixture(scope="module")
-def occupancy_map(taichi_cpu, config: Config, reader: ScanNetReader) -> OccupancyMap:
-    return placed_map(config, reader.first_valid_pose(), reader.world_to_map)
+def occupancy_map(taichi_cpu, config: Config, reader: ScanNetReader) -> Iterator[OccupancyMap]:
+    occupancy_map = OccupancyMap.around_camera(config, reader.first_valid_pose(), reader.world_to_map)
+    yield occupancy_map
+    occupancy_map.release()
 
 
 def run(config: Config, occupancy_map: OccupancyMap, reader: ScanNetReader, frames: list[Frame],

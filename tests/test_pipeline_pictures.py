@@ -1,12 +1,13 @@
 """The pictures of a run: the ray-cast render can leave out completion-only voxels (depth weight
 below 2) and everything above a height, and the views and the latency plot are written as PNGs.
 
-A hand-built 32^3-voxel region (1.6 m at 5 cm) of the pipeline tests' shared map, in map-frame
+A hand-built 32^3-voxel region (1.6 m at 5 cm) of a 12.8 x 6.4 x 12.8 m map, in map-frame
 coordinates from its min corner: an observed wall at z layers 24-25, and in front of it a
 completion-only slab (w = 1) at z layers 12-13 over map y 0-0.8 m."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import matplotlib.image
@@ -22,13 +23,11 @@ from scfusion_ti.mapping.block_data import FIELD_DTYPES, UNALLOCATED_VALUES
 from scfusion_ti.run.latency_plot import write_latency_plot
 from scfusion_ti.geometry import look_at
 from scfusion_ti.run.pictures import write_views
-from shared_maps import PIPELINE_MAP, placed_map, skip_unless_in_own_process
 
 VOXEL = 0.05
 REGION = 32  # voxels per side, 4 x 4 x 4 blocks
 CORNER_BLOCK = np.array([12, 4, 12])
 K = intrinsics_matrix(40.0, 40.0, 31.5, 31.5)
-skip_unless_in_own_process()
 
 
 def region_fields() -> dict[str, np.ndarray]:
@@ -52,11 +51,13 @@ def write_region(occupancy_map: OccupancyMap, fields: dict[str, np.ndarray]) -> 
 
 
 @pytest.fixture
-def occupancy_map(taichi_cpu) -> OccupancyMap:
+def occupancy_map(taichi_cpu) -> Iterator[OccupancyMap]:
     world_to_map = world_to_map_for_up("z")
-    occupancy_map = placed_map(load_config(overrides=[PIPELINE_MAP]), np.eye(4), world_to_map)
+    config = load_config(overrides=["map.extent=[12.8, 6.4, 12.8]"])
+    occupancy_map = OccupancyMap.around_camera(config, np.eye(4), world_to_map)
     write_region(occupancy_map, region_fields())
-    return occupancy_map
+    yield occupancy_map
+    occupancy_map.release()
 
 
 def world_pose(occupancy_map: OccupancyMap, camera_to_region: np.ndarray) -> np.ndarray:

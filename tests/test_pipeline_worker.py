@@ -1,21 +1,19 @@
 """The two-thread pipeline with fake completers on the analytic room (160x120): frames keep
 integrating at full speed while a slow completion runs, a failing or misbehaving completer is
 counted and mapping goes on, `finish` completes what is queued, naive fusion skips the CRF, and a
-slow front-end at a fixed sensor rate drops and counts frames with completion on.
-
-The map is the end-to-end tests' (`shared_maps`), placed anew for each test: Taichi keeps a pointer
-SNode's memory for good."""
+slow front-end at a fixed sensor rate drops and counts frames with completion on."""
 
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 
-from analytic_room import box_room, orbit_trajectory
+from scfusion_ti.testing.analytic_room import box_room, orbit_trajectory
 from scfusion_ti.config import Config, load_config, replace
 from scfusion_ti.geometry import world_to_map_for_up
 from scfusion_ti.labels import FURNITURE
@@ -25,11 +23,9 @@ from scfusion_ti.stages import COVERING
 from scfusion_ti.run.loop import run_frames
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.sensor.playback import SensorPlayback
-from shared_maps import PIPELINE_MAP, placed_map, skip_unless_in_own_process
 from test_run_command import HEIGHT, WIDTH, K
 
 FRAMES = 24
-skip_unless_in_own_process()
 
 
 @dataclass
@@ -71,12 +67,14 @@ def room_frames() -> list[Frame]:
 
 @pytest.fixture(scope="module")
 def config() -> Config:
-    return load_config(overrides=[PIPELINE_MAP])
+    return load_config(overrides=["map.extent=[12.8, 6.4, 12.8]"])
 
 
 @pytest.fixture
-def occupancy_map(taichi_cpu, config, room_frames) -> OccupancyMap:
-    return placed_map(config, room_frames[0].pose, world_to_map_for_up("z"))
+def occupancy_map(taichi_cpu, config, room_frames) -> Iterator[OccupancyMap]:
+    occupancy_map = OccupancyMap.around_camera(config, room_frames[0].pose, world_to_map_for_up("z"))
+    yield occupancy_map
+    occupancy_map.release()
 
 
 @pytest.fixture

@@ -1,9 +1,7 @@
 """`scfusion run` end to end on tiny ScanNet exports of the analytic room (160x120, 10 frames) and
 on the Redwood sample: the run folder's files and keys, frame counts, and one-line fatal errors.
 
-Each run is a fresh process, as users run it. That also keeps this module from piling up maps in the
-test process: Taichi never gives a pointer SNode's memory back (taichi-dev/taichi#5777), so one
-process holds only about a dozen maps that have allocated blocks."""
+Each run is a fresh process, as users run it."""
 
 from __future__ import annotations
 

@@ -2,8 +2,8 @@
 frame loop's drop counting with a slow front-end, and Ctrl-C: a run interrupted after N frames
 still writes complete outputs.
 
-The maps are module-wide and reset between tests: Taichi never gives a pointer SNode's memory back
-(taichi-dev/taichi#5777), so a test process holds only about a dozen maps that have allocated blocks.
+The maps are module-wide and reset between tests (cheaper than new ones; the pool in
+scfusion_ti/mapping/pool.py makes new ones safe too).
 """
 
 from __future__ import annotations

@@ -10,8 +10,6 @@ returned boxes must lie between the two sets, hence equal both where they agree.
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 from scipy.optimize import linprog
@@ -188,7 +186,7 @@ def test_covering_matches_brute_force(occupancy_map, config, rule):
     rng = np.random.default_rng(7)
     agreed = 0
     for pose, floor in random_poses(rng, POSES):
-        anchors = cover_frustum(occupancy_map, pose, K, WIDTH, HEIGHT, floor, rule=rule)
+        anchors = cover_frustum(occupancy_map, pose, K, WIDTH, HEIGHT, floor, config.submap, rule=rule)
         assert anchors.dtype == np.int32 and anchors.shape[1] == 3
         # Sub-maps start floor_margin voxel layers below the floor (ours), so they hold the floor.
         assert np.all(anchors[:, 1] == floor_voxel_index(occupancy_map, floor) - config.submap.floor_margin)
@@ -227,7 +225,7 @@ def test_every_allocated_voxel_in_view_lies_in_a_box(full_map, config, rule):
         y_low, y_high = slab(config, floor)
         in_slab = (centres[:, 1] >= y_low) & (centres[:, 1] <= y_high)
         wanted = voxels[in_view & in_slab]
-        anchors = cover_frustum(full_map, pose, K, WIDTH, HEIGHT, floor, rule=rule)
+        anchors = cover_frustum(full_map, pose, K, WIDTH, HEIGHT, floor, config.submap, rule=rule)
         inside_some = np.zeros(len(wanted), bool)
         for anchor in anchors:
             inside_some |= np.all((wanted >= anchor) & (wanted < anchor + box), axis=1)
@@ -243,7 +241,7 @@ def test_first_frustum_box_holds_the_region_minimum(occupancy_map, config):
     camera_to_map[:3, :3] = np.diag([-1.0, -1.0, 1.0])
     camera_to_map[:3, 3] = [0.013, 1.5, 0.021]
     pose = MAP_TO_WORLD @ camera_to_map
-    anchors = cover_frustum(occupancy_map, pose, K, WIDTH, HEIGHT, 0.0, rule="frustum")
+    anchors = cover_frustum(occupancy_map, pose, K, WIDTH, HEIGHT, 0.0, config.submap, rule="frustum")
     half_width = 5.0 * (319.5 + 0.5) / 577.87  # the far plane's half width, metres
     min_x = np.floor((0.013 - half_width - ORIGIN[0]) / 0.05)
     min_z = np.floor((0.021 + 0.01 - ORIGIN[2]) / 0.05)  # the near plane
@@ -252,12 +250,12 @@ def test_first_frustum_box_holds_the_region_minimum(occupancy_map, config):
     assert len(anchors) == 4
 
 
-def test_frustum_above_the_slab_has_no_boxes(occupancy_map):
+def test_frustum_above_the_slab_has_no_boxes(occupancy_map, config):
     camera_to_map = np.eye(4)
     camera_to_map[:3, :3] = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # optical axis map +y
     camera_to_map[:3, 3] = [0.0, 3.3, 0.0]  # above floor + 3.2 m
     pose = MAP_TO_WORLD @ camera_to_map
-    assert len(cover_frustum(occupancy_map, pose, K, WIDTH, HEIGHT, 0.0)) == 0
+    assert len(cover_frustum(occupancy_map, pose, K, WIDTH, HEIGHT, 0.0, config.submap)) == 0
 
 
 # --- floor height ----------------------------------------------------------------------------------
@@ -303,9 +301,9 @@ def test_floor_is_the_lowest_well_supported_surface(occupancy_map):
 
 
 def test_floor_height_precedence(occupancy_map):
-    configured = SimpleNamespace(config=load_config(overrides=["map.floor_height=0.35"]))
-    assert resolve_floor_height(configured, reader_floor_height=0.0, camera_height=1.5) == 0.35
-    unset = SimpleNamespace(config=Config())
-    assert resolve_floor_height(unset, reader_floor_height=0.1, camera_height=1.5) == 0.1
+    configured = load_config(overrides=["map.floor_height=0.35"]).map.floor_height
+    assert resolve_floor_height(occupancy_map, configured, reader_floor_height=0.0, camera_height=1.5) == 0.35
+    unset = Config().map.floor_height
+    assert resolve_floor_height(occupancy_map, unset, reader_floor_height=0.1, camera_height=1.5) == 0.1
     occupancy_map.reset()  # nothing observed: no estimate
-    assert resolve_floor_height(occupancy_map, reader_floor_height=None, camera_height=1.5) is None
+    assert resolve_floor_height(occupancy_map, unset, reader_floor_height=None, camera_height=1.5) is None

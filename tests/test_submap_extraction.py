@@ -64,7 +64,7 @@ def reference_input(exported: dict[str, np.ndarray], anchor: np.ndarray, map_ori
 )
 def test_extraction_matches_numpy_on_the_export(room_map, anchor):
     anchor = np.array(anchor)
-    extracted = extract_submap(room_map, anchor)
+    extracted = extract_submap(room_map, anchor, SIZE)
     assert extracted.network_input.shape == (2, SIZE, SIZE, SIZE) and extracted.network_input.dtype == np.float32
     assert extracted.frame == room_map.frame_count
     np.testing.assert_array_equal(extracted.anchor, anchor)
@@ -76,7 +76,7 @@ def test_extraction_matches_numpy_on_the_export(room_map, anchor):
 def test_extraction_sees_every_voxel_state(room_map):
     """The inside box holds observed free and occupied voxels, completion-only voxels (mask 1, 0)
     and unallocated ones, so the comparison above covers every branch."""
-    extracted = extract_submap(room_map, np.array([32, 0, 32]))
+    extracted = extract_submap(room_map, np.array([32, 0, 32]), SIZE)
     occupancy, unknown = extracted.network_input
     assert (occupancy > 0.5).sum() > 500 and (occupancy < -0.5).sum() > 10_000
     assert np.all(occupancy[unknown == 1] == 0) and 0.05 < unknown.mean() < 0.95
@@ -88,6 +88,6 @@ def test_extraction_sees_every_voxel_state(room_map):
 
 def test_extraction_fills_the_given_array(room_map):
     out = np.full((2, SIZE, SIZE, SIZE), 7.0, np.float32)
-    extracted = extract_submap(room_map, np.array([500, 0, 0]), out=out)
+    extracted = extract_submap(room_map, np.array([500, 0, 0]), SIZE, out=out)
     assert extracted.network_input is out
     assert np.all(out[0] == 0) and np.all(out[1] == 1)

@@ -26,7 +26,7 @@ def occupancy_map(taichi_cpu, config) -> OccupancyMap:
     return OccupancyMap(config, ORIGIN, world_to_map_for_up("z"))
 
 
-def test_counts_match_numpy_on_a_random_map(occupancy_map):
+def test_counts_match_numpy_on_a_random_map(occupancy_map, config):
     rng = np.random.default_rng(3)
     shape = occupancy_map.shape
     allocated_blocks = rng.random(occupancy_map.grid_blocks) < 0.4
@@ -36,7 +36,7 @@ def test_counts_match_numpy_on_a_random_map(occupancy_map):
     occupancy_map.frame_count = 75
     # Aligned, unaligned, partly outside the extent (below, above, beyond), wholly outside.
     anchors = np.array([[0, 0, 0], [64, 0, 64], [13, -5, 40], [-20, 8, 100], [90, 30, -33], [300, 0, 0]])
-    measured = measure_staleness(occupancy_map, anchors)
+    measured = measure_staleness(occupancy_map, anchors, config.submap.size, config.submap.tau_t)
     allocated = voxel_mask(allocated_blocks, occupancy_map.block_size)
     stale = allocated & ((stamps == -1) | (occupancy_map.frame_count - stamps > TAU_T))
     for n, anchor in enumerate(anchors):
@@ -47,7 +47,7 @@ def test_counts_match_numpy_on_a_random_map(occupancy_map):
     np.testing.assert_array_equal(measured.anchors, anchors)
 
 
-def test_tau_t_boundary_and_never_completed(occupancy_map):
+def test_tau_t_boundary_and_never_completed(occupancy_map, config):
     """One allocated block: stamps exactly tau_t old (fresh), tau_t + 1 old (stale), -1 (stale)."""
     blocks = np.zeros(occupancy_map.grid_blocks, bool)
     blocks[2, 1, 3] = True
@@ -58,7 +58,7 @@ def test_tau_t_boundary_and_never_completed(occupancy_map):
     stamps[17, 9, 24:29] = -1  # 5 voxels never completed
     write_dense(occupancy_map, {"completion_stamp": stamps}, blocks)
     occupancy_map.frame_count = 100
-    measured = measure_staleness(occupancy_map, np.array([[0, 0, 0]]))
+    measured = measure_staleness(occupancy_map, np.array([[0, 0, 0]]), config.submap.size, config.submap.tau_t)
     assert (measured.allocated[0], measured.stale[0]) == (512, 8)
 
 
@@ -141,8 +141,8 @@ def test_pop_still_due_skips_boxes_completed_meanwhile(occupancy_map, config):
     stamps[64:72, 0:8, 0:8] = 10  # box (64, 0, 0) completed long ago: still stale
     write_dense(occupancy_map, {"completion_stamp": stamps}, blocks)
     occupancy_map.frame_count = 50
-    box = pop_still_due(queue, occupancy_map)
+    box = pop_still_due(queue, occupancy_map, config.submap)
     assert box.anchor == (64, 0, 0) and box.stale_fraction == 1.0 and box.measured_frame == 50
     assert len(queue) == 1 and queue.dropped == 0
-    assert pop_still_due(queue, occupancy_map).anchor == (0, 0, 64)
-    assert pop_still_due(queue, occupancy_map) is None
+    assert pop_still_due(queue, occupancy_map, config.submap).anchor == (0, 0, 64)
+    assert pop_still_due(queue, occupancy_map, config.submap) is None

@@ -18,7 +18,11 @@ RENEW_FRAMES = 150
 
 
 class FloorTracker:
-    def __init__(self, reader_floor_height: float | None) -> None:
+    """configured_floor_height: the config's map.floor_height; reader_floor_height: the reader's
+    (None where it does not know the floor)."""
+
+    def __init__(self, configured_floor_height: float | None, reader_floor_height: float | None) -> None:
+        self.configured_floor_height = configured_floor_height
         self.reader_floor_height = reader_floor_height
         self._height: float | None = None
         self._tried_frame: int | None = None
@@ -26,15 +30,21 @@ class FloorTracker:
 
     def height(self, occupancy_map: OccupancyMap, camera_height: float) -> float | None:
         """The floor (map-frame y) for this frame, or None while it is not known yet."""
-        if occupancy_map.config.map.floor_height is not None or self.reader_floor_height is not None:
-            return resolve_floor_height(occupancy_map, self.reader_floor_height, camera_height)
+        if self.known:
+            return resolve_floor_height(occupancy_map, self.configured_floor_height, self.reader_floor_height,
+                                        camera_height)
         if self._due(occupancy_map.frame_count):
             self._tried_frame = occupancy_map.frame_count
             self.estimates += 1
-            estimate = resolve_floor_height(occupancy_map, None, camera_height)
+            estimate = resolve_floor_height(occupancy_map, None, None, camera_height)
             if estimate is not None:
                 self._height = estimate
         return self._height
+
+    @property
+    def known(self) -> bool:
+        """Whether the floor is given (by the config or the reader), so the map is never scanned for it."""
+        return self.configured_floor_height is not None or self.reader_floor_height is not None
 
     def _due(self, frame: int) -> bool:
         if self._tried_frame is None:

@@ -17,6 +17,10 @@ Asynchronous (the default), the owner never waits for the worker. With
 `config.pipeline.sync_completion` it completes every due box before returning, so the same frames
 always give the same map, bit for bit. The time spent blocked on the worker is returned, so that
 the front-end time counts only what the owner itself does.
+
+Every stage gets its settings passed from the scheduler's own `config` (its submap, fusion, crf
+and pipeline sections), the config the worker was made with too; of the map, the stages read only
+what its storage means (voxel grid, origin, observed_weight), never its config.
 """
 
 from __future__ import annotations
@@ -58,6 +62,8 @@ log = logging.getLogger("scfusion")
 
 
 class CompletionScheduler:
+    """floor: the floor tracker, made with this config's map.floor_height and the reader's."""
+
     def __init__(self, config: Config, occupancy_map: OccupancyMap, worker: CompletionWorker, timer: StageTimer,
                  floor: FloorTracker, stats: BackendStats) -> None:
         self.config = config
@@ -81,15 +87,16 @@ class CompletionScheduler:
         outside the extent, which changes nothing, while the worker runs its network once; returns
         when both are done."""
         worker_ready = self.worker.start_warm_up()
-        size = self.config.submap.size
+        submap = self.config.submap
+        size = submap.size
         outside = np.array([-2 * size] * 3, np.int32)
-        measure_staleness(self.map, outside[None])
-        extract_submap(self.map, outside, out=self._input)
+        measure_staleness(self.map, outside[None], size, submap.tau_t)
+        extract_submap(self.map, outside, size, out=self._input)
         empty = np.zeros((size,) * 3, np.uint8)
-        fuse_submap(self.map, outside, empty, np.zeros(empty.shape, np.float32), 0, self.config.fusion.mode)
-        snapshot = read_crf_snapshot(self.map, outside)
+        fuse_submap(self.map, outside, empty, np.zeros(empty.shape, np.float32), 0, self.config.fusion)
+        snapshot = read_crf_snapshot(self.map, outside, size)
         write_back_crf(self.map, snapshot, CRFResult(snapshot.labels, snapshot.label_weight, snapshot.node_mask))
-        if self.floor.reader_floor_height is None and self.config.map.floor_height is None:
+        if not self.floor.known:
             upward_surface_histogram(self.map)  # the floor estimate's kernel
         ti.sync()
         worker_ready.wait()
@@ -130,9 +137,10 @@ class CompletionScheduler:
             floor = self.floor.height(self.map, camera_height)
             if floor is None:
                 return  # no floor seen yet: sub-maps have no bottom
-            anchors = cover_frustum(self.map, frame.pose, frame.intrinsics, frame.width, frame.height, floor)
-            staleness = measure_staleness(self.map, anchors)
-            queue_due_boxes(self.queue, staleness, self.config.submap.tau_s, self.map.frame_count)
+            submap = self.config.submap
+            anchors = cover_frustum(self.map, frame.pose, frame.intrinsics, frame.width, frame.height, floor, submap)
+            staleness = measure_staleness(self.map, anchors, submap.size, submap.tau_t)
+            queue_due_boxes(self.queue, staleness, submap.tau_s, self.map.frame_count)
 
     # --- handing boxes to the worker ----------------------------------------------------------
     def _dispatch(self) -> bool:
@@ -141,11 +149,11 @@ class CompletionScheduler:
         if self._network_ticket is not None:
             return False
         with self.timer.stage(POP_DUE):  # re-measuring the waiting boxes is scheduling, not extraction
-            box = pop_still_due(self.queue, self.map)
+            box = pop_still_due(self.queue, self.map, self.config.submap)
         if box is None:
             return False
         with self.timer.stage(SUBMAP_EXTRACTION):
-            extracted = extract_submap(self.map, np.asarray(box.anchor), out=self._input)
+            extracted = extract_submap(self.map, np.asarray(box.anchor), self.config.submap.size, out=self._input)
         ticket = self._ticket(box, extracted.frame)
         self._network_ticket = ticket
         self._submit(NetworkJob(ticket, extracted.network_input))
@@ -193,7 +201,7 @@ class CompletionScheduler:
         self.timer.add(COMPLETION, done.milliseconds)
         with self.timer.stage(SUBMAP_FUSION):
             counts = fuse_submap(self.map, np.asarray(ticket.anchor), done.labels, done.confidence,
-                                 ticket.extracted_frame, self.config.fusion.mode)
+                                 ticket.extracted_frame, self.config.fusion)
         lag = self.map.frame_count - ticket.queued_frame
         self.stats.submaps += 1
         self.stats.voxels_completed += counts.completed
@@ -201,7 +209,7 @@ class CompletionScheduler:
         self.stats.record_event("fused", ticket.anchor, lag)
         if self.use_crf:
             with self.timer.stage(CRF_SNAPSHOT):
-                snapshot = read_crf_snapshot(self.map, np.asarray(ticket.anchor))
+                snapshot = read_crf_snapshot(self.map, np.asarray(ticket.anchor), self.config.submap.size)
             self._submit(CRFJob(ticket, snapshot))
 
     def _write_back(self, done: CRFDone) -> None:

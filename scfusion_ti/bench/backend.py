@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
 
-from scfusion_ti.config import Config
+from scfusion_ti.config import Config, SubmapConfig
 from scfusion_ti.labels import CHAIR, FLOOR, FURNITURE, NUM_SEMANTIC, OBJECTS, SOFA, TABLE, WALL
 
 # torch, Taichi and what needs them are imported inside the functions: the CLI imports this module
@@ -179,16 +179,18 @@ def map_cases(config: Config, rng: np.random.Generator) -> list[BackendCase]:
     init_taichi(config.pipeline.arch, config.pipeline.taichi_threads)
     scan = scan_room(config, rng)
     occupancy_map, anchor, frame = scan.occupancy_map, scan.anchor, scan.occupancy_map.frame_count
-    view = (occupancy_map, scan.last_pose, scan.intrinsics, scan.width, scan.height, 0.0)
+    submap, fusion = config.submap, config.fusion
+    size = submap.size
+    view = (occupancy_map, scan.last_pose, scan.intrinsics, scan.width, scan.height, 0.0, submap)
     covering = cover_frustum(*view)
-    observed_weight = config.sensor_model.observed_weight
+    observed_weight = occupancy_map.observed_weight
     camera_height = float(scan.last_pose[2, 3])  # world z up: the map's y
     buffer = np.empty((2,) + scan.labels.shape, np.float32)
-    agreement = _map_agreement(scan, covering, buffer)
+    agreement = _map_agreement(scan, covering, buffer, submap)
     # The first fusion allocates the blocks the prediction fills; the timed runs see the fused box.
-    first_fusion = fuse_submap(occupancy_map, anchor, scan.labels, scan.confidence, frame)
-    dense = DenseRegion(occupancy_map, covering)
-    snapshot = read_crf_snapshot(occupancy_map, anchor)
+    first_fusion = fuse_submap(occupancy_map, anchor, scan.labels, scan.confidence, frame, fusion)
+    dense = DenseRegion(occupancy_map, covering, size)
+    snapshot = read_crf_snapshot(occupancy_map, anchor, size)
     # The timed write-back writes the snapshot's own values: every node passes the check and is
     # written, and the map stays the same for the next run.
     same_values = CRFResult(snapshot.labels, snapshot.label_weight, snapshot.node_mask)
@@ -207,36 +209,37 @@ def map_cases(config: Config, rng: np.random.Generator) -> list[BackendCase]:
             f"(found {estimate_floor_height(occupancy_map, camera_height)} m), its reference over the covering.")
     numpy_name = "numpy on the export"
     cases = [
-        ("extraction", lambda: extract_submap(occupancy_map, anchor, out=buffer), 2.0,
+        ("extraction", lambda: extract_submap(occupancy_map, anchor, size, out=buffer), 2.0,
          numpy_name, lambda: dense.extraction(anchor, observed_weight)),
-        ("fusion, gated", lambda: fuse_submap(occupancy_map, anchor, scan.labels, scan.confidence, frame), 3.0,
-         numpy_name, lambda: dense.fuse_gated(anchor, scan.labels, scan.confidence, frame, config)),
-        ("fusion, naive", lambda: fuse_submap(occupancy_map, anchor, scan.labels, None, frame, "naive"), 3.0,
-         numpy_name, lambda: dense.fuse_naive(anchor, scan.labels, frame)),
-        ("crf snapshot", lambda: read_crf_snapshot(occupancy_map, anchor), None,
+        ("fusion, gated", lambda: fuse_submap(occupancy_map, anchor, scan.labels, scan.confidence, frame, fusion),
+         3.0, numpy_name, lambda: dense.fuse_gated(anchor, scan.labels, scan.confidence, frame, fusion)),
+        ("fusion, naive", lambda: fuse_submap(occupancy_map, anchor, scan.labels, None, frame, fusion, "naive"),
+         3.0, numpy_name, lambda: dense.fuse_naive(anchor, scan.labels, frame)),
+        ("crf snapshot", lambda: read_crf_snapshot(occupancy_map, anchor, size), None,
          numpy_name, lambda: dense.crf_snapshot(anchor)),
         ("crf write-back", lambda: write_back_crf(occupancy_map, snapshot, same_values), None,
          "crf.merge_write_back", numpy_write_back),
         ("floor estimate", lambda: estimate_floor_height(occupancy_map, camera_height), None,
          numpy_name, lambda: dense.upward_surfaces(observed_weight)),
-        (f"cover+stale, {len(covering)} boxes", lambda: measure_staleness(occupancy_map, cover_frustum(*view)), None,
-         numpy_name, lambda: dense.staleness(covering, occupancy_map.frame_count, config.submap.tau_t)),
+        (f"cover+stale, {len(covering)} boxes",
+         lambda: measure_staleness(occupancy_map, cover_frustum(*view), size, submap.tau_t), None,
+         numpy_name, lambda: dense.staleness(covering, occupancy_map.frame_count, submap.tau_t)),
     ]
     return [BackendCase(*case, note=note if n == 0 else "", uses_torch=False) for n, case in enumerate(cases)]
 
 
-def _map_agreement(scan: RoomScan, covering: np.ndarray, buffer: np.ndarray) -> str:
+def _map_agreement(scan: RoomScan, covering: np.ndarray, buffer: np.ndarray, submap: SubmapConfig) -> str:
     """Untimed, before any fusion: how far extraction and staleness agree with numpy."""
     from scfusion_ti.submap import extract_submap, measure_staleness
     from scfusion_ti.testing.references import DenseRegion
 
-    occupancy_map, config = scan.occupancy_map, scan.occupancy_map.config
-    dense = DenseRegion(occupancy_map, covering)
-    extracted = extract_submap(occupancy_map, scan.anchor, out=buffer).network_input
-    difference = np.abs(extracted - dense.extraction(scan.anchor, config.sensor_model.observed_weight)).max()
-    measured = measure_staleness(occupancy_map, covering)
+    occupancy_map = scan.occupancy_map
+    dense = DenseRegion(occupancy_map, covering, submap.size)
+    extracted = extract_submap(occupancy_map, scan.anchor, submap.size, out=buffer).network_input
+    difference = np.abs(extracted - dense.extraction(scan.anchor, occupancy_map.observed_weight)).max()
+    measured = measure_staleness(occupancy_map, covering, submap.size, submap.tau_t)
     same = np.array_equal(np.c_[measured.allocated, measured.stale],
-                          dense.staleness(covering, occupancy_map.frame_count, config.submap.tau_t))
+                          dense.staleness(covering, occupancy_map.frame_count, submap.tau_t))
     return f"max |extraction - numpy| = {difference:.1e}, staleness counts equal to numpy: {same}"
 
 

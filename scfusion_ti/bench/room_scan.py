@@ -45,9 +45,9 @@ def scan_room(config: Config, rng: np.random.Generator, frames: int = 10) -> Roo
     occupancy_map = OccupancyMap.around_camera(config, poses[0], world_to_map_for_up("z"))
     for pose in poses:
         occupancy_map.integrate(room.render_depth(pose, INTRINSICS, WIDTH, HEIGHT), INTRINSICS, pose)
-    anchors = cover_frustum(occupancy_map, poses[-1], INTRINSICS, WIDTH, HEIGHT, floor_height=0.0)
-    anchor = anchors[int(np.argmax(measure_staleness(occupancy_map, anchors).allocated))]
     size = config.submap.size
+    anchors = cover_frustum(occupancy_map, poses[-1], INTRINSICS, WIDTH, HEIGHT, 0.0, config.submap)
+    anchor = anchors[int(np.argmax(measure_staleness(occupancy_map, anchors, size, config.submap.tau_t).allocated))]
     grid = np.stack(np.meshgrid(*[np.arange(size)] * 3, indexing="ij"), -1) + anchor
     centres_world = occupancy_map.voxel_centers(grid.reshape(-1, 3)) @ occupancy_map.world_to_map[:3, :3]
     labels = room.label_at(centres_world).reshape((size,) * 3)

@@ -10,6 +10,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from scfusion_ti.completion.shards import SubmapBatch, make_batch
+from scfusion_ti.config import Config
 from scfusion_ti.geometry import transform_points
 from scfusion_ti.labels import NUM_CLASSES
 from scfusion_ti.mapping import OccupancyMap
@@ -26,12 +27,15 @@ SIMULATOR_FLOOR_HEIGHT = 0.0
 StageTimer = Callable[[str], AbstractContextManager]
 
 
-def floor_bottom(occupancy_map: OccupancyMap) -> tuple[float, int]:
-    """The floor height that run time uses for simulator input (config.map.floor_height if set,
-    else 0) and the map-y voxel index of the sub-maps' bottom layer."""
-    floor_height = resolve_floor_height(occupancy_map, SIMULATOR_FLOOR_HEIGHT, camera_height=0.0)
+def floor_bottom(occupancy_map: OccupancyMap, configured_floor_height: float | None,
+                 floor_margin: int) -> tuple[float, int]:
+    """The floor height that run time uses for simulator input (configured_floor_height,
+    map.floor_height, if set, else 0) and the map-y voxel index of the sub-maps' bottom layer
+    (floor_margin: submap.floor_margin)."""
+    floor_height = resolve_floor_height(occupancy_map, configured_floor_height, SIMULATOR_FLOOR_HEIGHT,
+                                        camera_height=0.0)
     assert floor_height is not None, "the reader's floor height is given, so it always resolves"
-    return floor_height, submap_bottom_index(occupancy_map, floor_height)
+    return floor_height, submap_bottom_index(occupancy_map, floor_height, floor_margin)
 
 
 def candidate_anchors(
@@ -43,21 +47,22 @@ def candidate_anchors(
     room: Room,
     random_boxes: int,
     rng: np.random.Generator,
+    config: Config,
 ) -> np.ndarray:
     """(N, 3) int32 distinct anchors in lexicographic order: the run-time covering of each pose
-    (config.submap.covering) and `random_boxes` boxes centred on random points of the room's
-    footprint, all bottom-aligned to the floor."""
-    floor_height, bottom = floor_bottom(occupancy_map)
-    covering = [cover_frustum(occupancy_map, pose, intrinsics, width, height, floor_height) for pose in poses]
-    inside = random_anchors(occupancy_map, room, bottom, random_boxes, rng)
+    (config.submap, its covering rule) and `random_boxes` boxes centred on random points of the
+    room's footprint, all bottom-aligned to the floor (config.map.floor_height, else the simulator's)."""
+    submap = config.submap
+    floor_height, bottom = floor_bottom(occupancy_map, config.map.floor_height, submap.floor_margin)
+    covering = [cover_frustum(occupancy_map, pose, intrinsics, width, height, floor_height, submap) for pose in poses]
+    inside = random_anchors(occupancy_map, room, bottom, random_boxes, rng, submap.size)
     return np.unique(np.concatenate([*covering, inside]).astype(np.int32).reshape(-1, 3), axis=0)
 
 
 def random_anchors(occupancy_map: OccupancyMap, room: Room, bottom: int, count: int,
-                   rng: np.random.Generator) -> np.ndarray:
-    """(count, 3) int32 anchors of boxes centred (in x and z) on uniform random points of the
-    room's interior footprint (world x-y), with bottom layer `bottom`."""
-    size = occupancy_map.config.submap.size
+                   rng: np.random.Generator, size: int) -> np.ndarray:
+    """(count, 3) int32 anchors of boxes of size^3 voxels (submap.size) centred (in x and z) on
+    uniform random points of the room's interior footprint (world x-y), with bottom layer `bottom`."""
     low, high = room.extent_xy
     centres = np.zeros((0, 2))
     while len(centres) < count:  # rejection sampling: an L-shaped room fills most of its bounding box
@@ -82,11 +87,11 @@ def passes_filters(target: np.ndarray) -> bool:
 
 
 def sample_boxes(occupancy_map: OccupancyMap, scene: Scene, anchors: np.ndarray, limit: int, rng: np.random.Generator,
-            clock: StageTimer) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray], int]:
-    """Up to `limit` boxes that pass the filters, chosen at random: the candidates in a random
-    order, the first `limit` that pass (a uniform choice among the passing ones that needs no
-    voxelization of the rest). Returns kept anchors, inputs, targets and how many were examined."""
-    size = occupancy_map.config.submap.size
+            clock: StageTimer, size: int) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray], int]:
+    """Up to `limit` boxes of size^3 voxels (submap.size) that pass the filters, chosen at random:
+    the candidates in a random order, the first `limit` that pass (a uniform choice among the
+    passing ones that needs no voxelization of the rest). Returns kept anchors, inputs, targets and
+    how many were examined."""
     kept, inputs, targets = [], [], []
     examined = 0
     for row in rng.permutation(len(anchors)):
@@ -99,7 +104,7 @@ def sample_boxes(occupancy_map: OccupancyMap, scene: Scene, anchors: np.ndarray,
         if not passes_filters(target):
             continue
         with clock("extract"):
-            inputs.append(extract_submap(occupancy_map, anchors[row]).network_input)
+            inputs.append(extract_submap(occupancy_map, anchors[row], size).network_input)
         targets.append(target)
         kept.append(anchors[row])
     return np.array(kept, np.int32).reshape(-1, 3), inputs, targets, examined

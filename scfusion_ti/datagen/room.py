@@ -82,8 +82,9 @@ class _StageClock:
 class RoomMaps:
     """One OccupancyMap for a sequence of rooms, placed anew around each room's first camera.
 
-    Why not a new map per room: see `OccupancyMap.reset`. tests/test_datagen.py checks that a
-    reused map gives the same sub-maps as a fresh one.
+    Placing one map anew is a little cheaper than a new map per room (which the pool, mapping/pool.py,
+    would hand back as the same object anyway). tests/test_datagen.py checks that a reused map
+    gives the same sub-maps as a fresh one.
     """
 
     def __init__(self, config: Config) -> None:
@@ -129,8 +130,9 @@ def room_submaps(seed: int, config: Config, settings: RoomSettings, camera: Dept
         rng = np.random.default_rng((seed, SAMPLING_STREAM))
         with clock("cover"):
             anchors = candidate_anchors(occupancy_map, poses, sequence.intrinsics, camera.width, camera.height,
-                                        scene.room, settings.random_boxes, rng)
-        kept, inputs, targets, examined = sample_boxes(occupancy_map, scene, anchors, settings.submaps_per_room, rng, clock)
+                                        scene.room, settings.random_boxes, rng, config)
+        kept, inputs, targets, examined = sample_boxes(occupancy_map, scene, anchors, settings.submaps_per_room, rng,
+                                                       clock, config.submap.size)
         origins = submap_origins(occupancy_map, kept)
     finally:
         if own_maps:

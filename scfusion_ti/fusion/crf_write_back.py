@@ -40,11 +40,11 @@ class WriteBackCounts:
     skipped: int
 
 
-def read_crf_snapshot(occupancy_map: OccupancyMap, anchor: np.ndarray) -> CRFSnapshot:
-    """The box at `anchor` (config.submap.size^3) as the CRF reads it, after the box's fusion."""
+def read_crf_snapshot(occupancy_map: OccupancyMap, anchor: np.ndarray, size: int) -> CRFSnapshot:
+    """The box of size^3 voxels (submap.size) at `anchor` as the CRF reads it, after the box's fusion."""
     anchor = np.asarray(anchor, dtype=np.int32).reshape(-1)
     assert anchor.shape == (3,), "anchor must be int[3]"
-    shape = (occupancy_map.config.submap.size,) * 3
+    shape = (int(size),) * 3
     labels = np.empty(shape, np.uint8)
     label_weight = np.empty(shape, np.float32)
     nodes = np.empty(shape, np.uint8)

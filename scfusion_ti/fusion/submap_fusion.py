@@ -34,6 +34,7 @@ from scfusion_ti.kernels.submap import anchor_vector
 from scfusion_ti.labels import NUM_CLASSES
 
 if TYPE_CHECKING:
+    from scfusion_ti.config import FusionConfig
     from scfusion_ti.mapping import OccupancyMap
 
 FUSION_MODES = ("gated", "naive")
@@ -57,20 +58,23 @@ def fuse_submap(
     labels: np.ndarray,
     confidence: np.ndarray | None,
     frame: int,
+    settings: FusionConfig,
     mode: str | None = None,
 ) -> FusionCounts:
     """Fuse a prediction into the box at `anchor` (module docstring). labels: uint8 (S, S, S) ids
-    0..11 indexed [x, y, z] like the extracted input; confidence: float32 (S, S, S) softmax value of
-    each label, in [0, 1] (unused, may be None, in naive mode); frame: the box's
-    ExtractedSubmap.frame, written as completion stamp; mode: default config.fusion.mode."""
-    settings = occupancy_map.config.fusion
+    0..11 indexed [x, y, z] like the extracted input, a cube whose side S is the box's (submap.size);
+    confidence: float32 (S, S, S) softmax value of each label, in [0, 1] (unused, may be None, in
+    naive mode); frame: the box's ExtractedSubmap.frame, written as completion stamp; settings: the
+    fusion section (completion_probability, completion_weight, label_weight_max, mode); mode:
+    default settings.mode."""
     mode = settings.mode if mode is None else mode
     assert mode in FUSION_MODES, f"fusion mode must be one of {FUSION_MODES} (got {mode!r})"
     anchor = np.asarray(anchor, dtype=np.int32).reshape(-1)
     assert anchor.shape == (3,), "anchor must be int[3]"
-    size = occupancy_map.config.submap.size
     labels = np.ascontiguousarray(labels)
-    assert labels.shape == (size, size, size) and labels.dtype == np.uint8, f"labels must be uint8 {(size,) * 3}"
+    assert labels.ndim == 3 and len(set(labels.shape)) == 1 and labels.dtype == np.uint8, (
+        f"labels must be a uint8 cube (S, S, S) (got {labels.dtype} {labels.shape})"
+    )
     assert int(labels.max(initial=0)) < NUM_CLASSES, f"label ids must be 0..{NUM_CLASSES - 1}"
     counts = np.zeros(kernels.NUM_COUNTS, np.int32)
     at = anchor_vector(anchor)
@@ -83,7 +87,7 @@ def fuse_submap(
         assert confidence.shape == labels.shape and confidence.dtype == np.float32, "confidence: float32, labels' shape"
         p = settings.completion_probability
         weight = settings.completion_weight
-        assert float(weight).is_integer() and 0 < weight < occupancy_map.config.sensor_model.observed_weight, (
+        assert float(weight).is_integer() and 0 < weight < occupancy_map.observed_weight, (
             "fusion.completion_weight must be a whole number below sensor_model.observed_weight (uint8 weight)"
         )
         kernels.fuse_gated(

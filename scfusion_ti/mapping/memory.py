@@ -1,9 +1,10 @@
 """Measured memory per allocated voxel, Taichi's allocator included (not a sum of dtype sizes).
 
-A scratch map of the same voxel layout allocates and writes many blocks; the growth of the
-process's resident memory over the voxels allocated is the figure. It runs in a fresh process:
-in one that has freed maps, Taichi would hand back pages that are already resident and the growth
-would read low. Host memory (Linux /proc/self/statm); the layout is the same on CUDA.
+A scratch SNode tree of a map's fields (pool.VoxelStorage) allocates and writes many blocks; the
+growth of the process's resident memory over the voxels allocated is the figure. It runs in a fresh
+process: in one whose maps freed blocks, Taichi would hand back pages that are already resident and
+the growth would read low. Host memory (Linux /proc/self/statm); the layout is the same on CUDA.
+Imports no map code at module level, and never occupancy_map.py (which uses this module).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ _PROBE_GRID = (16, 8, 16)  # 2047 blocks written: 1 M voxels, about 16 MB
 
 
 def resident_bytes() -> int:
+    """The process's resident memory now (Linux)."""
     statm = Path("/proc/self/statm")
     if not statm.is_file():
         raise RuntimeError("resident memory is only measured on Linux (/proc/self/statm)")
@@ -37,28 +39,25 @@ def measured_bytes_per_voxel(block_size: int = 8) -> float:
 
 
 def probe_in_this_process(block_size: int) -> float:
-    """Write every block of a scratch map but one (which compiles the kernel) and divide the resident
+    """Write every block of a scratch tree but one (which compiles the kernel) and divide the resident
     memory it added by the voxels written. Only meaningful in a process that has freed no map."""
     import taichi as ti
 
-    from scfusion_ti.config import Config, replace
-    from scfusion_ti.mapping.block_data import BlockData
-    from scfusion_ti.mapping.occupancy_map import OccupancyMap
+    from scfusion_ti.kernels import mapping
+    from scfusion_ti.mapping.block_data import FIELD_DTYPES, BlockData
+    from scfusion_ti.mapping.pool import VoxelLayout, VoxelStorage
 
-    base = Config()
-    block_metres = base.map.voxel_size * block_size
-    extent = [n * block_metres for n in _PROBE_GRID]
-    config = replace(base, map={"block_size": block_size, "extent": extent, "below_camera": extent[1] / 2})
-    scratch = OccupancyMap(config, np.zeros(3), np.eye(4))
+    # A tree of its own, outside the pool: the probe is the only user of this process.
+    scratch = VoxelStorage(VoxelLayout(block_size, _PROBE_GRID))
     every_block = np.stack(np.meshgrid(*[np.arange(n) for n in _PROBE_GRID], indexing="ij"), -1).reshape(-1, 3)
     data = BlockData.empty(every_block, block_size)
     for array in data.fields.values():
         array.fill(1)  # real content touches every page
-    scratch.write_blocks(_rows(data, slice(0, 1)))
-    rest = _rows(data, slice(1, None))
+    first, rest = _rows(data, slice(0, 1)), _rows(data, slice(1, None))
+    mapping.scatter_blocks(scratch, first.blocks, *(first.fields[name] for name in FIELD_DTYPES))
     ti.sync()
     before = resident_bytes()
-    scratch.write_blocks(rest)
+    mapping.scatter_blocks(scratch, rest.blocks, *(rest.fields[name] for name in FIELD_DTYPES))
     ti.sync()
     return (resident_bytes() - before) / (len(rest) * block_size**3)
 

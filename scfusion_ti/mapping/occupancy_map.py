@@ -1,7 +1,8 @@
 """The global sparse occupancy map (DESIGN.md section 4) and its per-frame integration.
 
 Voxel blocks live under one Taichi `pointer` SNode over the bounded extent, `dense` block_size^3
-inside, one dense child per field. Only the map owner's thread may call into this class.
+inside, one dense child per field; the SNode tree comes from the process's pool (pool.py), so maps
+can be made and released any number of times. Only the map owner's thread may call into this class.
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
+from collections.abc import Hashable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -20,9 +22,11 @@ from scfusion_ti.config import Config
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import intrinsics_problem, pose_problem
 from scfusion_ti.kernels import input_processing, mapping, raycast
+from scfusion_ti.mapping import memory
 from scfusion_ti.mapping.block_data import FIELD_DTYPES, UNALLOCATED_VALUES, BlockData
 from scfusion_ti.mapping.export import MapLayout, map_npz_arrays, read_map_state, write_map_state
 from scfusion_ti.mapping.placement import origin_around_camera
+from scfusion_ti.mapping.pool import POOL, STORAGE_FIELDS, VoxelLayout
 
 log = logging.getLogger("scfusion")
 
@@ -60,9 +64,14 @@ class OccupancyMap:
     ``ti.is_active(m.blocks, b)``); kernels that write into unallocated space call
     ``kernels.mapping.ensure_block_active`` once per block first."""
 
-    def __init__(self, config: Config, origin: np.ndarray, world_to_map: np.ndarray) -> None:
+    def __new__(cls, config: Config, origin: np.ndarray, world_to_map: np.ndarray) -> "OccupancyMap":
+        # The fields come from the process's pool (pool.py), and a released map of the same layout
+        # and compiled constants comes back as this very object, so that its kernels do not compile again.
         if runtime.current_arch() is None:
             raise RuntimeError("OccupancyMap needs Taichi: call scfusion_ti.runtime.init_taichi first")
+        return POOL.take(cls, voxel_layout(config), compiled_constants(config))
+
+    def __init__(self, config: Config, origin: np.ndarray, world_to_map: np.ndarray) -> None:
         origin = np.array(origin, dtype=np.float64)
         world_to_map = np.array(world_to_map, dtype=np.float64)
         assert origin.shape == (3,) and np.all(np.isfinite(origin)), "origin must be finite float64[3]"
@@ -77,36 +86,20 @@ class OccupancyMap:
         self.grid_blocks: tuple[int, int, int] = (gx, gy, gz)
         self.shape: tuple[int, int, int] = (gx * self.block_size, gy * self.block_size, gz * self.block_size)
         self.sensor = mapping.SensorConstants.from_config(config)
+        # The depth weight from which a voxel counts as observed (sensor_model.observed_weight).
+        self.observed_weight = float(config.sensor_model.observed_weight)
         self.frame_count = 0
-        self._stamp = 0  # increases with every update, never reset: touched_stamp compares against it
+        self._stamp = 0  # increases with every update (touched_stamp compares against it), 0 when cleared
         self._warned_out_of_extent = False
         self._depth: ti.Ndarray | None = None
-        self._allocate_fields()
+        for name in STORAGE_FIELDS:  # the Taichi members, from the storage the pool gave __new__
+            setattr(self, name, getattr(self._storage, name))
 
     @classmethod
     def around_camera(cls, config: Config, first_pose: np.ndarray, world_to_map: np.ndarray) -> "OccupancyMap":
         """The extent placed around the first camera (DESIGN.md section 2)."""
         camera_in_map = (np.asarray(world_to_map, np.float64) @ np.asarray(first_pose, np.float64))[:3, 3]
         return cls(config, origin_around_camera(config.map, camera_in_map), world_to_map)
-
-    def _allocate_fields(self) -> None:
-        builder = ti.FieldsBuilder()
-        self.log_odds = ti.field(ti.f32)
-        self.depth_weight = ti.field(ti.u8)
-        self.label = ti.field(ti.u8)
-        self.label_weight = ti.field(ti.f32)
-        self.completion_stamp = ti.field(ti.i32)
-        self.naive_label = ti.field(ti.u8)
-        self.blocks = builder.pointer(ti.ijk, self.grid_blocks)
-        for name in FIELD_DTYPES:
-            self.blocks.dense(ti.ijk, self.block_size).place(getattr(self, name))
-        self.touched_stamp = ti.field(ti.i32)
-        builder.dense(ti.ijk, self.grid_blocks).place(self.touched_stamp)
-        self.touched_list = ti.Vector.field(4, ti.i32)
-        builder.dense(ti.i, self.num_grid_blocks).place(self.touched_list)
-        self.counters = ti.field(ti.i32)
-        builder.dense(ti.i, mapping.NUM_COUNTERS).place(self.counters)
-        self._tree = builder.finalize()
 
     @property
     def num_grid_blocks(self) -> int:
@@ -322,19 +315,16 @@ class OccupancyMap:
         return loaded
 
     def measured_bytes_per_voxel(self) -> float:
-        """Resident host memory per allocated voxel, Taichi's pool included, measured on a scratch
-        map of this block size in a fresh process (cached; takes a few seconds the first time)."""
-        from scfusion_ti.mapping.memory import measured_bytes_per_voxel
-
-        return measured_bytes_per_voxel(self.block_size)
+        """Resident host memory per allocated voxel of this block size (`memory.measured_bytes_per_voxel`)."""
+        return memory.measured_bytes_per_voxel(self.block_size)
 
     # --- lifetime -------------------------------------------------------------------------------
     def reset(self, origin: np.ndarray | None = None) -> None:
-        """Free every block; the map is as new (its one out-of-extent warning stays spent), placed at
-        `origin` if given. Reusing one map beats making a new one per sequence: Taichi compiles the
-        kernels again for every new map, and a process that filled and released about 14 full-extent
-        maps crashed in FieldsBuilder.finalize (Taichi 1.7.4)."""
-        mapping.deactivate_all_blocks(self)
+        """Free every block and zero the bookkeeping: the map is as new (its one out-of-extent warning
+        stays spent), placed at `origin` if given. The same as `release` then a new map of this
+        config, which the pool turns into this object with its storage cleared (pool.py)."""
+        self._storage.clear()
+        self._stamp = 0
         self.frame_count = 0
         if origin is not None:
             origin = np.array(origin, dtype=np.float64)
@@ -347,12 +337,26 @@ class OccupancyMap:
         self.reset(origin_around_camera(self.config.map, camera_in_map))
 
     def release(self) -> None:
-        """Give the fields' memory back to Taichi; the map is unusable afterwards."""
-        self._tree.destroy()
+        """Give the map's storage back to the process's pool, for the next map of its layout; a second
+        call does nothing. The map is unusable afterwards: drop it, since the next OccupancyMap of
+        the same layout and sensor model may be this very object, re-initialised."""
+        self._depth = None
+        POOL.give_back(self)
 
 
 # The per-field arguments of gather_blocks and scatter_blocks, in their order.
 _FIELD_ORDER = tuple(FIELD_DTYPES)
+
+
+def voxel_layout(config: Config) -> VoxelLayout:
+    """The layout of the SNode tree of a map made with `config`."""
+    return VoxelLayout(int(config.map.block_size), tuple(int(n) for n in config.map.grid_blocks))
+
+
+def compiled_constants(config: Config) -> Hashable:
+    """What the kernels bake in from a map made with `config`, beyond its layout (the sensor model
+    in kernel units); maps that agree on it and the layout can share compiled kernels."""
+    return mapping.SensorConstants.from_config(config)
 
 
 def _camera_problem(intrinsics: np.ndarray, pose: np.ndarray) -> str | None:

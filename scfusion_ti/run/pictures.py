@@ -78,7 +78,7 @@ def render_pair(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(before, after, labels after) images from one camera-to-world pose."""
     intrinsics = intrinsics_matrix(FOCAL, FOCAL, (WIDTH - 1) / 2, (HEIGHT - 1) / 2)
-    observed = int(occupancy_map.config.sensor_model.observed_weight)
+    observed = int(occupancy_map.observed_weight)
     views = []
     for min_weight, by_class in ((observed, False), (1, True)):
         depth, labels = occupancy_map.render(pose_world, intrinsics, WIDTH, HEIGHT, near=0.05, far=30.0,

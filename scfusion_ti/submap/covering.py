@@ -1,6 +1,6 @@
 """Which sub-map boxes cover the camera's view (DESIGN.md section 5, paper section 3.2.1).
 
-A box is `config.submap.size`^3 voxels identified by its anchor, the min-corner voxel index in the
+A box is `submap.size`^3 voxels identified by its anchor, the min-corner voxel index in the
 map's voxel grid (int32[3]; it may lie partly outside the extent). Every box of a covering has its
 bottom at the floor, so boxes span the slab floor .. floor + size voxels, and a box meets the
 region to cover (the view frustum intersected with that slab) iff its x-z square meets the region's
@@ -10,7 +10,7 @@ The frustum is the image rectangle [-0.5, W - 0.5] x [-0.5, H - 0.5] (every pixe
 so every voxel the mapping can update from this view is inside) between camera depths
 submap.frustum_near and submap.frustum_far.
 
-Rules (config.submap.covering):
+Rules (submap.covering):
 - `frustum` (paper): the first box takes the minimum x and z of the region (the voxels holding
   them), adjacent boxes follow with stride `size` (no overlap) until the region is covered.
 - `grid` (ours): boxes snap to a global grid of `size`-voxel cells in x and z anchored at voxel
@@ -27,6 +27,7 @@ from scfusion_ti.geometry import intrinsics_problem, pose_problem
 from scfusion_ti.kernels import submap as kernels
 
 if TYPE_CHECKING:
+    from scfusion_ti.config import SubmapConfig
     from scfusion_ti.mapping import OccupancyMap
 
 COVERING_RULES = ("frustum", "grid")
@@ -45,22 +46,23 @@ def floor_voxel_index(occupancy_map: OccupancyMap, floor_height: float) -> int:
     return int(round((float(floor_height) - occupancy_map.origin[1]) / occupancy_map.voxel_size))
 
 
-def submap_bottom_index(occupancy_map: OccupancyMap, floor_height: float) -> int:
-    """The map-y voxel index of every sub-map's bottom layer: config.submap.floor_margin layers below
-    the floor surface (ours), so that sub-maps hold the floor's own voxels and the network learns it."""
-    return floor_voxel_index(occupancy_map, floor_height) - occupancy_map.config.submap.floor_margin
+def submap_bottom_index(occupancy_map: OccupancyMap, floor_height: float, floor_margin: int) -> int:
+    """The map-y voxel index of every sub-map's bottom layer: floor_margin (submap.floor_margin) layers
+    below the floor surface (ours), so that sub-maps hold the floor's own voxels and the network learns it."""
+    return floor_voxel_index(occupancy_map, floor_height) - int(floor_margin)
 
 
 def frustum_corners(
-    occupancy_map: OccupancyMap, pose: np.ndarray, intrinsics: np.ndarray, width: int, height: int
+    occupancy_map: OccupancyMap, pose: np.ndarray, intrinsics: np.ndarray, width: int, height: int,
+    near: float, far: float,
 ) -> np.ndarray:
-    """(8, 3) map-frame corners of the view frustum: near plane 0-3, far plane 4-7."""
-    settings = occupancy_map.config.submap
+    """(8, 3) map-frame corners of the view frustum between camera depths near and far
+    (submap.frustum_near, submap.frustum_far): near plane 0-3, far plane 4-7."""
     camera_to_map = occupancy_map.world_to_map @ np.asarray(pose, np.float64)
     inverse_k = np.linalg.inv(np.asarray(intrinsics, np.float64))
     pixels = np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]])
     rays = np.c_[pixels, np.ones(4)] @ inverse_k.T  # camera frame, z = 1
-    corners = np.concatenate([rays * settings.frustum_near, rays * settings.frustum_far])
+    corners = np.concatenate([rays * near, rays * far])
     return corners @ camera_to_map[:3, :3].T + camera_to_map[:3, 3]
 
 
@@ -128,21 +130,25 @@ def cover_frustum(
     width: int,
     height: int,
     floor_height: float,
+    settings: SubmapConfig,
     rule: str | None = None,
 ) -> np.ndarray:
     """(N, 3) int32 anchors of the boxes that cover the view frustum between the sub-maps' bottom
-    (`submap_bottom_index`, just below the floor) and size voxels above it, in lexicographic order; pose is camera-to-world. rule: `frustum` or `grid`
-    (default config.submap.covering). Only boxes that meet the region are returned."""
-    rule = occupancy_map.config.submap.covering if rule is None else rule
+    (`submap_bottom_index`, just below the floor) and size voxels above it, in lexicographic order;
+    pose is camera-to-world. settings: the submap section (size, frustum_near, frustum_far,
+    floor_margin, covering); rule: `frustum` or `grid` (default settings.covering). Only boxes that
+    meet the region are returned."""
+    rule = settings.covering if rule is None else rule
     assert rule in COVERING_RULES, f"covering rule must be one of {COVERING_RULES} (got {rule!r})"
     assert pose_problem(pose) is None and intrinsics_problem(intrinsics) is None, "pose/intrinsics unusable"
     assert width > 0 and height > 0, "image size must be positive"
-    size = occupancy_map.config.submap.size
+    size = int(settings.size)
     voxel = occupancy_map.voxel_size
     origin_xz = occupancy_map.origin[[0, 2]]
-    bottom = submap_bottom_index(occupancy_map, floor_height)
+    bottom = submap_bottom_index(occupancy_map, floor_height, settings.floor_margin)
     y_low = occupancy_map.origin[1] + bottom * voxel
-    corners = frustum_corners(occupancy_map, pose, intrinsics, width, height)
+    corners = frustum_corners(occupancy_map, pose, intrinsics, width, height, settings.frustum_near,
+                              settings.frustum_far)
     footprint = region_footprint(corners, y_low, y_low + size * voxel)
     if len(footprint) == 0:
         return np.zeros((0, 3), np.int32)
@@ -164,10 +170,10 @@ def cover_frustum(
 
 
 def upward_surface_histogram(occupancy_map: OccupancyMap) -> np.ndarray:
-    """int64 (map y voxels,) count per layer of observed occupied voxels with observed free space
-    right above them (the tops of floors, tables, ...)."""
+    """int64 (map y voxels,) count per layer of observed occupied voxels (depth weight at least the
+    map's observed_weight) with observed free space right above them (the tops of floors, tables, ...)."""
     counts = np.zeros(occupancy_map.shape[1], np.int32)
-    kernels.count_upward_surfaces(occupancy_map, occupancy_map.config.sensor_model.observed_weight, counts)
+    kernels.count_upward_surfaces(occupancy_map, occupancy_map.observed_weight, counts)
     return counts.astype(np.int64)
 
 
@@ -190,12 +196,14 @@ def estimate_floor_height(occupancy_map: OccupancyMap, camera_height: float) -> 
 
 
 def resolve_floor_height(
-    occupancy_map: OccupancyMap, reader_floor_height: float | None, camera_height: float
+    occupancy_map: OccupancyMap, configured_floor_height: float | None, reader_floor_height: float | None,
+    camera_height: float,
 ) -> float | None:
-    """The floor for sub-map bottoms: config.map.floor_height if set, else the reader's (0 for
-    ScanNet and the simulator), else `estimate_floor_height` (None until the map shows a floor)."""
-    if occupancy_map.config.map.floor_height is not None:
-        return float(occupancy_map.config.map.floor_height)
+    """The floor for sub-map bottoms: configured_floor_height (map.floor_height) if set, else the
+    reader's (0 for ScanNet and the simulator), else `estimate_floor_height` (None until the map
+    shows a floor)."""
+    if configured_floor_height is not None:
+        return float(configured_floor_height)
     if reader_floor_height is not None:
         return float(reader_floor_height)
     return estimate_floor_height(occupancy_map, camera_height)

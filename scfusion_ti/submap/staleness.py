@@ -10,8 +10,9 @@ queue holds descriptors, not voxels: the map owner extracts a box only when the 
 can take it (`pop_still_due` re-measures it first), so the network sees fresh data.
 
 Per frame, on the map owner's thread: anchors = covering.cover_frustum(...);
-queue_due_boxes(queue, measure_staleness(map, anchors), tau_s, map.frame_count); when the worker
-is free: box = pop_still_due(queue, map), then extraction.extract_submap(map, box.anchor).
+queue_due_boxes(queue, measure_staleness(map, anchors, size, tau_t), tau_s, map.frame_count); when
+the worker is free: box = pop_still_due(queue, map, config.submap), then
+extraction.extract_submap(map, box.anchor, size).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 from scfusion_ti.kernels import submap as kernels
 
 if TYPE_CHECKING:
+    from scfusion_ti.config import SubmapConfig
     from scfusion_ti.mapping import OccupancyMap
 
 Anchor = tuple[int, int, int]
@@ -47,16 +49,13 @@ class BoxStaleness:
         return (self.allocated > 0) & (self.stale_fraction >= tau_s)
 
 
-def measure_staleness(occupancy_map: OccupancyMap, anchors: np.ndarray) -> BoxStaleness:
-    """Allocated and stale voxel counts of every box, in one kernel pass (settings from
-    config.submap: size, tau_t)."""
+def measure_staleness(occupancy_map: OccupancyMap, anchors: np.ndarray, size: int, tau_t: int) -> BoxStaleness:
+    """Allocated and stale voxel counts of every box of size^3 voxels (submap.size), in one kernel
+    pass; a voxel is stale if never completed or completed more than tau_t (submap.tau_t) frames ago."""
     anchors = np.ascontiguousarray(anchors, dtype=np.int32).reshape(-1, 3)
-    settings = occupancy_map.config.submap
     counts = np.zeros((len(anchors), 2), np.int32)
     if len(anchors):
-        kernels.count_stale_voxels(
-            occupancy_map, anchors, settings.size, occupancy_map.frame_count, settings.tau_t, counts
-        )
+        kernels.count_stale_voxels(occupancy_map, anchors, size, occupancy_map.frame_count, tau_t, counts)
     allocated, stale = (counts[:, column].astype(np.int64) for column in (kernels.ALLOCATED, kernels.STALE))
     return BoxStaleness(anchors, allocated, stale)
 
@@ -148,16 +147,16 @@ def queue_due_boxes(queue: DueQueue, staleness: BoxStaleness, tau_s: float, fram
     return offered
 
 
-def pop_still_due(queue: DueQueue, occupancy_map: OccupancyMap) -> DueBox | None:
-    """The most stale waiting box that a fresh measurement still finds due (config.submap.tau_s),
-    with that measurement; boxes no longer due (an overlapping box's fusion stamped them meanwhile)
-    are taken out on the way, uncounted. None when no waiting box is due. For the moment the
-    completion worker can take a box: with the `frustum` rule, consecutive frames queue boxes
-    shifted by a few voxels that are never measured again under the same anchor."""
-    tau_s = occupancy_map.config.submap.tau_s
+def pop_still_due(queue: DueQueue, occupancy_map: OccupancyMap, settings: SubmapConfig) -> DueBox | None:
+    """The most stale waiting box that a fresh measurement (`measure_staleness` with settings.size
+    and settings.tau_t, the submap section) still finds due (settings.tau_s), with that measurement;
+    boxes no longer due (an overlapping box's fusion stamped them meanwhile) are taken out on the
+    way, uncounted. None when no waiting box is due. For the moment the completion worker can take
+    a box: with the `frustum` rule, consecutive frames queue boxes shifted by a few voxels that are
+    never measured again under the same anchor."""
     while (box := queue.pop()) is not None:
-        fresh = measure_staleness(occupancy_map, np.array([box.anchor]))
-        if fresh.due(tau_s)[0]:
+        fresh = measure_staleness(occupancy_map, np.array([box.anchor]), settings.size, settings.tau_t)
+        if fresh.due(settings.tau_s)[0]:
             return replace(box, stale_fraction=float(fresh.stale_fraction[0]),
                            measured_frame=int(occupancy_map.frame_count))
     return None

@@ -9,20 +9,20 @@ import math
 
 import numpy as np
 
-from scfusion_ti.config import Config
+from scfusion_ti.config import FusionConfig
 from scfusion_ti.mapping import OccupancyMap
 from scfusion_ti.mapping.block_data import UNALLOCATED_VALUES
 from scfusion_ti.testing.dense_map import allocated_blocks, box_slices, voxel_mask
 
 
 class DenseRegion:
-    """Dense numpy copies of every map field over the boxes of some anchors (from the map's export, so
-    with its dtypes; unallocated voxels as UNALLOCATED_VALUES, plus a voxel mask of the allocated
-    blocks), and the back-end operations on them in numpy."""
+    """Dense numpy copies of every map field over the boxes of size^3 voxels (submap.size) at some
+    anchors (from the map's export, so with its dtypes; unallocated voxels as UNALLOCATED_VALUES,
+    plus a voxel mask of the allocated blocks), and the back-end operations on them in numpy."""
 
-    def __init__(self, occupancy_map: OccupancyMap, anchors: np.ndarray) -> None:
+    def __init__(self, occupancy_map: OccupancyMap, anchors: np.ndarray, size: int) -> None:
         anchors = np.asarray(anchors, np.int64).reshape(-1, 3)
-        self.size = occupancy_map.config.submap.size
+        self.size = int(size)
         self.low = anchors.min(axis=0)
         shape = tuple(int(n) for n in anchors.max(axis=0) + self.size - self.low)
         exported = occupancy_map.export()
@@ -53,8 +53,9 @@ class DenseRegion:
         return out
 
     def fuse_gated(self, anchor: np.ndarray, labels: np.ndarray, confidence: np.ndarray, frame: int,
-                   config: Config) -> int:
-        """The state-gated rules in place on the allocated voxels (blocks already allocated)."""
+                   settings: FusionConfig) -> int:
+        """The state-gated rules in place on the allocated voxels (blocks already allocated); settings:
+        the fusion section."""
         slices, box = self.box(anchor)
         allocated = self.allocated[slices]
         box["completion_stamp"][allocated] = frame
@@ -64,14 +65,14 @@ class DenseRegion:
         same = fuse & (label == labels)
         switch = fuse & ~same & (weight < confidence)
         keep = fuse & ~same & ~switch
-        p = config.fusion.completion_probability
+        p = settings.completion_probability
         log_odds[unknown] += np.float32(math.log2(p / (1 - p)))
-        w[unknown] = config.fusion.completion_weight
+        w[unknown] = settings.completion_weight
         weight[same] += confidence[same]
         weight[keep] -= confidence[keep]
         weight[switch] = confidence[switch] - weight[switch]
         label[switch] = labels[switch]
-        np.minimum(weight, np.float32(config.fusion.label_weight_max), out=weight, where=fuse)
+        np.minimum(weight, np.float32(settings.label_weight_max), out=weight, where=fuse)
         return int(fuse.sum())
 
     def fuse_naive(self, anchor: np.ndarray, labels: np.ndarray, frame: int) -> int:
