@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 export TI_OFFLINE_CACHE_FILE_PATH ?= $(CURDIR)/.cache/taichi
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test clean
 
 setup: $(STAMP)
 
