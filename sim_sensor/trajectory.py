@@ -76,13 +76,7 @@ def plan_trajectory(scene: Scene, frames: int | None = None) -> Trajectory:
         return plan_trajectory_v2(scene, frames)
     rng = np.random.default_rng((scene.seed, TRAJECTORY_STREAM))
     loop = walk_loop(scene, float(rng.choice([0.6, 0.7, 0.8])))
-    if rng.random() < 0.5:
-        loop = loop[::-1]
-    loop = np.roll(loop, -int(rng.integers(len(loop))), axis=0)
-    path = _LoopPath(loop)
-    full_scan = FULL_SCAN_ROUNDS * path.perimeter
-    reach = full_scan if frames is None else (frames - 1) / FPS * SPEED[1]
-    distance = np.arange(0.0, reach + 1.0, STEP)
+    loop, path, full_scan, distance = walk_setup(loop, frames, rng)
     yaw = _yaw_along(path, distance, scene.room.centroid_xy(), rng)
     speed = _speed_along(distance, yaw, _curvature(path, distance), rng)
     elapsed = np.concatenate([[0.0], np.cumsum(STEP / speed[:-1])])
@@ -96,6 +90,20 @@ def plan_trajectory(scene: Scene, frames: int | None = None) -> Trajectory:
     if problems:
         raise RuntimeError(f"room {scene.seed}: trajectory planning failed: {problems[0]}")
     return trajectory
+
+
+def walk_setup(loop: np.ndarray, frames: int | None,
+               rng: np.random.Generator) -> tuple[np.ndarray, "_LoopPath", float, np.ndarray]:
+    """The loop walked either way from a random start (two draws of `rng`, in this order): the
+    reordered loop, its path, the length of a full scan and the distances, STEP apart, that a
+    trajectory of `frames` frames (None: a full scan) may walk."""
+    if rng.random() < 0.5:
+        loop = loop[::-1]
+    loop = np.roll(loop, -int(rng.integers(len(loop))), axis=0)
+    path = _LoopPath(loop)
+    full_scan = FULL_SCAN_ROUNDS * path.perimeter
+    reach = full_scan if frames is None else (frames - 1) / FPS * SPEED[1]
+    return loop, path, full_scan, np.arange(0.0, reach + 1.0, STEP)
 
 
 # --- the loop ------------------------------------------------------------------------------------

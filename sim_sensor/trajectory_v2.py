@@ -24,9 +24,7 @@ from sim_sensor.freespace import FloorRaster, sample
 from sim_sensor.scene import GENERATORS, TRAJECTORY_STREAM, Scene, stream
 from sim_sensor.trajectory import (
     FPS,
-    FULL_SCAN_ROUNDS,
     PATH_CLEARANCE,
-    SPEED,
     STEP,
     Trajectory,
     _curvature_of,
@@ -40,6 +38,7 @@ from sim_sensor.trajectory import (
     plan_field,
     trajectory_problems,
     walk_loop,
+    walk_setup,
 )
 
 WALK_THROUGH = 0.6  # share of rooms scanned by walking through them rather than round them
@@ -97,13 +96,7 @@ def _plan(scene: Scene, frames: int | None, spins_allowed: bool) -> Trajectory:
     loop = _walk_through_loop(scene, preferred, *line) if walk_through else None
     walk_through = loop is not None
     loop = walk_loop(scene, preferred) if loop is None else loop
-    if rng.random() < 0.5:
-        loop = loop[::-1]
-    loop = np.roll(loop, -int(rng.integers(len(loop))), axis=0)
-    path = _LoopPath(loop)
-    full_walk = FULL_SCAN_ROUNDS * path.perimeter
-    reach = full_walk if frames is None else (frames - 1) / FPS * SPEED[1]
-    walked = np.arange(0.0, reach + 1.0, STEP)
+    loop, path, full_walk, walked = walk_setup(loop, frames, rng)
     if walk_through:
         yaw = _yaw_ahead(path, walked, aside, rng)
     else:
@@ -111,7 +104,7 @@ def _plan(scene: Scene, frames: int | None, spins_allowed: bool) -> Trajectory:
     spins = _spins(scene, path, yaw, raster, field, walked[-1]) if spins_allowed else []
     xy, yaw, walked_at = _with_spins(path.at(walked), yaw, walked, spins)
     if frames is not None:  # the walk with its spins reaches further than needed: cut it back
-        keep = len(np.arange(0.0, reach + 1.0, STEP))
+        keep = len(walked)
         xy, yaw, walked_at = xy[:keep], yaw[:keep], walked_at[:keep]
     distance = np.arange(len(xy)) * STEP
     speed = _speed_along(distance, yaw, _curvature_of(xy), rng)
