@@ -25,14 +25,15 @@ READERS: dict[str, type[SequenceReader]] = {
 # scheme name -> opener(source, options, **scheme_options); filled by register_scheme.
 SchemeOpener = Callable[..., SequenceReader]
 SCHEMES: dict[str, SchemeOpener] = {}
-_SCHEME_PATTERN = re.compile(r"^([a-z][a-z0-9_]*):")
+_SCHEME_NAME = r"[a-z][a-z0-9_]*"
+_SCHEME_PATTERN = re.compile(rf"^({_SCHEME_NAME}):")
 
 log = logging.getLogger("scfusion")
 
 
 def register_scheme(name: str, opener: SchemeOpener) -> None:
     """Let open_source hand `NAME:...` sources to `opener` (registering the same opener again is a no-op)."""
-    if not re.fullmatch(r"[a-z][a-z0-9_]*", name):
+    if not re.fullmatch(_SCHEME_NAME, name):
         raise ValueError(f"a scheme name is lower-case letters, digits and _ (got {name!r})")
     if SCHEMES.get(name, opener) is not opener:
         raise ValueError(f"source scheme '{name}:' is already registered to another opener")
