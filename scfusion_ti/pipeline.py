@@ -21,7 +21,7 @@ import taichi as ti
 from scfusion_ti.backend.stats import BackendStats, CompletionCounts
 from scfusion_ti.config import Config
 from scfusion_ti.geometry import intrinsics_problem, pose_problem
-from scfusion_ti.mapping import IntegrationStats, OccupancyMap
+from scfusion_ti.mapping import DepthIntegrator, IntegrationStats, OccupancyMap
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.stages import (  # noqa: F401 - re-exported: the stage names' historical home
     COMPLETION,
@@ -72,6 +72,7 @@ class SCFusion:
                  completer: Completes | None = None) -> None:
         self.config = config
         self.map = occupancy_map
+        self.integrator = DepthIntegrator(config.input, config.sensor_model)
         self.timer = StageTimer(sync=ti.sync)
         self.front_end_ms: list[float] = []
         self.frames_integrated = 0
@@ -94,7 +95,7 @@ class SCFusion:
         worker = CompletionWorker(completer, settings.crf, settings.fusion.label_weight_max, settings.submap.size,
                                   settings.pipeline.torch_threads, settings.pipeline.worker_niceness)
         worker.start()
-        floor = FloorTracker(settings.map.floor_height, floor_height)
+        floor = FloorTracker(settings.map.floor_height, floor_height, settings.sensor_model.observed_weight)
         return CompletionScheduler(settings, self.map, worker, self.timer, floor, self.backend_stats)
 
     @classmethod
@@ -103,7 +104,7 @@ class SCFusion:
         completer: Completes | None = None,
     ) -> "SCFusion":
         """A fresh map whose extent is placed around the first camera (DESIGN.md section 2)."""
-        return cls(config, OccupancyMap.around_camera(config, first_pose, world_to_map), floor_height, completer)
+        return cls(config, OccupancyMap.around_camera(config.map, first_pose, world_to_map), floor_height, completer)
 
     def warm_up(self, width: int, height: int, intrinsics: np.ndarray, pose: np.ndarray) -> float:
         """Compile (or load from Taichi's cache) the per-frame kernels on an all-hole frame, which
@@ -113,8 +114,7 @@ class SCFusion:
         milliseconds."""
         start = time.perf_counter()
         frame_count = self.map.frame_count
-        self.map.process_input(np.zeros((height, width), np.float32))
-        self.map.update_map(intrinsics, pose)
+        self.integrator.integrate(self.map, np.zeros((height, width), np.float32), intrinsics, pose)
         self.map.frame_count = frame_count
         if self._scheduler is not None:
             self._scheduler.warm_up()
@@ -133,12 +133,11 @@ class SCFusion:
             return self._reject(frame, IntegrationStats(frame_index=self.map.frame_count, rejected=problem))
         self.backend_stats.now()  # the first frame starts the run's clock
         start = time.perf_counter()
-        with self.timer.stage(INPUT_PROCESSING):
-            self.map.process_input(frame.depth)
-        with self.timer.stage(MAPPING):
-            stats = self.map.update_map(frame.intrinsics, frame.pose)
+        stats = self.integrator.integrate(self.map, frame.depth, frame.intrinsics, frame.pose)
         if not stats.integrated:
             return self._reject(frame, stats)
+        self.timer.add(INPUT_PROCESSING, stats.input_ms)
+        self.timer.add(MAPPING, stats.mapping_ms)
         waited_ms = self._scheduler.after_frame(frame) if self._scheduler is not None else 0.0
         elapsed_ms = (time.perf_counter() - start) * 1e3 - waited_ms
         self.front_end_ms.append(elapsed_ms)
@@ -173,7 +172,7 @@ class SCFusion:
 
     def export(self) -> dict[str, np.ndarray]:
         """The map.npz arrays (docs/FORMATS.md)."""
-        return self.map.export()
+        return self.map.export(self.config.sensor_model.observed_weight)
 
     def close(self) -> None:
         """Stop the completion worker (after its current job) and give the map's storage back to the

@@ -18,7 +18,7 @@ from scfusion_ti.config import load_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import world_to_map_for_up
 from scfusion_ti.labels import FLOOR
-from scfusion_ti.mapping import OccupancyMap
+from scfusion_ti.mapping import DepthIntegrator, OccupancyMap
 from sim_sensor.camera import SCANNET_SIZE, DepthCamera, scannet_intrinsics
 from sim_sensor.noise import KinectNoise
 from sim_sensor.scene import build_scene, family_of
@@ -125,9 +125,10 @@ def test_a_room_matches_a_map_and_voxelization_rebuilt_here(taichi_cpu, one_work
     width, height = SCANNET_SIZE
     with DepthCamera(scannet_intrinsics(width, height), width, height) as camera:
         sequence = SimulatedSequence(scene, trajectory, camera, every=EVERY, noise=KinectNoise())
-        occupancy_map = OccupancyMap.around_camera(config, trajectory.poses[0], world_to_map_for_up("z"))
+        occupancy_map = OccupancyMap.around_camera(config.map, trajectory.poses[0], world_to_map_for_up("z"))
+        integrator = DepthIntegrator(config.input, config.sensor_model)
         for frame in sequence:
-            occupancy_map.integrate(frame.depth, frame.intrinsics, frame.pose)
+            integrator.integrate(occupancy_map, frame.depth, frame.intrinsics, frame.pose)
     room = _by_room(one_worker, seed)
     assert len(room) == 3
     try:

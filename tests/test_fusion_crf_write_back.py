@@ -24,7 +24,7 @@ def config() -> Config:
 
 @pytest.fixture(scope="module")
 def occupancy_map(taichi_cpu, config) -> OccupancyMap:
-    return OccupancyMap(config, ORIGIN, world_to_map_for_up("z"))
+    return OccupancyMap(config.map, ORIGIN, world_to_map_for_up("z"))
 
 
 def random_labelled_map(occupancy_map: OccupancyMap, rng: np.random.Generator) -> None:
@@ -111,7 +111,8 @@ def test_write_back_skips_a_voxel_fused_in_between(occupancy_map, config):
     rng = np.random.default_rng(4)
     labels = rng.choice(np.array([3, 5, 10], np.uint8), size=(SIZE,) * 3)
     confidence = rng.uniform(0.3, 1.0, size=(SIZE,) * 3).astype(np.float32)
-    fuse_submap(occupancy_map, anchor, labels, confidence, frame=1, settings=config.fusion)
+    fuse_submap(occupancy_map, anchor, labels, confidence, frame=1, settings=config.fusion,
+                sensor_model=config.sensor_model)
     snapshot = read_crf_snapshot(occupancy_map, anchor, SIZE)
     assert snapshot.node_mask.all()
     result = regularize(snapshot.labels, snapshot.label_weight, snapshot.node_mask, config.crf,
@@ -121,7 +122,8 @@ def test_write_back_skips_a_voxel_fused_in_between(occupancy_map, config):
     second = np.zeros((SIZE,) * 3, np.uint8)
     second[touched] = 11
     fuse_submap(occupancy_map, anchor, second, np.full((SIZE,) * 3, 0.9, np.float32), frame=2,
-                settings=config.fusion)
+                settings=config.fusion,
+                sensor_model=config.sensor_model)
     touched_before, _ = read_dense(occupancy_map)
     in_map = tuple(a + t for a, t in zip(anchor, touched))
     kept_label, kept_weight = touched_before["label"][in_map], touched_before["label_weight"][in_map]
@@ -150,7 +152,8 @@ def test_a_later_completion_can_still_correct_what_the_crf_relabelled(occupancy_
     labels = np.full((SIZE,) * 3, 3, np.uint8)
     confidence = np.full((SIZE,) * 3, 0.9, np.float32)
     labels[odd], confidence[odd] = 8, 0.35
-    fuse_submap(occupancy_map, anchor, labels, confidence, frame=1, settings=config.fusion)
+    fuse_submap(occupancy_map, anchor, labels, confidence, frame=1, settings=config.fusion,
+                sensor_model=config.sensor_model)
     snapshot = read_crf_snapshot(occupancy_map, anchor, SIZE)
     crf_config = config.crf.model_copy(update={"write_back": write_back, "confidence_unit": 1.0, "weight": 1.0})
     result = regularize(snapshot.labels, snapshot.label_weight, snapshot.node_mask, crf_config,
@@ -163,7 +166,8 @@ def test_a_later_completion_can_still_correct_what_the_crf_relabelled(occupancy_
     again = np.zeros((SIZE,) * 3, np.uint8)
     again[odd] = 8
     fuse_submap(occupancy_map, anchor, again, np.full((SIZE,) * 3, 0.9, np.float32), frame=2,
-                settings=config.fusion)
+                settings=config.fusion,
+                sensor_model=config.sensor_model)
     after, _ = read_dense(occupancy_map)
     if write_back == "bounded":
         assert relabelled["label_weight"][in_map] <= np.float32(0.35)

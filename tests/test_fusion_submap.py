@@ -35,7 +35,7 @@ def config() -> Config:
 
 @pytest.fixture(scope="module")
 def occupancy_map(taichi_cpu, config) -> OccupancyMap:
-    return OccupancyMap(config, ORIGIN, world_to_map_for_up("z"))
+    return OccupancyMap(config.map, ORIGIN, world_to_map_for_up("z"))
 
 
 def uniform_map(occupancy_map: OccupancyMap, log_odds: float, weight: int, label: int = 0, label_weight: float = 0.0,
@@ -80,7 +80,7 @@ OTHER_FIELDS = ("log_odds", "depth_weight", "label", "label_weight", "naive_labe
 def test_predicted_empty_fuses_nothing_but_the_stamp(occupancy_map, config):
     before = uniform_map(occupancy_map, 3.0, 6, label=5, label_weight=2.0)
     labels, confidence = prediction(0, 0.9)
-    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion)
+    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion, config.sensor_model)
     after, _ = read_dense(occupancy_map)
     assert counts == FusionCounts(0, 0, 0, 0)
     assert_unchanged(before, after, OTHER_FIELDS)
@@ -92,7 +92,7 @@ def test_predicted_empty_fuses_nothing_but_the_stamp(occupancy_map, config):
 def test_map_empty_voxels_are_discarded(occupancy_map, config, log_odds):
     before = uniform_map(occupancy_map, log_odds, 4, label=3, label_weight=2.0)
     labels, confidence = prediction(5, 0.9)
-    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion)
+    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion, config.sensor_model)
     after, _ = read_dense(occupancy_map)
     assert counts == FusionCounts(labelled=0, completed=0, discarded=SIZE**3, blocks_allocated=0)
     assert_unchanged(before, after, OTHER_FIELDS)
@@ -102,7 +102,7 @@ def test_unknown_voxels_become_occupied_but_not_observed(occupancy_map, config):
     before = uniform_map(occupancy_map, 0.0, 0)
     labels, confidence = prediction(7, 0.6)
     labels[:, : SIZE // 2] = 0  # the lower half predicted empty
-    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion)
+    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion, config.sensor_model)
     after, _ = read_dense(occupancy_map)
     half = SIZE**3 // 2
     assert counts == FusionCounts(labelled=half, completed=half, discarded=0, blocks_allocated=0)
@@ -120,7 +120,7 @@ def test_unknown_voxels_become_occupied_but_not_observed(occupancy_map, config):
 def test_occupied_voxels_get_labels_but_keep_occupancy(occupancy_map, config, log_odds, weight):
     before = uniform_map(occupancy_map, log_odds, weight, label=5, label_weight=4.0)
     labels, confidence = prediction(5, 0.5)
-    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion)
+    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, confidence, FRAME, config.fusion, config.sensor_model)
     after, _ = read_dense(occupancy_map)
     assert counts == FusionCounts(labelled=SIZE**3, completed=0, discarded=0, blocks_allocated=0)
     assert_unchanged(before, after, ("log_odds", "depth_weight", "label", "naive_label"))
@@ -154,7 +154,7 @@ def test_label_fusion_equations(occupancy_map, config, weight):
         fields["label"][8 + n, 8, 8], fields["label_weight"][8 + n, 8, 8] = label, w
         labels[n, 0, 0], confidence[n, 0, 0] = predicted, c
     write_dense(occupancy_map, fields, np.ones(occupancy_map.grid_blocks, bool))
-    counts = fuse_submap(occupancy_map, anchor, labels, confidence, FRAME, config.fusion)
+    counts = fuse_submap(occupancy_map, anchor, labels, confidence, FRAME, config.fusion, config.sensor_model)
     after, _ = read_dense(occupancy_map)
     assert counts.labelled == len(LABEL_CASES) and counts.completed == (0 if weight else len(LABEL_CASES))
     for n, (name, (_, (label, w))) in enumerate(LABEL_CASES.items()):
@@ -173,7 +173,7 @@ def test_blocks_allocated_where_the_prediction_fills_unreached_space(occupancy_m
     labels, confidence = prediction(0, 0.8)
     labels[0:8, 4:12, :] = 10
     anchor = np.array([-4, 4, 20])
-    counts = fuse_submap(occupancy_map, anchor, labels, confidence, FRAME, config.fusion)
+    counts = fuse_submap(occupancy_map, anchor, labels, confidence, FRAME, config.fusion, config.sensor_model)
     after, blocks = read_dense(occupancy_map)
     expected_blocks = allocated.copy()
     expected_blocks[0, 1, 3] = True  # block (0, 1, 2) was allocated already
@@ -271,7 +271,7 @@ def test_fusion_matches_numpy_on_random_maps(occupancy_map, config, mode):
         write_dense(occupancy_map, random_fields(rng, occupancy_map.shape), allocated)
         before, blocks = read_dense(occupancy_map)
         labels, confidence = random_prediction(rng, 0.4)
-        counts = fuse_submap(occupancy_map, np.array(anchor), labels, confidence, FRAME, config.fusion, mode=mode)
+        counts = fuse_submap(occupancy_map, np.array(anchor), labels, confidence, FRAME, config.fusion, config.sensor_model, mode=mode)
         after, blocks_after = read_dense(occupancy_map)
         expected, expected_blocks, expected_counts = reference_fusion(
             before, blocks, np.array(anchor), labels, confidence, FRAME, mode, config)
@@ -287,7 +287,7 @@ def test_naive_mode_writes_only_naive_label(occupancy_map, config):
     write_dense(occupancy_map, random_fields(rng, occupancy_map.shape), np.ones(occupancy_map.grid_blocks, bool))
     before, _ = read_dense(occupancy_map)
     labels, _ = random_prediction(rng, 0.5)
-    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, None, FRAME, config.fusion, mode="naive")
+    counts = fuse_submap(occupancy_map, np.array([8, 8, 8]), labels, None, FRAME, config.fusion, config.sensor_model, mode="naive")
     after, _ = read_dense(occupancy_map)
     assert_unchanged(before, after, ("log_odds", "depth_weight", "label", "label_weight"))
     box = (slice(8, 24),) * 3
@@ -317,7 +317,7 @@ def test_fusion_never_changes_occupancy_observed_by_depth(
     write_dense(occupancy_map, random_fields(rng, occupancy_map.shape, state_weights), allocated)
     before, _ = read_dense(occupancy_map)
     labels, confidence = random_prediction(rng, occupied_fraction)
-    fuse_submap(occupancy_map, np.array(anchor), labels, confidence, FRAME, config.fusion, mode=mode)
+    fuse_submap(occupancy_map, np.array(anchor), labels, confidence, FRAME, config.fusion, config.sensor_model, mode=mode)
     after, _ = read_dense(occupancy_map)
     observed = before["depth_weight"] >= 2
     np.testing.assert_array_equal(after["log_odds"][observed], before["log_odds"][observed])

@@ -1,6 +1,7 @@
 """The process's pool of map storage (scfusion_ti/mapping/pool.py): a released map's tree comes back
-to the next map of its layout exactly as a new tree, maps alive at once never share one, a map with
-other sensor constants reuses a tree with its own kernels, a dropped map gives its tree back, and
+to the next map of its layout exactly as a new tree, maps alive at once never share one, a reused
+map fed by an integrator of another sensor model gets that model's voxels, a dropped map gives its
+tree back, and
 making, filling and releasing a map 30 times keeps resident memory flat.
 
 One layout of this module's own, two trees: every tree held costs the process for good (a test
@@ -19,7 +20,7 @@ import taichi as ti
 from scfusion_ti.config import Config, load_config
 from scfusion_ti.geometry import intrinsics_matrix, world_to_map_for_up
 from scfusion_ti.kernels import mapping
-from scfusion_ti.mapping import BlockData, IntegrationStats, OccupancyMap
+from scfusion_ti.mapping import BlockData, DepthIntegrator, IntegrationStats, OccupancyMap
 from scfusion_ti.mapping.memory import resident_bytes
 from scfusion_ti.mapping.occupancy_map import voxel_layout
 from scfusion_ti.mapping.pool import POOL
@@ -53,20 +54,25 @@ def config() -> Config:
 
 
 @pytest.fixture(scope="module")
+def integrator(config) -> DepthIntegrator:
+    return DepthIntegrator(config.input, config.sensor_model)
+
+
+@pytest.fixture(scope="module")
 def frames() -> list[tuple[np.ndarray, np.ndarray]]:
     room = box_room()
     return [(room.render_depth(pose, K, WIDTH, HEIGHT), pose) for pose in orbit_trajectory(4)]
 
 
 @pytest.fixture(scope="module")
-def new_tree(taichi_cpu, config, frames) -> NewTree:
-    assert POOL.tree_count(voxel_layout(config)) == 0, "the module's layout is used elsewhere in this process"
-    integrated = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
-    activated = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
-    assert integrated._storage is not activated._storage and POOL.tree_count(voxel_layout(config)) == 2
+def new_tree(taichi_cpu, config, integrator, frames) -> NewTree:
+    assert POOL.tree_count(voxel_layout(config.map)) == 0, "the module's layout is used elsewhere in this process"
+    integrated = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+    activated = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+    assert integrated._storage is not activated._storage and POOL.tree_count(voxel_layout(config.map)) == 2
     empty = state(integrated)
     assert_same_state(state(activated), empty)
-    stats = integrate_all(integrated, frames)
+    stats = integrate_all(integrated, frames, integrator)
     activate_every_block(activated)
     voxels, after = integrated.read_blocks(), integrated_state(integrated)
     reference = NewTree(empty, stats, voxels, after, activated.read_blocks())
@@ -75,15 +81,15 @@ def new_tree(taichi_cpu, config, frames) -> NewTree:
     return reference
 
 
-def integrate_all(occupancy_map: OccupancyMap, frames) -> list[IntegrationStats]:
+def integrate_all(occupancy_map: OccupancyMap, frames, integrator: DepthIntegrator) -> list[IntegrationStats]:
     """The stats of each frame, timings left out."""
-    stats = [occupancy_map.integrate(depth, K, pose) for depth, pose in frames]
+    stats = [integrator.integrate(occupancy_map, depth, K, pose) for depth, pose in frames]
     return [replace(s, input_ms=0.0, mapping_ms=0.0) for s in stats]
 
 
-def fill(occupancy_map: OccupancyMap, frames, blocks: int = 600, seed: int = 0) -> None:
+def fill(occupancy_map: OccupancyMap, frames, integrator: DepthIntegrator, blocks: int = 600, seed: int = 0) -> None:
     """Integrate the frames, then write 1 into every field of `blocks` random blocks."""
-    integrate_all(occupancy_map, frames)
+    integrate_all(occupancy_map, frames, integrator)
     rng = np.random.default_rng(seed)
     chosen = np.unique(rng.integers(0, occupancy_map.grid_blocks, size=(blocks, 3)), axis=0)
     data = BlockData.empty(chosen, occupancy_map.block_size)
@@ -102,7 +108,6 @@ def state(occupancy_map: OccupancyMap) -> dict:
     """Everything a map holds outside its blocks' voxels."""
     python = {name: getattr(occupancy_map, name) for name in
               ("frame_count", "_stamp", "_warned_out_of_extent", "block_size", "grid_blocks", "shape")}
-    python["depth"] = None if occupancy_map._depth is None else occupancy_map.processed_depth()
     dense = {name: getattr(occupancy_map, name).to_numpy() for name in DENSE_FIELDS}
     return {**python, "origin": occupancy_map.origin.tolist(), "active": occupancy_map.num_active_blocks(), **dense}
 
@@ -126,12 +131,12 @@ def assert_same_voxels(a: BlockData, b: BlockData) -> None:
         assert np.array_equal(a.fields[name], b.fields[name]), name
 
 
-def test_a_released_map_reads_exactly_as_a_new_one(new_tree, config, frames) -> None:
-    dirty = OccupancyMap(config, ELSEWHERE, WORLD_TO_MAP)
-    fill(dirty, frames)
+def test_a_released_map_reads_exactly_as_a_new_one(new_tree, config, integrator, frames) -> None:
+    dirty = OccupancyMap(config.map, ELSEWHERE, WORLD_TO_MAP)
+    fill(dirty, frames, integrator)
     assert dirty.num_active_blocks() > 100
     dirty.release()
-    reused = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
+    reused = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
     assert reused is dirty  # the same object: its kernels are compiled already
     assert_same_state(state(reused), new_tree.empty)
     # Every block allocated anew holds what a new tree's do, not the 1s written before.
@@ -140,92 +145,91 @@ def test_a_released_map_reads_exactly_as_a_new_one(new_tree, config, frames) -> 
     reused.release()
 
 
-def test_a_reused_map_integrates_the_same_voxels_as_a_new_one(new_tree, config, frames) -> None:
-    dirty = OccupancyMap(config, ELSEWHERE, WORLD_TO_MAP)  # the origin is no compiled constant
-    fill(dirty, frames[::-1], seed=1)
+def test_a_reused_map_integrates_the_same_voxels_as_a_new_one(new_tree, config, integrator, frames) -> None:
+    dirty = OccupancyMap(config.map, ELSEWHERE, WORLD_TO_MAP)  # the origin is no compiled constant
+    fill(dirty, frames[::-1], integrator, seed=1)
     dirty.release()
-    reused = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
-    assert integrate_all(reused, frames) == new_tree.stats
+    reused = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+    assert integrate_all(reused, frames, integrator) == new_tree.stats
     assert_same_voxels(reused.read_blocks(), new_tree.voxels)
     assert_same_state(integrated_state(reused), new_tree.integrated)
     reused.release()
 
 
-def test_reset_clears_a_map_as_a_new_one(new_tree, config, frames) -> None:
-    occupancy_map = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
-    fill(occupancy_map, frames, seed=2)
+def test_reset_clears_a_map_as_a_new_one(new_tree, config, integrator, frames) -> None:
+    occupancy_map = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+    fill(occupancy_map, frames, integrator, seed=2)
     occupancy_map.reset()
-    occupancy_map._depth = None  # a reset map keeps its depth buffer for the next frame
     assert_same_state(state(occupancy_map), new_tree.empty)
-    assert integrate_all(occupancy_map, frames) == new_tree.stats
+    assert integrate_all(occupancy_map, frames, integrator) == new_tree.stats
     assert_same_voxels(occupancy_map.read_blocks(), new_tree.voxels)
     occupancy_map.release()
 
 
-def test_maps_alive_at_once_never_share_storage(new_tree, config, frames) -> None:
-    first = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
-    second = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
+def test_maps_alive_at_once_never_share_storage(new_tree, config, integrator, frames) -> None:
+    first = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+    second = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
     assert first is not second and first._storage is not second._storage
-    fill(first, frames)
+    fill(first, frames, integrator)
     assert second.num_active_blocks() == 0
     first.release()
     first.release()  # does nothing: the tree is handed out once
-    third = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
+    third = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
     second.release()
-    fourth = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
+    fourth = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
     assert third._storage is first._storage and fourth._storage is second._storage
-    assert POOL.tree_count(voxel_layout(config)) == 2
+    assert POOL.tree_count(voxel_layout(config.map)) == 2
     third.release()
     fourth.release()
 
 
-def test_other_sensor_constants_reuse_a_tree_with_their_own_kernels(new_tree, config, frames) -> None:
-    other = load_config(overrides=[*LAYOUT, "sensor_model.weight_increment=3"])
-    parked = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
+def test_a_reused_map_takes_another_sensor_model_from_its_integrator(new_tree, config, integrator, frames) -> None:
+    # The map bakes in only its layout: the same map object, reused, follows whichever integrator
+    # feeds it, and the first integrator's compiled kernels still give the first model's voxels.
+    other = DepthIntegrator(config.input, config.sensor_model.model_copy(update={"weight_increment": 3}))
+    parked = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
     parked.release()
-    on_a_used_tree = OccupancyMap(other, ORIGIN, WORLD_TO_MAP)
-    on_the_other_tree = OccupancyMap(other, ORIGIN, WORLD_TO_MAP)
-    assert parked not in (on_a_used_tree, on_the_other_tree) and POOL.tree_count(voxel_layout(config)) == 2
-    integrate_all(on_a_used_tree, frames)
-    integrate_all(on_the_other_tree, frames)
-    voxels = on_a_used_tree.read_blocks()
-    assert_same_voxels(voxels, on_the_other_tree.read_blocks())
+    reused = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+    second = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+    assert reused is parked and POOL.tree_count(voxel_layout(config.map)) == 2
+    integrate_all(reused, frames, other)
+    integrate_all(second, frames, other)
+    voxels = reused.read_blocks()
+    assert_same_voxels(voxels, second.read_blocks())
     weights = voxels.fields["depth_weight"]
-    assert weights.max() >= 3 and np.all(weights % 3 == 0)  # this config's weight steps, not 2
-    on_a_used_tree.release()
-    on_the_other_tree.release()
-    again = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)  # a parked object of the first constants
-    assert again not in (on_a_used_tree, on_the_other_tree)
-    assert integrate_all(again, frames) == new_tree.stats
-    assert_same_voxels(again.read_blocks(), new_tree.voxels)
-    again.release()
+    assert weights.max() >= 3 and np.all(weights % 3 == 0)  # this model's weight steps, not 2
+    second.release()
+    reused.reset()
+    assert integrate_all(reused, frames, integrator) == new_tree.stats
+    assert_same_voxels(reused.read_blocks(), new_tree.voxels)
+    reused.release()
 
 
-def test_a_map_dropped_without_release_gives_its_tree_back(new_tree, config, frames) -> None:
-    dropped = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
-    fill(dropped, frames)
+def test_a_map_dropped_without_release_gives_its_tree_back(new_tree, config, integrator, frames) -> None:
+    dropped = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+    fill(dropped, frames, integrator)
     storage = dropped._storage
     del dropped
     gc.collect()
-    held = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
-    taken = OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
-    assert storage in (held._storage, taken._storage) and POOL.tree_count(voxel_layout(config)) == 2
+    held = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+    taken = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+    assert storage in (held._storage, taken._storage) and POOL.tree_count(voxel_layout(config.map)) == 2
     assert_same_state(state(taken), new_tree.empty)
     held.release()
     taken.release()
 
 
-def test_thirty_maps_made_filled_and_released_keep_resident_memory_flat(new_tree, config, frames) -> None:
+def test_thirty_maps_made_filled_and_released_keep_resident_memory_flat(new_tree, config, integrator, frames) -> None:
     # Each map gets 1500 of the grid's 2176 blocks (12 MB of voxels) besides the frames' blocks.
     resident, objects = [], set()
     for cycle in range(30):
-        occupancy_map = OccupancyMap.around_camera(config, frames[0][1], WORLD_TO_MAP)
-        fill(occupancy_map, frames, blocks=1500, seed=cycle)
+        occupancy_map = OccupancyMap.around_camera(config.map, frames[0][1], WORLD_TO_MAP)
+        fill(occupancy_map, frames, integrator, blocks=1500, seed=cycle)
         occupancy_map.release()
         objects.add(id(occupancy_map))  # stable: the pool keeps the released object
         resident.append(resident_bytes())
     megabytes = [round(r / 2**20, 1) for r in resident]
     print("resident MB after each cycle:", megabytes)
-    assert POOL.tree_count(voxel_layout(config)) == 2 and len(objects) == 1  # no new tree, compiled once
+    assert POOL.tree_count(voxel_layout(config.map)) == 2 and len(objects) == 1  # no new tree, compiled once
     # Without the pool every cycle kept its tree and its compiled kernels.
     assert max(resident[5:]) - resident[4] < 16 * 2**20, megabytes

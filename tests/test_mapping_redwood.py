@@ -11,7 +11,7 @@ import pytest
 
 from scfusion_ti.config import Config
 from scfusion_ti.geometry import auto_up_axis, intrinsics_matrix, world_to_map_for_up
-from scfusion_ti.mapping import STATE_OCCUPIED, OccupancyMap
+from scfusion_ti.mapping import STATE_OCCUPIED, DepthIntegrator, OccupancyMap
 
 K = intrinsics_matrix(525.0, 525.0, 319.5, 239.5)
 VOXEL = 0.05
@@ -29,8 +29,10 @@ def redwood(taichi_cpu, redwood_sample: Path):
     depth_files = sorted((redwood_sample / "depth").glob("*.png"))
     depths = [cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0 for path in depth_files]
     world_to_map = world_to_map_for_up(auto_up_axis(poses[0]))
-    occupancy_map = OccupancyMap.around_camera(Config(), poses[0], world_to_map)
-    stats = [occupancy_map.integrate(depth, K, pose) for depth, pose in zip(depths, poses)]
+    config = Config()
+    occupancy_map = OccupancyMap.around_camera(config.map, poses[0], world_to_map)
+    integrator = DepthIntegrator(config.input, config.sensor_model)
+    stats = [integrator.integrate(occupancy_map, depth, K, pose) for depth, pose in zip(depths, poses)]
     yield occupancy_map, depths, poses, stats
     occupancy_map.release()
 
@@ -43,7 +45,7 @@ def test_the_five_frames_integrate(redwood) -> None:
         in_range = (depth >= 0.1) & (depth <= 5.0)
         assert frame_stats.valid_pixels == int(in_range.sum())
     assert occupancy_map.frame_count == 5
-    assert (occupancy_map.export()["state"] == STATE_OCCUPIED).sum() > 5000
+    assert (occupancy_map.export(Config().sensor_model.observed_weight)["state"] == STATE_OCCUPIED).sum() > 5000
 
 
 def test_the_visible_surface_from_frame_0_lies_on_its_depth(redwood) -> None:

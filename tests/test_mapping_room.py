@@ -14,7 +14,7 @@ from scfusion_ti.config import Config
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import intrinsics_matrix, world_to_map_for_up
 from scfusion_ti.labels import COLORS, WALL
-from scfusion_ti.mapping import STATE_EMPTY, STATE_OCCUPIED, STATE_UNKNOWN, OccupancyMap
+from scfusion_ti.mapping import STATE_EMPTY, STATE_OCCUPIED, STATE_UNKNOWN, DepthIntegrator, OccupancyMap
 from scfusion_ti.mapping.export import MAP_NPZ_KEYS, write_map_npz
 from scfusion_ti.mapping.mesh import (
     FRAME_COMMENT,
@@ -53,11 +53,13 @@ def scan(taichi_cpu) -> Scan:
     room = box_room()
     poses = orbit_trajectory(FRAMES)
     depths = [room.render_depth(pose, K, WIDTH, HEIGHT) for pose in poses]
-    occupancy_map = OccupancyMap.around_camera(Config(), poses[0], WORLD_TO_MAP)
+    config = Config()
+    occupancy_map = OccupancyMap.around_camera(config.map, poses[0], WORLD_TO_MAP)
+    integrator = DepthIntegrator(config.input, config.sensor_model)
     for depth, pose in zip(depths, poses):
-        stats = occupancy_map.integrate(depth, K, pose)
+        stats = integrator.integrate(occupancy_map, depth, K, pose)
         assert stats.integrated and not stats.out_of_extent
-    exported = occupancy_map.export()
+    exported = occupancy_map.export(config.sensor_model.observed_weight)
     shape = exported["state"].shape
     grid = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3)
     centres_map = exported["origin"] + (grid + 0.5) * exported["voxel_size"]
@@ -208,7 +210,7 @@ def test_map_npz_has_the_documented_keys_and_consistent_values(scan, tmp_path: P
 def test_save_then_load_gives_identical_arrays(scan, tmp_path: Path) -> None:
     path = tmp_path / "map_state"  # no suffix: the file must still be where it was asked to be
     scan.occupancy_map.save(path)
-    loaded = OccupancyMap.load(path, Config())
+    loaded = OccupancyMap.load(path, Config().map)
     try:
         original, again = scan.occupancy_map.read_blocks(), loaded.read_blocks()
         assert np.array_equal(original.blocks, again.blocks)
@@ -224,21 +226,21 @@ def test_save_then_load_gives_identical_arrays(scan, tmp_path: Path) -> None:
 
 def test_load_refuses_a_missing_file_a_foreign_file_and_another_layout(scan, tmp_path: Path) -> None:
     with pytest.raises(UserError, match="not found"):
-        OccupancyMap.load(tmp_path / "nothing.npz", Config())
+        OccupancyMap.load(tmp_path / "nothing.npz", Config().map)
     foreign = tmp_path / "foreign.npz"
     np.savez(foreign, something=np.zeros(3))
     with pytest.raises(UserError, match="foreign.npz: not a scfusion map state"):
-        OccupancyMap.load(foreign, Config())
+        OccupancyMap.load(foreign, Config().map)
     garbage = tmp_path / "garbage.npz"
     garbage.write_bytes(b"not a zip file")
     with pytest.raises(UserError, match="garbage.npz"):
-        OccupancyMap.load(garbage, Config())
+        OccupancyMap.load(garbage, Config().map)
     path = tmp_path / "state.npz"
     scan.occupancy_map.save(path)
     from scfusion_ti.config import load_config
 
     with pytest.raises(UserError, match="voxel size"):
-        OccupancyMap.load(path, load_config(overrides=["map.voxel_size=0.04"]))
+        OccupancyMap.load(path, load_config(overrides=["map.voxel_size=0.04"]).map)
 
 
 def test_the_mesh_follows_the_true_surface_and_opens_as_ply(scan, tmp_path: Path) -> None:

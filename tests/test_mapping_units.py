@@ -11,7 +11,8 @@ import pytest
 
 from scfusion_ti.config import Config, load_config
 from scfusion_ti.geometry import intrinsics_matrix, look_at, world_to_map_for_up
-from scfusion_ti.mapping import OccupancyMap, OutOfExtentWarning
+from scfusion_ti.mapping import DepthIntegrator, OccupancyMap, OutOfExtentWarning
+from scfusion_ti.mapping.memory import measured_bytes_per_voxel
 from scfusion_ti.mapping.block_data import FIELD_DTYPES
 from scfusion_ti.mapping.placement import origin_around_camera
 from scfusion_ti.testing.analytic_room import WORLD_UP, box_room
@@ -31,7 +32,12 @@ def config() -> Config:
 
 @pytest.fixture(scope="module")
 def occupancy_map(taichi_cpu, config) -> OccupancyMap:
-    return OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
+    return OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+
+
+@pytest.fixture(scope="module")
+def integrator(config) -> DepthIntegrator:
+    return DepthIntegrator(config.input, config.sensor_model)
 
 
 @pytest.fixture
@@ -132,9 +138,9 @@ def hand_test_frame(occupancy_map: OccupancyMap):
     return depth, pose, chosen
 
 
-def test_log_odds_after_one_frame_equal_a_hand_computation(fresh_map) -> None:
+def test_log_odds_after_one_frame_equal_a_hand_computation(fresh_map, integrator) -> None:
     depth, pose, chosen = hand_test_frame(fresh_map)
-    stats = fresh_map.integrate(depth, K, pose)
+    stats = integrator.integrate(fresh_map, depth, K, pose)
     assert stats.integrated and stats.valid_pixels == 6 * 81
     values = fresh_map.read_voxels(np.array([index for _, index, _, _ in chosen]))
     active = {tuple(b) for b in fresh_map.active_blocks()}
@@ -167,13 +173,13 @@ def reference_update(measured: np.ndarray, z: np.ndarray, voxel: float = 0.05, m
     return np.where(skip, 0.0, np.log2(p / (1 - p))), np.where(skip, 0, 2), x
 
 
-def test_every_allocated_voxel_matches_a_brute_force_reference(fresh_map) -> None:
+def test_every_allocated_voxel_matches_a_brute_force_reference(fresh_map, integrator) -> None:
     """Depth stripes one pixel wide: the nearest-pixel rule decides which depth each voxel sees."""
     pose = camera_looking_down_map_minus_z(np.array([0.013, 1.21, 2.6]))
     depth = np.empty((HEIGHT, WIDTH), np.float32)
     depth[:, 0::2], depth[:, 1::2] = 1.93, 2.31
     depth[:, :20] = 0  # a block of holes
-    assert not fresh_map.integrate(depth, K, pose).out_of_extent
+    assert not integrator.integrate(fresh_map, depth, K, pose).out_of_extent
     data = fresh_map.read_blocks()
     b = fresh_map.block_size
     local = np.stack(np.meshgrid(*[np.arange(b)] * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -225,13 +231,13 @@ def sampled_pixels(stride: int) -> np.ndarray:
 
 
 @pytest.mark.parametrize("sparse", [False, True], ids=["dense", "sparse"])
-def test_blocks_are_allocated_along_every_sampled_ray(fresh_map, config, sparse) -> None:
+def test_blocks_are_allocated_along_every_sampled_ray(fresh_map, integrator, config, sparse) -> None:
     depth, pose = room_frame()
     if sparse:  # one measurement per 16 x 16 pixels: no neighbouring ray hides a missed block
         keep = np.zeros_like(depth, bool)
         keep[::16, ::16] = True
         depth = np.where(keep, depth, 0).astype(np.float32)
-    fresh_map.integrate(depth, K, pose)
+    integrator.integrate(fresh_map, depth, K, pose)
     active = set(map(tuple, fresh_map.active_blocks()))
     model = config.sensor_model
     band = sampled_pixels(model.allocation_stride)
@@ -248,11 +254,11 @@ def test_blocks_are_allocated_along_every_sampled_ray(fresh_map, config, sparse)
     assert active <= near
 
 
-def test_a_frame_integrated_twice_doubles_every_unclamped_change(fresh_map) -> None:
+def test_a_frame_integrated_twice_doubles_every_unclamped_change(fresh_map, integrator) -> None:
     depth, pose = room_frame()
-    fresh_map.integrate(depth, K, pose)
+    integrator.integrate(fresh_map, depth, K, pose)
     once = all_fields(fresh_map)
-    fresh_map.integrate(depth, K, pose)
+    integrator.integrate(fresh_map, depth, K, pose)
     twice = all_fields(fresh_map)
     assert np.array_equal(once["blocks"], twice["blocks"])
     observed = once["depth_weight"] > 0
@@ -264,9 +270,9 @@ def test_a_frame_integrated_twice_doubles_every_unclamped_change(fresh_map) -> N
     assert (once["log_odds"] > 0).sum() > 1000 and (once["log_odds"] < 0).sum() > 1000
 
 
-def test_new_blocks_are_never_completed(fresh_map) -> None:
+def test_new_blocks_are_never_completed(fresh_map, integrator) -> None:
     depth, pose = room_frame()
-    fresh_map.integrate(depth, K, pose)
+    integrator.integrate(fresh_map, depth, K, pose)
     fields = all_fields(fresh_map)
     assert len(fields["blocks"]) > 0
     assert np.all(fields["completion_stamp"] == -1)
@@ -278,42 +284,47 @@ def test_new_blocks_are_never_completed(fresh_map) -> None:
 BAD_VALUES = np.array([np.nan, np.inf, -np.inf, -1.0, 0.0, 0.05, 7.0, -0.0], np.float32)
 
 
-def test_input_processing_makes_every_unusable_depth_a_hole(fresh_map, config, rng) -> None:
+def test_input_processing_makes_every_unusable_depth_a_hole(integrator, config, rng) -> None:
     depth = rng.uniform(-1.0, 6.0, (HEIGHT, WIDTH)).astype(np.float32)
     depth.ravel()[rng.choice(depth.size, 500, replace=False)] = rng.choice(BAD_VALUES, 500)
-    fresh_map.process_input(depth)
+    # A map of its own: depth up to 6 m sees beyond the extent, which spends the map's one warning.
+    scratch = OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", OutOfExtentWarning)
+        integrator.integrate(scratch, depth, K, camera_looking_down_map_minus_z(np.array([0.0, 1.2, 0.0])))
+    scratch.release()
     low, high = config.input.depth_min, config.input.depth_max
     with np.errstate(invalid="ignore"):
         usable = np.isfinite(depth) & (depth >= low) & (depth <= high)
-    assert np.array_equal(fresh_map.processed_depth(), np.where(usable, depth, 0).astype(np.float32))
+    assert np.array_equal(integrator.processed_depth(), np.where(usable, depth, 0).astype(np.float32))
 
 
-def test_bad_depth_values_change_nothing(fresh_map, rng) -> None:
+def test_bad_depth_values_change_nothing(fresh_map, integrator, rng) -> None:
     depth, pose = room_frame()
-    fresh_map.integrate(depth, K, pose)
+    integrator.integrate(fresh_map, depth, K, pose)
     before = all_fields(fresh_map)
     garbage = rng.choice(BAD_VALUES, size=depth.shape).astype(np.float32)
-    stats = fresh_map.integrate(garbage, K, pose)
+    stats = integrator.integrate(fresh_map, garbage, K, pose)
     assert stats.integrated and stats.valid_pixels == 0 and stats.touched_blocks == 0
     assert_same_maps(before, all_fields(fresh_map))
 
 
-def test_bad_values_in_a_frame_act_as_holes(fresh_map, rng) -> None:
+def test_bad_values_in_a_frame_act_as_holes(fresh_map, integrator, rng) -> None:
     depth, pose = room_frame()
     spoiled = rng.random(depth.shape) < 0.2
     with_holes = np.where(spoiled, 0, depth).astype(np.float32)
     with_garbage = np.where(spoiled, rng.choice(BAD_VALUES, size=depth.shape), depth).astype(np.float32)
-    fresh_map.integrate(with_holes, K, pose)
+    integrator.integrate(fresh_map, with_holes, K, pose)
     reference = all_fields(fresh_map)
     fresh_map.reset()
-    fresh_map.integrate(with_garbage, K, pose)
+    integrator.integrate(fresh_map, with_garbage, K, pose)
     assert_same_maps(reference, all_fields(fresh_map))
 
 
 @pytest.mark.parametrize("problem", ["nan", "inf", "not rigid"])
-def test_an_unusable_pose_is_rejected_and_changes_nothing(fresh_map, problem) -> None:
+def test_an_unusable_pose_is_rejected_and_changes_nothing(fresh_map, integrator, problem) -> None:
     depth, pose = room_frame()
-    fresh_map.integrate(depth, K, pose)
+    integrator.integrate(fresh_map, depth, K, pose)
     before, frames = all_fields(fresh_map), fresh_map.frame_count
     bad = pose.copy()
     if problem == "nan":
@@ -322,23 +333,23 @@ def test_an_unusable_pose_is_rejected_and_changes_nothing(fresh_map, problem) ->
         bad[:] = -np.inf
     else:
         bad[:3, :3] *= 2.0
-    stats = fresh_map.integrate(depth, K, bad)
+    stats = integrator.integrate(fresh_map, depth, K, bad)
     assert not stats.integrated and stats.rejected
     assert fresh_map.frame_count == frames
     assert_same_maps(before, all_fields(fresh_map))
 
 
-def test_the_map_edge_warns_once_and_only_what_is_inside_is_written(fresh_map) -> None:
+def test_the_map_edge_warns_once_and_only_what_is_inside_is_written(fresh_map, integrator) -> None:
     # 0.3 m inside the +x face of the extent, looking out along +x at a wall 4 m away.
     eye_map = np.array([2.9, 0.0, 0.0])
     pose = MAP_TO_WORLD @ np.array([[0, 0, 1, eye_map[0]], [0, -1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1.0]])
     depth = np.full((HEIGHT, WIDTH), 4.0, np.float32)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        results = [fresh_map.integrate(depth, K, pose) for _ in range(3)]
+        results = [integrator.integrate(fresh_map, depth, K, pose) for _ in range(3)]
         # The camera itself outside the extent, looking back in: rays enter the grid from outside.
         outside = MAP_TO_WORLD @ np.array([[0, 0, -1, 4.0], [0, -1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1.0]])
-        results.append(fresh_map.integrate(np.full((HEIGHT, WIDTH), 3.0, np.float32), K, outside))
+        results.append(integrator.integrate(fresh_map, np.full((HEIGHT, WIDTH), 3.0, np.float32), K, outside))
     assert sum(issubclass(w.category, OutOfExtentWarning) for w in caught) == 1
     assert all(r.integrated and r.out_of_extent for r in results)
     blocks = fresh_map.active_blocks()
@@ -370,5 +381,5 @@ def test_the_extent_is_placed_around_the_first_camera(camera) -> None:
 
 def test_measured_memory_per_voxel_is_the_stored_bytes_and_within_16(occupancy_map) -> None:
     stored = sum(np.dtype(dtype).itemsize for dtype in FIELD_DTYPES.values())  # 15 bytes
-    measured = occupancy_map.measured_bytes_per_voxel()
+    measured = measured_bytes_per_voxel(occupancy_map.block_size)
     assert 0.95 * stored <= measured <= 16.0

@@ -61,7 +61,7 @@ def completer(config: Config) -> Completer:
 
 @pytest.fixture(scope="module")
 def occupancy_map(taichi_cpu, config: Config, reader: ScanNetReader) -> Iterator[OccupancyMap]:
-    occupancy_map = OccupancyMap.around_camera(config, reader.first_valid_pose(), reader.world_to_map)
+    occupancy_map = OccupancyMap.around_camera(config.map, reader.first_valid_pose(), reader.world_to_map)
     yield occupancy_map
     occupancy_map.release()
 

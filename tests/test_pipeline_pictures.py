@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from scfusion_ti.backend.stats import CompletionEvent, LatencyTrace
-from scfusion_ti.config import load_config
+from scfusion_ti.config import Config, load_config
 from scfusion_ti.geometry import intrinsics_matrix, world_to_map_for_up
 from scfusion_ti.labels import CHAIR, WALL
 from scfusion_ti.mapping import BlockData, OccupancyMap
@@ -54,7 +54,7 @@ def write_region(occupancy_map: OccupancyMap, fields: dict[str, np.ndarray]) -> 
 def occupancy_map(taichi_cpu) -> Iterator[OccupancyMap]:
     world_to_map = world_to_map_for_up("z")
     config = load_config(overrides=["map.extent=[12.8, 6.4, 12.8]"])
-    occupancy_map = OccupancyMap.around_camera(config, np.eye(4), world_to_map)
+    occupancy_map = OccupancyMap.around_camera(config.map, np.eye(4), world_to_map)
     write_region(occupancy_map, region_fields())
     yield occupancy_map
     occupancy_map.release()
@@ -100,8 +100,10 @@ def test_render_ignores_what_lies_above_max_height(occupancy_map) -> None:
 
 
 def test_views_and_latency_pictures_are_written(occupancy_map, tmp_path: Path) -> None:
-    exported = occupancy_map.export()
-    written = write_views(tmp_path, occupancy_map, exported, facing_the_wall(occupancy_map), mapping_only=False)
+    observed_weight = Config().sensor_model.observed_weight
+    exported = occupancy_map.export(observed_weight)
+    written = write_views(tmp_path, occupancy_map, exported, facing_the_wall(occupancy_map), mapping_only=False,
+                          observed_weight=observed_weight)
     assert written == ["views.png"]
     image = matplotlib.image.imread(tmp_path / "views.png")
     assert image.shape[0] > 500 and image.shape[1] > 800 and image[..., :3].std() > 0.05

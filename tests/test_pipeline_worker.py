@@ -72,7 +72,7 @@ def config() -> Config:
 
 @pytest.fixture
 def occupancy_map(taichi_cpu, config, room_frames) -> Iterator[OccupancyMap]:
-    occupancy_map = OccupancyMap.around_camera(config, room_frames[0].pose, world_to_map_for_up("z"))
+    occupancy_map = OccupancyMap.around_camera(config.map, room_frames[0].pose, world_to_map_for_up("z"))
     yield occupancy_map
     occupancy_map.release()
 

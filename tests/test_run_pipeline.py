@@ -21,7 +21,7 @@ from runners import run_cmd
 from runners.cli import app
 from scfusion_ti.config import Config, replace
 from scfusion_ti.geometry import world_to_map_for_up
-from scfusion_ti.mapping import OccupancyMap
+from scfusion_ti.mapping import DepthIntegrator, OccupancyMap
 from scfusion_ti.pipeline import INPUT_PROCESSING, MAPPING, SCFusion
 from scfusion_ti.run.loop import run_frames
 from scfusion_ti.sensor.frame import Frame
@@ -44,7 +44,7 @@ def room_frames() -> list[Frame]:
 
 
 def map_around(frames: list[Frame]) -> OccupancyMap:
-    return OccupancyMap.around_camera(MAPPING_ONLY, frames[0].pose, world_to_map_for_up("z"))
+    return OccupancyMap.around_camera(MAPPING_ONLY.map, frames[0].pose, world_to_map_for_up("z"))
 
 
 @pytest.fixture(scope="module")
@@ -62,16 +62,17 @@ def system(maps) -> SCFusion:
 
 def test_integrate_times_both_stages_and_maps_like_the_map_alone_after_a_warm_up(system, maps, room_frames) -> None:
     reference = maps[1]
+    integrator = DepthIntegrator(MAPPING_ONLY.input, MAPPING_ONLY.sensor_model)
     system.warm_up(WIDTH, HEIGHT, K, room_frames[0].pose)
     assert system.map.frame_count == 0 and system.map.num_active_blocks() == 0 and not system.timer.samples
     for frame in room_frames:
         report = system.integrate(frame)
-        reference.integrate(frame.depth, frame.intrinsics, frame.pose)
+        integrator.integrate(reference, frame.depth, frame.intrinsics, frame.pose)
         assert report.integrated and report.front_end_ms > 0 and report.frame_index == frame.index
     assert system.frames_integrated == len(room_frames) and system.frames_rejected == 0
     assert len(system.timer.samples[INPUT_PROCESSING]) == len(system.timer.samples[MAPPING]) == len(room_frames)
     assert len(system.front_end_ms) == len(room_frames)
-    ours, theirs = system.export(), reference.export()
+    ours, theirs = system.export(), reference.export(MAPPING_ONLY.sensor_model.observed_weight)
     assert (ours["state"] == 2).sum() > 1000
     for key in ("log_odds", "depth_weight", "completion_stamp", "state", "origin"):
         np.testing.assert_array_equal(ours[key], theirs[key])

@@ -16,7 +16,7 @@ from scipy.optimize import linprog
 
 from scfusion_ti.config import Config, load_config
 from scfusion_ti.geometry import intrinsics_matrix, world_to_map_for_up
-from scfusion_ti.mapping import OccupancyMap
+from scfusion_ti.mapping import DepthIntegrator, OccupancyMap
 from scfusion_ti.submap import cover_frustum, estimate_floor_height, floor_voxel_index, resolve_floor_height
 from scfusion_ti.testing.analytic_room import box_room, orbit_trajectory
 from scfusion_ti.testing.dense_map import write_dense
@@ -25,6 +25,7 @@ WIDTH, HEIGHT = 640, 480
 K = intrinsics_matrix(577.87, 577.87, 319.5, 239.5)
 WORLD_TO_MAP = world_to_map_for_up("z")
 MAP_TO_WORLD = np.linalg.inv(WORLD_TO_MAP)
+OBSERVED_WEIGHT = Config().sensor_model.observed_weight
 ORIGIN = np.array([-3.2, -0.4, -3.2])
 SPACING = 0.02  # m between brute-force sample columns
 DILATION = 0.035  # m; above SPACING * sqrt(2), see the module docstring
@@ -38,7 +39,7 @@ def config() -> Config:
 
 @pytest.fixture(scope="module")
 def occupancy_map(taichi_cpu, config) -> OccupancyMap:
-    return OccupancyMap(config, ORIGIN, WORLD_TO_MAP)
+    return OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)
 
 
 @pytest.fixture
@@ -266,12 +267,13 @@ def test_floor_estimated_from_the_analytic_room(occupancy_map):
     room = box_room()
     width, height = 160, 120
     k = intrinsics_matrix(577.87 / 4, 577.87 / 4, (width - 1) / 2, (height - 1) / 2)
+    integrator = DepthIntegrator(Config().input, Config().sensor_model)
     for pose in orbit_trajectory(6):
-        occupancy_map.integrate(room.render_depth(pose, k, width, height), k, pose)
+        integrator.integrate(occupancy_map, room.render_depth(pose, k, width, height), k, pose)
     # The room's floor is at world z = 0, map y = 0, a voxel boundary of this map.
-    assert estimate_floor_height(occupancy_map, camera_height=1.4) == pytest.approx(0.0, abs=1e-9)
+    assert estimate_floor_height(occupancy_map, camera_height=1.4, observed_weight=OBSERVED_WEIGHT) == pytest.approx(0.0, abs=1e-9)
     # A camera below the floor sees no floor under it.
-    assert estimate_floor_height(occupancy_map, camera_height=-0.1) is None
+    assert estimate_floor_height(occupancy_map, camera_height=-0.1, observed_weight=OBSERVED_WEIGHT) is None
 
 
 def test_floor_is_the_lowest_well_supported_surface(occupancy_map):
@@ -291,19 +293,19 @@ def test_floor_is_the_lowest_well_supported_surface(occupancy_map):
     surface(55, slice(0, 128), slice(0, 128))  # above the camera
     write_dense(occupancy_map, {"log_odds": log_odds, "depth_weight": weight}, np.ones(occupancy_map.grid_blocks, bool))
     camera_height = ORIGIN[1] + 40 * 0.05
-    assert estimate_floor_height(occupancy_map, camera_height) == pytest.approx(ORIGIN[1] + 11 * 0.05)
+    assert estimate_floor_height(occupancy_map, camera_height, OBSERVED_WEIGHT) == pytest.approx(ORIGIN[1] + 11 * 0.05)
     # Fewer floor voxels than a quarter of the table's (900): the table top is the lowest supported layer.
     weight[:, 10, :] = 0
     log_odds[:, 10, :] = 0
     surface(10, slice(0, 30), slice(0, 25))  # 750 < 0.25 * 3600
     write_dense(occupancy_map, {"log_odds": log_odds, "depth_weight": weight}, np.ones(occupancy_map.grid_blocks, bool))
-    assert estimate_floor_height(occupancy_map, camera_height) == pytest.approx(ORIGIN[1] + 26 * 0.05)
+    assert estimate_floor_height(occupancy_map, camera_height, OBSERVED_WEIGHT) == pytest.approx(ORIGIN[1] + 26 * 0.05)
 
 
 def test_floor_height_precedence(occupancy_map):
     configured = load_config(overrides=["map.floor_height=0.35"]).map.floor_height
-    assert resolve_floor_height(occupancy_map, configured, reader_floor_height=0.0, camera_height=1.5) == 0.35
+    assert resolve_floor_height(occupancy_map, configured, reader_floor_height=0.0, camera_height=1.5, observed_weight=OBSERVED_WEIGHT) == 0.35
     unset = Config().map.floor_height
-    assert resolve_floor_height(occupancy_map, unset, reader_floor_height=0.1, camera_height=1.5) == 0.1
+    assert resolve_floor_height(occupancy_map, unset, reader_floor_height=0.1, camera_height=1.5, observed_weight=OBSERVED_WEIGHT) == 0.1
     occupancy_map.reset()  # nothing observed: no estimate
-    assert resolve_floor_height(occupancy_map, unset, reader_floor_height=None, camera_height=1.5) is None
+    assert resolve_floor_height(occupancy_map, unset, reader_floor_height=None, camera_height=1.5, observed_weight=OBSERVED_WEIGHT) is None

@@ -7,13 +7,14 @@ import pytest
 
 from scfusion_ti.config import Config, load_config
 from scfusion_ti.geometry import intrinsics_matrix, world_to_map_for_up
-from scfusion_ti.mapping import OccupancyMap
+from scfusion_ti.mapping import DepthIntegrator, OccupancyMap
 from scfusion_ti.submap import extract_submap
 from scfusion_ti.testing.analytic_room import box_room, orbit_trajectory
 from scfusion_ti.testing.dense_map import read_dense, voxel_mask, write_dense
 
 WIDTH, HEIGHT = 160, 120
 K = intrinsics_matrix(577.87 / 4, 577.87 / 4, (WIDTH - 1) / 2, (HEIGHT - 1) / 2)
+OBSERVED_WEIGHT = Config().sensor_model.observed_weight
 ORIGIN = np.array([-3.2, -0.4, -3.2])
 SIZE = 64
 
@@ -27,10 +28,11 @@ def config() -> Config:
 def room_map(taichi_cpu, config) -> OccupancyMap:
     """The analytic room after 6 frames, plus completion-only voxels (w = 1, L > 0) in unobserved
     space, as fusion leaves them."""
-    occupancy_map = OccupancyMap(config, ORIGIN, world_to_map_for_up("z"))
+    occupancy_map = OccupancyMap(config.map, ORIGIN, world_to_map_for_up("z"))
+    integrator = DepthIntegrator(config.input, config.sensor_model)
     room = box_room()
     for pose in orbit_trajectory(6):
-        occupancy_map.integrate(room.render_depth(pose, K, WIDTH, HEIGHT), K, pose)
+        integrator.integrate(occupancy_map, room.render_depth(pose, K, WIDTH, HEIGHT), K, pose)
     fields, allocated = read_dense(occupancy_map)
     rng = np.random.default_rng(5)
     unknown = (fields["depth_weight"] == 0) & voxel_mask(allocated, occupancy_map.block_size)
@@ -64,11 +66,11 @@ def reference_input(exported: dict[str, np.ndarray], anchor: np.ndarray, map_ori
 )
 def test_extraction_matches_numpy_on_the_export(room_map, anchor):
     anchor = np.array(anchor)
-    extracted = extract_submap(room_map, anchor, SIZE)
+    extracted = extract_submap(room_map, anchor, SIZE, OBSERVED_WEIGHT)
     assert extracted.network_input.shape == (2, SIZE, SIZE, SIZE) and extracted.network_input.dtype == np.float32
     assert extracted.frame == room_map.frame_count
     np.testing.assert_array_equal(extracted.anchor, anchor)
-    expected = reference_input(room_map.export(), anchor, room_map.origin)
+    expected = reference_input(room_map.export(OBSERVED_WEIGHT), anchor, room_map.origin)
     np.testing.assert_array_equal(extracted.network_input[1], expected[1])
     np.testing.assert_allclose(extracted.network_input[0], expected[0], atol=2e-6, rtol=0)
 
@@ -76,7 +78,7 @@ def test_extraction_matches_numpy_on_the_export(room_map, anchor):
 def test_extraction_sees_every_voxel_state(room_map):
     """The inside box holds observed free and occupied voxels, completion-only voxels (mask 1, 0)
     and unallocated ones, so the comparison above covers every branch."""
-    extracted = extract_submap(room_map, np.array([32, 0, 32]), SIZE)
+    extracted = extract_submap(room_map, np.array([32, 0, 32]), SIZE, OBSERVED_WEIGHT)
     occupancy, unknown = extracted.network_input
     assert (occupancy > 0.5).sum() > 500 and (occupancy < -0.5).sum() > 10_000
     assert np.all(occupancy[unknown == 1] == 0) and 0.05 < unknown.mean() < 0.95
@@ -88,6 +90,6 @@ def test_extraction_sees_every_voxel_state(room_map):
 
 def test_extraction_fills_the_given_array(room_map):
     out = np.full((2, SIZE, SIZE, SIZE), 7.0, np.float32)
-    extracted = extract_submap(room_map, np.array([500, 0, 0]), SIZE, out=out)
+    extracted = extract_submap(room_map, np.array([500, 0, 0]), SIZE, OBSERVED_WEIGHT, out=out)
     assert extracted.network_input is out
     assert np.all(out[0] == 0) and np.all(out[1] == 1)

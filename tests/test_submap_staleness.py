@@ -23,7 +23,7 @@ def config() -> Config:
 
 @pytest.fixture(scope="module")
 def occupancy_map(taichi_cpu, config) -> OccupancyMap:
-    return OccupancyMap(config, ORIGIN, world_to_map_for_up("z"))
+    return OccupancyMap(config.map, ORIGIN, world_to_map_for_up("z"))
 
 
 def test_counts_match_numpy_on_a_random_map(occupancy_map, config):

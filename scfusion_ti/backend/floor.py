@@ -19,11 +19,14 @@ RENEW_FRAMES = 150
 
 class FloorTracker:
     """configured_floor_height: the config's map.floor_height; reader_floor_height: the reader's
-    (None where it does not know the floor)."""
+    (None where it does not know the floor); observed_weight: sensor_model.observed_weight, for the
+    estimate."""
 
-    def __init__(self, configured_floor_height: float | None, reader_floor_height: float | None) -> None:
+    def __init__(self, configured_floor_height: float | None, reader_floor_height: float | None,
+                 observed_weight: float) -> None:
         self.configured_floor_height = configured_floor_height
         self.reader_floor_height = reader_floor_height
+        self.observed_weight = float(observed_weight)
         self._height: float | None = None
         self._tried_frame: int | None = None
         self.estimates = 0  # how many times the map was scanned for it
@@ -32,11 +35,11 @@ class FloorTracker:
         """The floor (map-frame y) for this frame, or None while it is not known yet."""
         if self.known:
             return resolve_floor_height(occupancy_map, self.configured_floor_height, self.reader_floor_height,
-                                        camera_height)
+                                        camera_height, self.observed_weight)
         if self._due(occupancy_map.frame_count):
             self._tried_frame = occupancy_map.frame_count
             self.estimates += 1
-            estimate = resolve_floor_height(occupancy_map, None, None, camera_height)
+            estimate = resolve_floor_height(occupancy_map, None, None, camera_height, self.observed_weight)
             if estimate is not None:
                 self._height = estimate
         return self._height

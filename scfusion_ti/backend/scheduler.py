@@ -18,9 +18,9 @@ Asynchronous (the default), the owner never waits for the worker. With
 always give the same map, bit for bit. The time spent blocked on the worker is returned, so that
 the front-end time counts only what the owner itself does.
 
-Every stage gets its settings passed from the scheduler's own `config` (its submap, fusion, crf
-and pipeline sections), the config the worker was made with too; of the map, the stages read only
-what its storage means (voxel grid, origin, observed_weight), never its config.
+Every stage gets its settings passed from the scheduler's own `config` (its submap, fusion, crf,
+pipeline and sensor_model sections), the config the worker was made with too; of the map, the
+stages read only its storage and layout (voxel grid, origin, frame count): the map has no config.
 """
 
 from __future__ import annotations
@@ -91,13 +91,14 @@ class CompletionScheduler:
         size = submap.size
         outside = np.array([-2 * size] * 3, np.int32)
         measure_staleness(self.map, outside[None], size, submap.tau_t)
-        extract_submap(self.map, outside, size, out=self._input)
+        extract_submap(self.map, outside, size, self.config.sensor_model.observed_weight, out=self._input)
         empty = np.zeros((size,) * 3, np.uint8)
-        fuse_submap(self.map, outside, empty, np.zeros(empty.shape, np.float32), 0, self.config.fusion)
+        fuse_submap(self.map, outside, empty, np.zeros(empty.shape, np.float32), 0, self.config.fusion,
+                    self.config.sensor_model)
         snapshot = read_crf_snapshot(self.map, outside, size)
         write_back_crf(self.map, snapshot, CRFResult(snapshot.labels, snapshot.label_weight, snapshot.node_mask))
         if not self.floor.known:
-            upward_surface_histogram(self.map)  # the floor estimate's kernel
+            upward_surface_histogram(self.map, self.config.sensor_model.observed_weight)  # the floor estimate's kernel
         ti.sync()
         worker_ready.wait()
 
@@ -153,7 +154,8 @@ class CompletionScheduler:
         if box is None:
             return False
         with self.timer.stage(SUBMAP_EXTRACTION):
-            extracted = extract_submap(self.map, np.asarray(box.anchor), self.config.submap.size, out=self._input)
+            extracted = extract_submap(self.map, np.asarray(box.anchor), self.config.submap.size,
+                                       self.config.sensor_model.observed_weight, out=self._input)
         ticket = self._ticket(box, extracted.frame)
         self._network_ticket = ticket
         self._submit(NetworkJob(ticket, extracted.network_input))
@@ -201,7 +203,7 @@ class CompletionScheduler:
         self.timer.add(COMPLETION, done.milliseconds)
         with self.timer.stage(SUBMAP_FUSION):
             counts = fuse_submap(self.map, np.asarray(ticket.anchor), done.labels, done.confidence,
-                                 ticket.extracted_frame, self.config.fusion)
+                                 ticket.extracted_frame, self.config.fusion, self.config.sensor_model)
         lag = self.map.frame_count - ticket.queued_frame
         self.stats.submaps += 1
         self.stats.voxels_completed += counts.completed

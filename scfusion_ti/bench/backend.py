@@ -183,12 +183,13 @@ def map_cases(config: Config, rng: np.random.Generator) -> list[BackendCase]:
     size = submap.size
     view = (occupancy_map, scan.last_pose, scan.intrinsics, scan.width, scan.height, 0.0, submap)
     covering = cover_frustum(*view)
-    observed_weight = occupancy_map.observed_weight
+    observed_weight = config.sensor_model.observed_weight
+    sensor_model = config.sensor_model
     camera_height = float(scan.last_pose[2, 3])  # world z up: the map's y
     buffer = np.empty((2,) + scan.labels.shape, np.float32)
-    agreement = _map_agreement(scan, covering, buffer, submap)
+    agreement = _map_agreement(scan, covering, buffer, submap, observed_weight)
     # The first fusion allocates the blocks the prediction fills; the timed runs see the fused box.
-    first_fusion = fuse_submap(occupancy_map, anchor, scan.labels, scan.confidence, frame, fusion)
+    first_fusion = fuse_submap(occupancy_map, anchor, scan.labels, scan.confidence, frame, fusion, sensor_model)
     dense = DenseRegion(occupancy_map, covering, size)
     snapshot = read_crf_snapshot(occupancy_map, anchor, size)
     # The timed write-back writes the snapshot's own values: every node passes the check and is
@@ -206,20 +207,23 @@ def map_cases(config: Config, rng: np.random.Generator) -> list[BackendCase]:
             f"box {tuple(int(a) for a in anchor)} of {len(covering)}: first fusion {first_fusion}, "
             f"{int(snapshot.node_mask.sum())} CRF nodes after it; {agreement}. Timed fusion runs find the blocks "
             f"allocated; the timed write-back writes every node. The floor estimate runs over the whole map "
-            f"(found {estimate_floor_height(occupancy_map, camera_height)} m), its reference over the covering.")
+            f"(found {estimate_floor_height(occupancy_map, camera_height, observed_weight)} m), its reference over "
+            "the covering.")
     numpy_name = "numpy on the export"
     cases = [
-        ("extraction", lambda: extract_submap(occupancy_map, anchor, size, out=buffer), 2.0,
+        ("extraction", lambda: extract_submap(occupancy_map, anchor, size, observed_weight, out=buffer), 2.0,
          numpy_name, lambda: dense.extraction(anchor, observed_weight)),
-        ("fusion, gated", lambda: fuse_submap(occupancy_map, anchor, scan.labels, scan.confidence, frame, fusion),
+        ("fusion, gated",
+         lambda: fuse_submap(occupancy_map, anchor, scan.labels, scan.confidence, frame, fusion, sensor_model),
          3.0, numpy_name, lambda: dense.fuse_gated(anchor, scan.labels, scan.confidence, frame, fusion)),
-        ("fusion, naive", lambda: fuse_submap(occupancy_map, anchor, scan.labels, None, frame, fusion, "naive"),
+        ("fusion, naive",
+         lambda: fuse_submap(occupancy_map, anchor, scan.labels, None, frame, fusion, sensor_model, "naive"),
          3.0, numpy_name, lambda: dense.fuse_naive(anchor, scan.labels, frame)),
         ("crf snapshot", lambda: read_crf_snapshot(occupancy_map, anchor, size), None,
          numpy_name, lambda: dense.crf_snapshot(anchor)),
         ("crf write-back", lambda: write_back_crf(occupancy_map, snapshot, same_values), None,
          "crf.merge_write_back", numpy_write_back),
-        ("floor estimate", lambda: estimate_floor_height(occupancy_map, camera_height), None,
+        ("floor estimate", lambda: estimate_floor_height(occupancy_map, camera_height, observed_weight), None,
          numpy_name, lambda: dense.upward_surfaces(observed_weight)),
         (f"cover+stale, {len(covering)} boxes",
          lambda: measure_staleness(occupancy_map, cover_frustum(*view), size, submap.tau_t), None,
@@ -228,15 +232,16 @@ def map_cases(config: Config, rng: np.random.Generator) -> list[BackendCase]:
     return [BackendCase(*case, note=note if n == 0 else "", uses_torch=False) for n, case in enumerate(cases)]
 
 
-def _map_agreement(scan: RoomScan, covering: np.ndarray, buffer: np.ndarray, submap: SubmapConfig) -> str:
+def _map_agreement(scan: RoomScan, covering: np.ndarray, buffer: np.ndarray, submap: SubmapConfig,
+                   observed_weight: float) -> str:
     """Untimed, before any fusion: how far extraction and staleness agree with numpy."""
     from scfusion_ti.submap import extract_submap, measure_staleness
     from scfusion_ti.testing.references import DenseRegion
 
     occupancy_map = scan.occupancy_map
     dense = DenseRegion(occupancy_map, covering, submap.size)
-    extracted = extract_submap(occupancy_map, scan.anchor, submap.size, out=buffer).network_input
-    difference = np.abs(extracted - dense.extraction(scan.anchor, occupancy_map.observed_weight)).max()
+    extracted = extract_submap(occupancy_map, scan.anchor, submap.size, observed_weight, out=buffer).network_input
+    difference = np.abs(extracted - dense.extraction(scan.anchor, observed_weight)).max()
     measured = measure_staleness(occupancy_map, covering, submap.size, submap.tau_t)
     same = np.array_equal(np.c_[measured.allocated, measured.stale],
                           dense.staleness(covering, occupancy_map.frame_count, submap.tau_t))

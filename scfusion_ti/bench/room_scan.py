@@ -12,7 +12,7 @@ import numpy as np
 
 from scfusion_ti.config import Config
 from scfusion_ti.geometry import intrinsics_matrix, world_to_map_for_up
-from scfusion_ti.mapping import OccupancyMap
+from scfusion_ti.mapping import DepthIntegrator, OccupancyMap
 from scfusion_ti.testing.analytic_room import furnished_room, orbit_trajectory
 
 WIDTH, HEIGHT = 640, 480
@@ -42,9 +42,10 @@ def scan_room(config: Config, rng: np.random.Generator, frames: int = 10) -> Roo
 
     room = furnished_room()
     poses = orbit_trajectory(frames)
-    occupancy_map = OccupancyMap.around_camera(config, poses[0], world_to_map_for_up("z"))
+    occupancy_map = OccupancyMap.around_camera(config.map, poses[0], world_to_map_for_up("z"))
+    integrator = DepthIntegrator(config.input, config.sensor_model)
     for pose in poses:
-        occupancy_map.integrate(room.render_depth(pose, INTRINSICS, WIDTH, HEIGHT), INTRINSICS, pose)
+        integrator.integrate(occupancy_map, room.render_depth(pose, INTRINSICS, WIDTH, HEIGHT), INTRINSICS, pose)
     size = config.submap.size
     anchors = cover_frustum(occupancy_map, poses[-1], INTRINSICS, WIDTH, HEIGHT, 0.0, config.submap)
     anchor = anchors[int(np.argmax(measure_staleness(occupancy_map, anchors, size, config.submap.tau_t).allocated))]

@@ -2,7 +2,7 @@
 
 Per room seed: the procedural room, a full-length scanning trajectory of which one frame in
 `every` (200) is rendered with Kinect noise and fused through the real front-end
-(`OccupancyMap.around_camera`, `integrate`), so inputs are exactly what the network sees at run
+(`OccupancyMap.around_camera`, `DepthIntegrator.integrate`), so inputs are exactly what the network sees at run
 time. Candidate boxes are the run-time covering of each fused view (`cover_frustum`) plus a few
 random boxes inside the room's footprint, all with their bottom at the floor. A box's input is
 `extract_submap(...).network_input`; its target is the simulator's voxelization on the box's own

@@ -28,12 +28,12 @@ StageTimer = Callable[[str], AbstractContextManager]
 
 
 def floor_bottom(occupancy_map: OccupancyMap, configured_floor_height: float | None,
-                 floor_margin: int) -> tuple[float, int]:
+                 floor_margin: int, observed_weight: float) -> tuple[float, int]:
     """The floor height that run time uses for simulator input (configured_floor_height,
     map.floor_height, if set, else 0) and the map-y voxel index of the sub-maps' bottom layer
     (floor_margin: submap.floor_margin)."""
     floor_height = resolve_floor_height(occupancy_map, configured_floor_height, SIMULATOR_FLOOR_HEIGHT,
-                                        camera_height=0.0)
+                                        camera_height=0.0, observed_weight=observed_weight)
     assert floor_height is not None, "the reader's floor height is given, so it always resolves"
     return floor_height, submap_bottom_index(occupancy_map, floor_height, floor_margin)
 
@@ -53,7 +53,8 @@ def candidate_anchors(
     (config.submap, its covering rule) and `random_boxes` boxes centred on random points of the
     room's footprint, all bottom-aligned to the floor (config.map.floor_height, else the simulator's)."""
     submap = config.submap
-    floor_height, bottom = floor_bottom(occupancy_map, config.map.floor_height, submap.floor_margin)
+    floor_height, bottom = floor_bottom(occupancy_map, config.map.floor_height, submap.floor_margin,
+                                        config.sensor_model.observed_weight)
     covering = [cover_frustum(occupancy_map, pose, intrinsics, width, height, floor_height, submap) for pose in poses]
     inside = random_anchors(occupancy_map, room, bottom, random_boxes, rng, submap.size)
     return np.unique(np.concatenate([*covering, inside]).astype(np.int32).reshape(-1, 3), axis=0)
@@ -87,7 +88,8 @@ def passes_filters(target: np.ndarray) -> bool:
 
 
 def sample_boxes(occupancy_map: OccupancyMap, scene: Scene, anchors: np.ndarray, limit: int, rng: np.random.Generator,
-            clock: StageTimer, size: int) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray], int]:
+            clock: StageTimer, size: int, observed_weight: float,
+            ) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray], int]:
     """Up to `limit` boxes of size^3 voxels (submap.size) that pass the filters, chosen at random:
     the candidates in a random order, the first `limit` that pass (a uniform choice among the
     passing ones that needs no voxelization of the rest). Returns kept anchors, inputs, targets and
@@ -104,7 +106,7 @@ def sample_boxes(occupancy_map: OccupancyMap, scene: Scene, anchors: np.ndarray,
         if not passes_filters(target):
             continue
         with clock("extract"):
-            inputs.append(extract_submap(occupancy_map, anchors[row], size).network_input)
+            inputs.append(extract_submap(occupancy_map, anchors[row], size, observed_weight).network_input)
         targets.append(target)
         kept.append(anchors[row])
     return np.array(kept, np.int32).reshape(-1, 3), inputs, targets, examined

@@ -17,7 +17,7 @@ from scfusion_ti.completion.shards import SubmapBatch
 from scfusion_ti.config import Config
 from scfusion_ti.datagen.boxes import SIMULATOR_UP, as_batch, candidate_anchors, sample_boxes, submap_origins
 from scfusion_ti.geometry import world_to_map_for_up
-from scfusion_ti.mapping import OccupancyMap
+from scfusion_ti.mapping import DepthIntegrator, OccupancyMap
 from sim_sensor.camera import DepthCamera
 from sim_sensor.noise import KinectNoise
 from sim_sensor.scene import GENERATORS, build_scene
@@ -80,7 +80,8 @@ class _StageClock:
 
 
 class RoomMaps:
-    """One OccupancyMap for a sequence of rooms, placed anew around each room's first camera.
+    """One OccupancyMap for a sequence of rooms, placed anew around each room's first camera, and
+    the depth integrator that fills it.
 
     Placing one map anew is a little cheaper than a new map per room (which the pool, mapping/pool.py,
     would hand back as the same object anyway). tests/test_datagen.py checks that a reused map
@@ -90,11 +91,12 @@ class RoomMaps:
     def __init__(self, config: Config) -> None:
         self.config = config
         self.world_to_map = world_to_map_for_up(SIMULATOR_UP)
+        self.integrator = DepthIntegrator(config.input, config.sensor_model)
         self._map: OccupancyMap | None = None
 
     def around(self, first_pose: np.ndarray) -> OccupancyMap:
         if self._map is None:
-            self._map = OccupancyMap.around_camera(self.config, first_pose, self.world_to_map)
+            self._map = OccupancyMap.around_camera(self.config.map, first_pose, self.world_to_map)
             return self._map
         self._map.reset_around_camera(first_pose)
         return self._map
@@ -126,13 +128,13 @@ def room_submaps(seed: int, config: Config, settings: RoomSettings, camera: Dept
     assert maps.config == config, "the maps were made for another config"
     try:
         occupancy_map = maps.around(trajectory.poses[sequence.indices[0]])
-        poses = _fuse(occupancy_map, sequence, clock)
+        poses = _fuse(maps.integrator, occupancy_map, sequence, clock)
         rng = np.random.default_rng((seed, SAMPLING_STREAM))
         with clock("cover"):
             anchors = candidate_anchors(occupancy_map, poses, sequence.intrinsics, camera.width, camera.height,
                                         scene.room, settings.random_boxes, rng, config)
         kept, inputs, targets, examined = sample_boxes(occupancy_map, scene, anchors, settings.submaps_per_room, rng,
-                                                       clock, config.submap.size)
+                                                       clock, config.submap.size, config.sensor_model.observed_weight)
         origins = submap_origins(occupancy_map, kept)
     finally:
         if own_maps:
@@ -142,14 +144,15 @@ def room_submaps(seed: int, config: Config, settings: RoomSettings, camera: Dept
     return RoomSubmaps(seed, batch, kept, len(poses), len(anchors), examined, clock.seconds)
 
 
-def _fuse(occupancy_map: OccupancyMap, sequence: SimulatedSequence, clock: _StageClock) -> list[np.ndarray]:
+def _fuse(integrator: DepthIntegrator, occupancy_map: OccupancyMap, sequence: SimulatedSequence,
+          clock: _StageClock) -> list[np.ndarray]:
     """Render and integrate every chosen frame; returns the poses of the integrated ones."""
     poses = []
     for index in sequence.indices:
         with clock("render"):
             frame, _ = sequence.render(index)
         with clock("fuse"):
-            stats = occupancy_map.integrate(frame.depth, frame.intrinsics, frame.pose)
+            stats = integrator.integrate(occupancy_map, frame.depth, frame.intrinsics, frame.pose)
         if stats.integrated:
             poses.append(frame.pose)
     return poses

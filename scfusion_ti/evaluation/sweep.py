@@ -100,7 +100,7 @@ def sweep_room(reader: SequenceReader, base: Config, variants: list[Variant], co
     truth = load_ground_truth(ground_truth)
     frames = list(reader)
     runtime.init_taichi(base.pipeline.arch, base.pipeline.taichi_threads)
-    occupancy_map = OccupancyMap.around_camera(base, first_pose, reader.world_to_map)
+    occupancy_map = OccupancyMap.around_camera(base.map, first_pose, reader.world_to_map)
     caching = CachingCompleter(completer)
     scores: dict[str, SceneConfusions] = {}
     try:

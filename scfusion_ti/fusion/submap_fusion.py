@@ -34,7 +34,7 @@ from scfusion_ti.kernels.submap import anchor_vector
 from scfusion_ti.labels import NUM_CLASSES
 
 if TYPE_CHECKING:
-    from scfusion_ti.config import FusionConfig
+    from scfusion_ti.config import FusionConfig, SensorModelConfig
     from scfusion_ti.mapping import OccupancyMap
 
 FUSION_MODES = ("gated", "naive")
@@ -59,13 +59,16 @@ def fuse_submap(
     confidence: np.ndarray | None,
     frame: int,
     settings: FusionConfig,
+    sensor_model: SensorModelConfig,
     mode: str | None = None,
 ) -> FusionCounts:
     """Fuse a prediction into the box at `anchor` (module docstring). labels: uint8 (S, S, S) ids
     0..11 indexed [x, y, z] like the extracted input, a cube whose side S is the box's (submap.size);
     confidence: float32 (S, S, S) softmax value of each label, in [0, 1] (unused, may be None, in
     naive mode); frame: the box's ExtractedSubmap.frame, written as completion stamp; settings: the
-    fusion section (completion_probability, completion_weight, label_weight_max, mode); mode:
+    fusion section (completion_probability, completion_weight, label_weight_max, mode);
+    sensor_model: the depth sensor model the map was built with (its log-odds range bounds the
+    completed occupancy, and completion_weight must stay below its observed_weight); mode:
     default settings.mode."""
     mode = settings.mode if mode is None else mode
     assert mode in FUSION_MODES, f"fusion mode must be one of {FUSION_MODES} (got {mode!r})"
@@ -87,12 +90,12 @@ def fuse_submap(
         assert confidence.shape == labels.shape and confidence.dtype == np.float32, "confidence: float32, labels' shape"
         p = settings.completion_probability
         weight = settings.completion_weight
-        assert float(weight).is_integer() and 0 < weight < occupancy_map.observed_weight, (
+        assert float(weight).is_integer() and 0 < weight < sensor_model.observed_weight, (
             "fusion.completion_weight must be a whole number below sensor_model.observed_weight (uint8 weight)"
         )
         kernels.fuse_gated(
             occupancy_map, at, labels, confidence, int(frame), math.log2(p / (1.0 - p)), int(weight),
-            settings.label_weight_max, counts,
+            settings.label_weight_max, sensor_model.log_odds_min, sensor_model.log_odds_max, counts,
         )
     return FusionCounts(
         labelled=int(counts[kernels.LABELLED]),

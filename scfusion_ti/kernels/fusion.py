@@ -79,13 +79,16 @@ def fuse_gated(
     completion_log_odds: ti.f32,
     completion_weight: ti.i32,
     label_weight_max: ti.f32,
+    log_odds_min: ti.f32,
+    log_odds_max: ti.f32,
     counts: ti.types.ndarray(dtype=ti.i32, ndim=1),
 ):
     """The state-gated rules at every allocated voxel of the box (allocate_predicted_blocks first):
     the completion stamp is set to `stamp`; a voxel predicted empty (label 0), or empty in the map
     (w > 0, L <= 0), is otherwise left alone (the latter counted as discarded); an unknown (w == 0)
     or occupied (w > 0, L > 0) voxel gets the label fused; an unknown one also gets
-    L += completion_log_odds and w = completion_weight (occupied, still not observed by depth)."""
+    L += completion_log_odds (clamped to the sensor model's [log_odds_min, log_odds_max], as depth
+    updates are) and w = completion_weight (occupied, still not observed by depth)."""
     size = labels.shape[0]
     for i, j in ti.ndrange(size, size):
         labelled = 0
@@ -105,7 +108,7 @@ def fuse_gated(
                         else:
                             if m.depth_weight[g] == 0:
                                 updated = m.log_odds[g] + completion_log_odds
-                                m.log_odds[g] = ti.math.clamp(updated, m.sensor.log_odds_min, m.sensor.log_odds_max)
+                                m.log_odds[g] = ti.math.clamp(updated, log_odds_min, log_odds_max)
                                 m.depth_weight[g] = ti.cast(completion_weight, ti.u8)
                                 completed += 1
                             fuse_label(m, g, predicted, confidence[i, j, k + r], label_weight_max)

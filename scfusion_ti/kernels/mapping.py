@@ -4,8 +4,9 @@ update of the blocks touched this frame, and block-wise copies between the map a
 Every kernel takes the map (`m`, an `OccupancyMap`) as a template argument and uses its fields:
 ``blocks`` (the pointer SNode over voxel blocks), the per-voxel fields, ``touched_stamp`` (dense over
 blocks: the stamp of the last frame that touched each block), ``touched_list`` (compact list of the
-blocks touched this frame, xyz and a "fresh" flag) and ``counters``. Numbers that shape the code
-(block size, grid size, sensor constants) are read from ``m`` at compile time.
+blocks touched this frame, xyz and a "fresh" flag) and ``counters``. The voxel update also takes
+the sensor model (`s`, whose ``sensor`` is a `SensorConstants`) as a template argument. Numbers that
+shape the code are read at compile time: block size and grid from ``m``, the sensor model from ``s``.
 """
 
 # No `from __future__ import annotations`: Taichi reads these annotations as types at decoration time.
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 
 import taichi as ti
 
-from scfusion_ti.config import Config
+from scfusion_ti.config import SensorModelConfig
 
 # Slots of m.counters.
 VALID_PIXELS = 0
@@ -47,9 +48,9 @@ class SensorConstants:
     z_sigma_max: float  # camera depth from which mu sqrt(z) reaches sigma_max
 
     @classmethod
-    def from_config(cls, config: Config) -> "SensorConstants":
-        model = config.sensor_model  # whole-number weights: checked by SensorModelConfig
-        voxel = config.map.voxel_size
+    def from_settings(cls, model: SensorModelConfig, voxel: float) -> "SensorConstants":
+        """The constants of a sensor model on a map of `voxel`-metre voxels (whole-number weights:
+        checked by SensorModelConfig)."""
         return cls(
             mu=model.mu,
             sigma_min=model.sigma_min_voxels * voxel,
@@ -84,12 +85,12 @@ def quadratic_bspline(t: ti.f32) -> ti.f32:
 
 
 @ti.func
-def occupancy_evidence(m: ti.template(), measured: ti.f32, z: ti.f32) -> ti.f32:
+def occupancy_evidence(s: ti.template(), measured: ti.f32, z: ti.f32) -> ti.f32:
     """H = B(x) - B(x - 3) / 2 with x = (z - d) / sigma; exactly 0.5 (no evidence) at the surface and
     from 6 sigma behind it."""
-    sigma = m.sensor.sigma_max
-    if z < m.sensor.z_sigma_max:  # beyond it mu sqrt(z) exceeds the upper clamp: no sqrt needed
-        sigma = ti.math.clamp(m.sensor.mu * ti.sqrt(z), m.sensor.sigma_min, m.sensor.sigma_max)
+    sigma = s.sensor.sigma_max
+    if z < s.sensor.z_sigma_max:  # beyond it mu sqrt(z) exceeds the upper clamp: no sqrt needed
+        sigma = ti.math.clamp(s.sensor.mu * ti.sqrt(z), s.sensor.sigma_min, s.sensor.sigma_max)
     x = (z - measured) / sigma
     evidence = 0.0  # B(x) = B(x - 3) = 0 more than 3 sigma in front: the common free-space case
     if x >= -3.0:
@@ -98,16 +99,16 @@ def occupancy_evidence(m: ti.template(), measured: ti.f32, z: ti.f32) -> ti.f32:
 
 
 @ti.func
-def fuse_depth_observation(m: ti.template(), g: ti.math.ivec3, measured: ti.f32, z: ti.f32):
-    evidence = occupancy_evidence(m, measured, z)
+def fuse_depth_observation(m: ti.template(), s: ti.template(), g: ti.math.ivec3, measured: ti.f32, z: ti.f32):
+    evidence = occupancy_evidence(s, measured, z)
     if evidence != 0.5:
-        change = m.sensor.free_log_odds
-        if evidence > m.sensor.p_min:
-            p = ti.min(evidence, m.sensor.p_max)
+        change = s.sensor.free_log_odds
+        if evidence > s.sensor.p_min:
+            p = ti.min(evidence, s.sensor.p_max)
             change = ti.log(p / (1.0 - p)) * _INV_LN2
         updated = m.log_odds[g] + change
-        m.log_odds[g] = ti.math.clamp(updated, m.sensor.log_odds_min, m.sensor.log_odds_max)
-        weight = ti.min(ti.cast(m.depth_weight[g], ti.i32) + m.sensor.weight_increment, m.sensor.weight_max)
+        m.log_odds[g] = ti.math.clamp(updated, s.sensor.log_odds_min, s.sensor.log_odds_max)
+        weight = ti.min(ti.cast(m.depth_weight[g], ti.i32) + s.sensor.weight_increment, s.sensor.weight_max)
         m.depth_weight[g] = ti.cast(weight, ti.u8)
 
 
@@ -304,6 +305,7 @@ def allocate_blocks_along_rays(
 @ti.kernel
 def update_touched_blocks(
     m: ti.template(),
+    s: ti.template(),
     depth: ti.types.ndarray(dtype=ti.f32, ndim=2),
     voxel_to_pixel: ti.math.mat3,
     voxel_to_pixel_offset: ti.math.vec3,
@@ -333,7 +335,7 @@ def update_touched_blocks(
                 if 0 <= u and u < width and 0 <= v and v < height:
                     measured = depth[v, u]
                     if measured > 0.0:
-                        fuse_depth_observation(m, g, measured, z)
+                        fuse_depth_observation(m, s, g, measured, z)
             q += z_step
 
 

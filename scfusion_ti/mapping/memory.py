@@ -4,7 +4,7 @@ A scratch SNode tree of a map's fields (pool.VoxelStorage) allocates and writes 
 growth of the process's resident memory over the voxels allocated is the figure. It runs in a fresh
 process: in one whose maps freed blocks, Taichi would hand back pages that are already resident and
 the growth would read low. Host memory (Linux /proc/self/statm); the layout is the same on CUDA.
-Imports no map code at module level, and never occupancy_map.py (which uses this module).
+Imports no map code at module level; the map itself does not use it (bench and tests call it).
 """
 
 from __future__ import annotations

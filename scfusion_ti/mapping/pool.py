@@ -11,10 +11,10 @@ Python collects it.
 
 Taichi compiles each kernel once per map object it is passed to (the template argument is keyed by
 a weak reference to the object; the compiled code is never freed: about 4 MB and 2 s per new map).
-So a released map object is kept too, parked on its tree under the values its kernels baked in at
-compile time (`constants`), and the next map asked for with the same layout and constants is that
-very object, re-initialised: its kernels run again without compiling. Kernels may bake in only the
-layout (block size, grid) and those constants; everything else they use must be a kernel argument.
+So a released map object is kept too, parked on its tree, and the next map asked for with the same
+layout is that very object, re-initialised: its kernels run again without compiling. Kernels may
+bake in from a map only its layout (block size, grid); everything else they use from it must be a
+kernel argument (the depth integrator's sensor constants come in their own template argument).
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ import functools
 import gc
 import threading
 import weakref
-from collections.abc import Hashable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -88,11 +87,11 @@ class VoxelStorage:
 @dataclass(eq=False)
 class _Slot:
     """A tree, the map using it (a weak reference; None: free) and the released map objects bound to
-    it, by (class, compiled constants)."""
+    it, by class."""
 
     storage: VoxelStorage
     user: weakref.ref | None = None
-    parked: dict[Hashable, Any] = field(default_factory=dict)
+    parked: dict[type, Any] = field(default_factory=dict)
 
 
 class MapPool:
@@ -104,20 +103,19 @@ class MapPool:
         self._slots: dict[VoxelLayout, list[_Slot]] = {}
         self._runtime: weakref.ref | None = None
 
-    def take(self, cls: type[Map], layout: VoxelLayout, constants: Hashable) -> Map:
-        """A `cls` object holding a cleared tree of `layout` (as ``_storage``, its ``constants`` as
-        ``_compiled_constants``): a parked one with these constants whose tree is free, else a new
-        object (only ``__new__`` run) on a free tree, else on a new tree."""
+    def take(self, cls: type[Map], layout: VoxelLayout) -> Map:
+        """A `cls` object holding a cleared tree of `layout` (as ``_storage``): a parked one whose
+        tree is free, else a new object (only ``__new__`` run) on a free tree, else on a new tree."""
         with self._lock:
-            taken = self._take_free(cls, layout, constants)
+            taken = self._take_free(cls, layout)
             if taken is not None:
                 return taken
             busy = self.tree_count(layout) > 0
         if busy:
             gc.collect()  # maps dropped without `release`, but still in reference cycles, free their trees
         with self._lock:
-            taken = self._take_free(cls, layout, constants)
-            return taken if taken is not None else self._take_new(cls, layout, constants)
+            taken = self._take_free(cls, layout)
+            return taken if taken is not None else self._take_new(cls, layout)
 
     def give_back(self, occupancy_map: Any) -> None:
         """Return the map's tree and park the map object; nothing if it does not hold a tree (already
@@ -127,7 +125,7 @@ class MapPool:
             if slot is None or slot.user is None or slot.user() is not occupancy_map:
                 return
             slot.user = None
-            slot.parked[(type(occupancy_map), occupancy_map._compiled_constants)] = occupancy_map
+            slot.parked[type(occupancy_map)] = occupancy_map
 
     def tree_count(self, layout: VoxelLayout | None = None) -> int:
         """How many trees this process built (of `layout`, default: all), in use or free."""
@@ -136,28 +134,26 @@ class MapPool:
             slots = self._slots.get(layout, []) if layout is not None else sum(self._slots.values(), [])
             return len(slots)
 
-    def _take_free(self, cls: type[Map], layout: VoxelLayout, constants: Hashable) -> Map | None:
+    def _take_free(self, cls: type[Map], layout: VoxelLayout) -> Map | None:
         self._forget_after_taichi_reset()
         free = [slot for slot in self._slots.get(layout, []) if slot.user is None]
         if not free:
             return None
-        key = (cls, constants)
-        slot = next((s for s in free if key in s.parked), free[0])
-        occupancy_map = slot.parked.pop(key, None)
+        slot = next((s for s in free if cls in s.parked), free[0])
+        occupancy_map = slot.parked.pop(cls, None)
         if occupancy_map is None:
             occupancy_map = object.__new__(cls)
         slot.storage.clear()
-        return self._lease(slot, occupancy_map, constants)
+        return self._lease(slot, occupancy_map)
 
-    def _take_new(self, cls: type[Map], layout: VoxelLayout, constants: Hashable) -> Map:
+    def _take_new(self, cls: type[Map], layout: VoxelLayout) -> Map:
         slot = _Slot(VoxelStorage(layout))
         self._slots.setdefault(layout, []).append(slot)
-        return self._lease(slot, object.__new__(cls), constants)
+        return self._lease(slot, object.__new__(cls))
 
-    def _lease(self, slot: _Slot, occupancy_map: Map, constants: Hashable) -> Map:
+    def _lease(self, slot: _Slot, occupancy_map: Map) -> Map:
         slot.user = weakref.ref(occupancy_map, functools.partial(self._collected, slot))
         occupancy_map._storage = slot.storage
-        occupancy_map._compiled_constants = constants
         return occupancy_map
 
     def _collected(self, slot: _Slot, reference: weakref.ref) -> None:

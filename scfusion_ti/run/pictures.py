@@ -74,11 +74,12 @@ def colour_render(depth: np.ndarray, labels: np.ndarray, intrinsics: np.ndarray,
 
 
 def render_pair(
-    occupancy_map: OccupancyMap, pose_world: np.ndarray, max_height: float | None
+    occupancy_map: OccupancyMap, pose_world: np.ndarray, max_height: float | None, observed_weight: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(before, after, labels after) images from one camera-to-world pose."""
+    """(before, after, labels after) images from one camera-to-world pose; "before" shows voxels
+    with depth weight >= observed_weight (sensor_model.observed_weight)."""
     intrinsics = intrinsics_matrix(FOCAL, FOCAL, (WIDTH - 1) / 2, (HEIGHT - 1) / 2)
-    observed = int(occupancy_map.observed_weight)
+    observed = int(observed_weight)
     views = []
     for min_weight, by_class in ((observed, False), (1, True)):
         depth, labels = occupancy_map.render(pose_world, intrinsics, WIDTH, HEIGHT, near=0.05, far=30.0,
@@ -88,7 +89,7 @@ def render_pair(
 
 
 def write_views(folder: Path, occupancy_map: OccupancyMap, exported: dict[str, np.ndarray],
-                trajectory_pose: np.ndarray | None, mapping_only: bool) -> list[str]:
+                trajectory_pose: np.ndarray | None, mapping_only: bool, observed_weight: float) -> list[str]:
     """views.png (nothing if the map holds no observed surface)."""
     box = observed_box(exported)
     if box is None:
@@ -96,9 +97,9 @@ def write_views(folder: Path, occupancy_map: OccupancyMap, exported: dict[str, n
     low, high = box
     map_to_world = np.linalg.inv(occupancy_map.world_to_map)
     rows = [("overview from above (ceiling cut away)",
-             render_pair(occupancy_map, map_to_world @ overview_pose(low, high), high[1] - CEILING_CUT))]
+             render_pair(occupancy_map, map_to_world @ overview_pose(low, high), high[1] - CEILING_CUT, observed_weight))]
     if trajectory_pose is not None:
-        rows.append(("from the trajectory", render_pair(occupancy_map, trajectory_pose, None)))
+        rows.append(("from the trajectory", render_pair(occupancy_map, trajectory_pose, None, observed_weight)))
     _draw(folder / VIEW_FILE, rows, mapping_only)
     return [VIEW_FILE]
 

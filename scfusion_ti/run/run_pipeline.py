@@ -123,7 +123,8 @@ class RunPipeline:
         )
         written.append(outputs.write_timings(self.folder, timings))
         middle_pose = system.poses[len(system.poses) // 2] if system.poses else None
-        written += write_views(self.folder, system.map, exported, middle_pose, system.mapping_only)
+        written += write_views(self.folder, system.map, exported, middle_pose, system.mapping_only,
+                               self.config.sensor_model.observed_weight)
         written += write_latency_plot(self.folder, system.backend_stats.trace, self.rate_hz, system.mapping_only)
         facts = self._facts(system, loop, started, warm_up_ms, interrupted, threads, exported, written)
         off = stages_off(self.config)

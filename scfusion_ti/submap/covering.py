@@ -169,22 +169,23 @@ def cover_frustum(
 # --- floor height --------------------------------------------------------------------------------
 
 
-def upward_surface_histogram(occupancy_map: OccupancyMap) -> np.ndarray:
-    """int64 (map y voxels,) count per layer of observed occupied voxels (depth weight at least the
-    map's observed_weight) with observed free space right above them (the tops of floors, tables, ...)."""
+def upward_surface_histogram(occupancy_map: OccupancyMap, observed_weight: float) -> np.ndarray:
+    """int64 (map y voxels,) count per layer of observed occupied voxels (depth weight at least
+    observed_weight, sensor_model.observed_weight) with observed free space right above them (the
+    tops of floors, tables, ...)."""
     counts = np.zeros(occupancy_map.shape[1], np.int32)
-    kernels.count_upward_surfaces(occupancy_map, occupancy_map.observed_weight, counts)
+    kernels.count_upward_surfaces(occupancy_map, float(observed_weight), counts)
     return counts.astype(np.int64)
 
 
-def estimate_floor_height(occupancy_map: OccupancyMap, camera_height: float) -> float | None:
+def estimate_floor_height(occupancy_map: OccupancyMap, camera_height: float, observed_weight: float) -> float | None:
     """Map-frame floor height estimated from the map (DESIGN.md section 2): the top face of the
     lowest well-supported layer of upward-facing surface voxels below the camera (map y), or None if
     no layer is well supported yet. A layer counts only voxels with observed free space right above:
     the sensor model puts occupied evidence about 0.2 m below a floor's surface, so the lowest
     occupied layer lies under the floor, while free-above-occupied is the surface itself (to half a
     voxel). Cost: one pass over every allocated voxel."""
-    counts = upward_surface_histogram(occupancy_map)
+    counts = upward_surface_histogram(occupancy_map, observed_weight)
     voxel = occupancy_map.voxel_size
     # Layer j's top face, origin + (j + 1) voxel, must lie below the camera.
     below = int(np.floor((float(camera_height) - occupancy_map.origin[1]) / voxel))
@@ -197,7 +198,7 @@ def estimate_floor_height(occupancy_map: OccupancyMap, camera_height: float) -> 
 
 def resolve_floor_height(
     occupancy_map: OccupancyMap, configured_floor_height: float | None, reader_floor_height: float | None,
-    camera_height: float,
+    camera_height: float, observed_weight: float,
 ) -> float | None:
     """The floor for sub-map bottoms: configured_floor_height (map.floor_height) if set, else the
     reader's (0 for ScanNet and the simulator), else `estimate_floor_height` (None until the map
@@ -206,4 +207,4 @@ def resolve_floor_height(
         return float(configured_floor_height)
     if reader_floor_height is not None:
         return float(reader_floor_height)
-    return estimate_floor_height(occupancy_map, camera_height)
+    return estimate_floor_height(occupancy_map, camera_height, observed_weight)

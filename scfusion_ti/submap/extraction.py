@@ -24,11 +24,11 @@ class ExtractedSubmap:
     network_input: np.ndarray
 
 
-def extract_submap(occupancy_map: OccupancyMap, anchor: np.ndarray, size: int,
+def extract_submap(occupancy_map: OccupancyMap, anchor: np.ndarray, size: int, observed_weight: float,
                    out: np.ndarray | None = None) -> ExtractedSubmap:
     """The box of size^3 voxels (submap.size) from `anchor` as the network's two channels:
 
-    - [1], the unknown mask: 1 where the depth weight is below the map's observed_weight
+    - [1], the unknown mask: 1 where the depth weight is below observed_weight
       (sensor_model.observed_weight, 2), i.e. depth never observed the voxel, else 0;
     - [0], occupancy: clamp(2p - 1, -1, 1) with p = 1 / (1 + 2^-L) where the mask is 0, and 0
       wherever the mask is 1. So voxels touched only by completion (w = 1, L > 0) are unknown in
@@ -45,5 +45,5 @@ def extract_submap(occupancy_map: OccupancyMap, anchor: np.ndarray, size: int,
     if out is None:
         out = np.empty(shape, np.float32)
     assert out.shape == shape and out.dtype == np.float32 and out.flags.c_contiguous, f"out must be C float32 {shape}"
-    kernels.extract_network_input(occupancy_map, kernels.anchor_vector(anchor), occupancy_map.observed_weight, out)
+    kernels.extract_network_input(occupancy_map, kernels.anchor_vector(anchor), float(observed_weight), out)
     return ExtractedSubmap(anchor.copy(), int(occupancy_map.frame_count), out)

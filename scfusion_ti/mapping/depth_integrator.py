@@ -1,0 +1,155 @@
+"""Depth frames into an occupancy map (DESIGN.md section 4): the one way depth gets into a map.
+
+The integrator holds its parameters (the `input` and `sensor_model` config sections) and a scratch
+buffer for the processed depth, never map state: one integrator may serve any number of maps, one
+at a time, and a map may be fed by any integrator (nvblox's split of layers and integrators).
+
+The sensor model's constants are baked into the voxel-update kernel, which Taichi compiles once per
+object passed as its template argument; so the constants travel in a small object interned per
+value (`_compiled_sensor_model`), and integrators with the same sensor model on maps of the same
+voxel size share compiled kernels (with the map pool, pool.py, a process compiles them once).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import taichi as ti
+
+from scfusion_ti.config import InputConfig, SensorModelConfig
+from scfusion_ti.geometry import intrinsics_problem, pose_problem
+from scfusion_ti.kernels import input_processing, mapping
+from scfusion_ti.mapping.occupancy_map import OccupancyMap
+
+log = logging.getLogger("scfusion")
+
+
+@dataclass(frozen=True)
+class IntegrationStats:
+    """What one frame did to the map. ``rejected`` names why a frame was not integrated; the two
+    stage timings are in milliseconds, ti.sync included."""
+
+    frame_index: int  # the map's frame_count before this frame
+    valid_pixels: int = 0
+    touched_blocks: int = 0
+    new_blocks: int = 0
+    out_of_extent: bool = False
+    input_ms: float = 0.0
+    mapping_ms: float = 0.0
+    rejected: str | None = None
+
+    @property
+    def integrated(self) -> bool:
+        return self.rejected is None
+
+
+@ti.data_oriented
+class _CompiledSensorModel:
+    """The template argument of the voxel update: ``sensor`` is read at compile time."""
+
+    def __init__(self, sensor: mapping.SensorConstants) -> None:
+        self.sensor = sensor
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled_sensor_model(sensor: mapping.SensorConstants) -> _CompiledSensorModel:
+    return _CompiledSensorModel(sensor)
+
+
+class DepthIntegrator:
+    """Input processing (depth outside [input.depth_min, input.depth_max], NaN and inf become holes)
+    then the projective log-odds update of the sensor model (sensor_model section) into a map.
+    Only the map owner's thread may call it."""
+
+    def __init__(self, input_settings: InputConfig, sensor_model: SensorModelConfig) -> None:
+        self.input_settings = input_settings
+        self.sensor_model = sensor_model
+        self._depth: ti.Ndarray | None = None
+
+    def integrate(
+        self, occupancy_map: OccupancyMap, depth: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray
+    ) -> IntegrationStats:
+        """Process one (H, W) float32 depth image (metres) taken from a camera-to-world `pose` with
+        3x3 `intrinsics`, and update the map's voxels along its rays. Returns what it did, both
+        stages timed. A frame with an unusable pose or intrinsics changes nothing: the stats say why."""
+        depth = np.asarray(depth)
+        assert depth.ndim == 2 and depth.dtype == np.float32, "depth must be (H, W) float32 metres"
+        problem = intrinsics_problem(np.asarray(intrinsics)) or pose_problem(np.asarray(pose))
+        if problem is not None:
+            log.warning("frame %d not integrated: %s", occupancy_map.frame_count, problem)
+            return IntegrationStats(frame_index=occupancy_map.frame_count, rejected=problem)
+        ti.sync()
+        start = time.perf_counter()
+        self._process_input(occupancy_map, depth)
+        ti.sync()
+        processed = time.perf_counter()
+        stats = self._update_map(occupancy_map, np.asarray(intrinsics, np.float64), np.asarray(pose, np.float64))
+        ti.sync()
+        done = time.perf_counter()
+        return replace(stats, input_ms=(processed - start) * 1e3, mapping_ms=(done - processed) * 1e3)
+
+    def processed_depth(self) -> np.ndarray:
+        """The last processed depth image (holes 0)."""
+        assert self._depth is not None, "no frame processed yet"
+        return self._depth.to_numpy()
+
+    def _process_input(self, occupancy_map: OccupancyMap, depth: np.ndarray) -> None:
+        if self._depth is None or tuple(self._depth.shape) != depth.shape:
+            self._depth = ti.ndarray(ti.f32, shape=depth.shape)
+        settings = self.input_settings
+        # The numpy array goes to the kernel as is: read in place on the CPU, copied over on CUDA.
+        input_processing.clean_depth(
+            np.ascontiguousarray(depth), self._depth, settings.depth_min, settings.depth_max,
+            occupancy_map.counters, mapping.VALID_PIXELS,
+        )
+
+    def _update_map(self, occupancy_map: OccupancyMap, intrinsics: np.ndarray, pose: np.ndarray) -> IntegrationStats:
+        camera_to_map = occupancy_map.world_to_map @ pose
+        self._allocate_blocks(occupancy_map, intrinsics, camera_to_map, occupancy_map.next_touch_stamp())
+        self._update_touched_blocks(occupancy_map, intrinsics, camera_to_map)
+        counters = occupancy_map.counters.to_numpy()
+        stats = IntegrationStats(
+            frame_index=occupancy_map.frame_count,
+            valid_pixels=int(counters[mapping.VALID_PIXELS]),
+            touched_blocks=int(counters[mapping.TOUCHED_BLOCKS]),
+            new_blocks=int(counters[mapping.NEW_BLOCKS]),
+            out_of_extent=bool(counters[mapping.OUT_OF_EXTENT]),
+        )
+        occupancy_map.frame_count += 1
+        if stats.out_of_extent:
+            occupancy_map.warn_out_of_extent(stats.frame_index)
+        return stats
+
+    def _allocate_blocks(
+        self, occupancy_map: OccupancyMap, intrinsics: np.ndarray, camera_to_map: np.ndarray, stamp: int
+    ) -> None:
+        block_metres = occupancy_map.voxel_size * occupancy_map.block_size
+        pixel_to_grid = camera_to_map[:3, :3] @ np.linalg.inv(intrinsics) / block_metres
+        camera_in_grid = (camera_to_map[:3, 3] - occupancy_map.origin) / block_metres
+        model = self.sensor_model
+        free_stride = max(model.allocation_stride, model.free_space_stride)
+        mapping.allocate_blocks_along_rays(
+            occupancy_map, self._depth, _mat3(pixel_to_grid), _vec3(camera_in_grid),
+            model.allocation_stride, free_stride, model.ray_start, model.mu, stamp,
+        )
+
+    def _update_touched_blocks(self, occupancy_map: OccupancyMap, intrinsics: np.ndarray, camera_to_map: np.ndarray) -> None:
+        map_to_camera = np.linalg.inv(camera_to_map)
+        voxel_to_pixel = intrinsics @ map_to_camera[:3, :3] * occupancy_map.voxel_size
+        offset = intrinsics @ (map_to_camera[:3, :3] @ occupancy_map.origin + map_to_camera[:3, 3])
+        sensor = mapping.SensorConstants.from_settings(self.sensor_model, occupancy_map.voxel_size)
+        mapping.update_touched_blocks(
+            occupancy_map, _compiled_sensor_model(sensor), self._depth, _mat3(voxel_to_pixel), _vec3(offset)
+        )
+
+
+def _mat3(matrix: np.ndarray) -> ti.Matrix:
+    return ti.Matrix(np.asarray(matrix, np.float64).tolist(), dt=ti.f32)
+
+
+def _vec3(vector: np.ndarray) -> ti.Vector:
+    return ti.Vector(np.asarray(vector, np.float64).tolist(), dt=ti.f32)
