@@ -10,6 +10,7 @@ import typer
 import yaml
 
 from scfusion_ti.errors import UserError
+from scfusion_ti.run.folder import require_complete_run
 
 
 def eval_scene(
@@ -39,6 +40,7 @@ def eval_scene(
 
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: run folder not found")
+    require_complete_run(run_dir)
     truth = load_ground_truth(ground_truth or run_dir / "gt_voxels.npz")
     prediction = load_map_prediction(run_dir / "map.npz", fusion_mode=_fusion_mode(run_dir))
     scores = scene_scores(scene_confusions(truth, prediction))

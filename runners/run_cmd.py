@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -22,7 +23,8 @@ from runners.options import (
 )
 from scfusion_ti.cli_support import reader_options, resolve_config
 from scfusion_ti.errors import UserError
-from scfusion_ti.run.folder import discard_failed_run, prepare_run_folder
+from scfusion_ti.run.folder import RunFolderLock, discard_failed_run, prepare_run_folder
+from scfusion_ti.run.signals import stop_exit_code
 from scfusion_ti.sensor.registry import open_source
 from sim_sensor.source import SIM_DEFAULT_FRAMES, sim_seed
 
@@ -47,6 +49,7 @@ class Covering(str, Enum):
 
 
 INTERRUPTED_EXIT = 130  # the shell's status for Ctrl-C; the outputs are complete all the same
+# SIGTERM gives 143 and SIGHUP 129 (128 + the signal's number), outputs complete too.
 
 
 @dataclass(frozen=True)
@@ -173,9 +176,15 @@ def run(
     reader = open_source(source, reader_options(up, every, frames, intrinsics, trajectory), frames=length)
     folder, created = prepare_run_folder(out, overwrite)
     console = Console(stderr=False, highlight=False, soft_wrap=True)
-    console.print(f"scfusion run {source}: {mode_text(config)}; {rate_text(rate)}; writing {folder}")
     try:
-        result = RunPipeline(reader, config, folder, source, rate, progress).run()
+        with RunFolderLock(folder):
+            console.print(f"scfusion run {source}: {mode_text(config)}; {rate_text(rate)}; writing {folder}")
+            result = RunPipeline(reader, config, folder, source, rate, progress).run()
+    except KeyboardInterrupt as stop:  # a stop signal before the first frame: nothing was written
+        discard_failed_run(folder, created)
+        signum = getattr(stop, "signum", 2)
+        typer.echo(f"stopped ({stop or 'SIGINT'}) before the first frame; nothing written", err=True)
+        raise typer.Exit(stop_exit_code(signum)) from None
     except BaseException:
         discard_failed_run(folder, created)
         raise
@@ -183,20 +192,21 @@ def run(
 
 
 def _print_result(console: Console, result: RunResult) -> None:
-    from scfusion_ti.run.report import completion_line, frames_line, runtime_table
+    from scfusion_ti.run.report import completion_line, frames_line, runtime_table, stop_text
 
     console.print(runtime_table(result.timings, result.stages_off))
     console.print(f"frames: {frames_line(result.timings['frames'], result.facts.skip_reasons)}")
     if not result.facts.mapping_only:
         console.print(f"completion: {completion_line(result.timings['completion'])}")
     if result.facts.interrupted:
-        console.print("interrupted (Ctrl-C): the outputs hold the frames integrated until then")
+        console.print(f"interrupted ({stop_text(result.facts.stopped_by)}): the outputs hold the frames integrated "
+                      "until then")
     pictures = [name for name in result.facts.outputs if name.endswith(".png")]
     console.print(f"wrote {result.folder} (summary.md, timings.json, map.npz, mesh.ply, points.ply)")
     if pictures:
         console.print("pictures: " + ", ".join(str(result.folder / name) for name in pictures))
     if result.facts.interrupted:
-        raise typer.Exit(INTERRUPTED_EXIT)
+        raise typer.Exit(stop_exit_code(signal.Signals[result.facts.stopped_by]))
 
 
 def register(app: typer.Typer) -> None:

@@ -28,7 +28,7 @@ WIDTH, HEIGHT, FRAMES = 160, 120, 10
 K = intrinsics_matrix(577.87 / 4, 577.87 / 4, (WIDTH - 1) / 2, (HEIGHT - 1) / 2)
 RUN_FILES = (
     "map.npz", "map_state.npz", "mesh.ply", "points.ply", "config.yaml", "timings.json", "summary.md", "views.png",
-    "latency.png",
+    "latency.png", "run.json",
 )
 SUMMARY_KEYS = {"mean_ms", "std_ms", "p95_ms", "count"}
 
@@ -117,6 +117,9 @@ def test_run_writes_every_output_with_the_documented_keys(room_sequence: Path, t
     assert config["pipeline"]["completion"] is False
     summary = (out / "summary.md").read_text()
     assert "mapping only" in summary and "| Mapping |" in summary and f"{FRAMES} integrated" in summary
+    marker = json.loads((out / "run.json").read_text())
+    assert marker["format"] == "scfusion-run" and (marker["status"], marker["stopped_by"]) == ("complete", None)
+    assert marker["frames"] == timings["frames"] and set(marker["outputs"]) == {*RUN_FILES, "gt_voxels.npz"}
 
 
 def test_bad_frames_are_counted_as_rejected(bad_frame_sequence: Path, tmp_path: Path) -> None:

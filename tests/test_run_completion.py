@@ -81,9 +81,10 @@ def test_back_end_flags_reach_the_run(room_sequence: Path, tmp_path: Path) -> No
         assert arrays["naive_label"].any() and not arrays["label"].any()
 
 
-def run_until_frames_then_ctrl_c(args: list[str], frames_before: int) -> subprocess.CompletedProcess:
-    """`scfusion run ARGS` in a fresh process, sent SIGINT (what Ctrl-C sends) once its progress bar
-    shows `frames_before` frames integrated."""
+def run_until_frames_then_ctrl_c(args: list[str], frames_before: int,
+                                 sent: int = signal.SIGINT) -> subprocess.CompletedProcess:
+    """`scfusion run ARGS` in a fresh process, sent `sent` (default SIGINT, what Ctrl-C sends) once
+    its progress bar shows `frames_before` frames integrated."""
     process = subprocess.Popen([sys.executable, "-m", "runners.cli", "run", *args], cwd=REPO_ROOT,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                env={**os.environ, "COLUMNS": "200"})
@@ -101,7 +102,7 @@ def run_until_frames_then_ctrl_c(args: list[str], frames_before: int) -> subproc
     watcher.start()
     try:
         assert reached.wait(240), progress.decode(errors="replace")[-2000:]
-        process.send_signal(signal.SIGINT)
+        process.send_signal(sent)
         stdout, _ = process.communicate(timeout=240)
     finally:
         process.kill()
@@ -121,6 +122,24 @@ def test_ctrl_c_with_completion_on_still_writes_complete_outputs(room_sequence: 
     check_timings_schema(timings)
     assert 3 <= timings["frames"]["integrated"] < FRAMES and timings["completion"]["worker_errors"] == 0
     assert "interrupted" in (out / "summary.md").read_text()
+
+
+@pytest.mark.parametrize("sent", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
+def test_sigterm_and_sighup_stop_the_run_cleanly_with_complete_outputs(
+    room_sequence: Path, tmp_path: Path, sent: signal.Signals
+) -> None:
+    out = tmp_path / "run"
+    done = run_until_frames_then_ctrl_c([str(room_sequence), "--no-completion", "--rate", "5", "--out", str(out)],
+                                        frames_before=3, sent=sent)
+    assert done.returncode == 128 + sent, done.stderr[-2000:]  # 143, 129: as the shell reports the signal
+    assert f"interrupted ({sent.name})" in done.stdout
+    for name in RUN_FILES:
+        assert (out / name).is_file(), name
+    timings = json.loads((out / "timings.json").read_text())
+    assert 3 <= timings["frames"]["integrated"] < FRAMES
+    marker = json.loads((out / "run.json").read_text())
+    assert (marker["status"], marker["stopped_by"], marker["frames"]) == ("interrupted", sent.name, timings["frames"])
+    assert f"interrupted** ({sent.name})" in (out / "summary.md").read_text()
 
 
 def test_profile_reports_each_setting(room_sequence: Path) -> None:

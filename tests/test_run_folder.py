@@ -1,8 +1,12 @@
-"""Run folders and reports without Taichi: --out rules, runs/latest, the timings schema with zeros
-for stages that are off, and the runtime table's rows."""
+"""Run folders and reports without Taichi: --out rules, runs/latest, the folder lock, staged outputs
+and the run.json marker, the timings schema with zeros for stages that are off, and the runtime
+table's rows."""
 
 from __future__ import annotations
 
+import errno
+import json
+import os
 from datetime import datetime
 from pathlib import Path
 
@@ -12,10 +16,14 @@ from scfusion_ti.config import Config, replace
 from scfusion_ti.errors import UserError
 from scfusion_ti.pipeline import STAGES
 from scfusion_ti.run.folder import (
+    MARKER,
     RUN_OUTPUTS,
+    RunFolderLock,
+    StagedOutputs,
     discard_failed_run,
     new_timestamped_folder,
     prepare_run_folder,
+    require_complete_run,
 )
 from scfusion_ti.run.report import PER_FRAME_TITLE, runtime_rows, stages_off
 from scfusion_ti.run.timings import FrameCounts, timings_document
@@ -30,7 +38,7 @@ def test_out_is_used_exactly_and_created(tmp_path: Path) -> None:
     assert folder == out and not created
 
 
-def test_non_empty_out_is_refused_and_overwrite_removes_only_run_outputs(tmp_path: Path) -> None:
+def test_non_empty_out_is_refused_and_overwrite_keeps_the_old_run_until_the_new_one_is_staged(tmp_path: Path) -> None:
     out = tmp_path / "run"
     out.mkdir()
     for name in RUN_OUTPUTS:
@@ -39,7 +47,75 @@ def test_non_empty_out_is_refused_and_overwrite_removes_only_run_outputs(tmp_pat
     with pytest.raises(UserError, match="not empty; pass --overwrite"):
         prepare_run_folder(out, overwrite=False)
     prepare_run_folder(out, overwrite=True)
-    assert sorted(p.name for p in out.iterdir()) == ["mine.txt"]
+    assert all((out / name).read_text() == "old" for name in RUN_OUTPUTS)  # nothing removed up front
+    staged = StagedOutputs(out)
+    (staged.staging / "map.npz").write_text("new")
+    (staged.staging / "summary.md").write_text("new")
+    staged.commit({"status": "complete"})
+    names = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    assert names == sorted(["map.npz", "summary.md", MARKER, "mine.txt"])  # old outputs replaced, mine kept
+    assert (out / "map.npz").read_text() == "new" and (out / "mine.txt").read_text() == "keep"
+    marker = require_complete_run(out)
+    assert marker["status"] == "complete" and marker["outputs"] == ["map.npz", "summary.md", MARKER]
+    assert not any(p.name.startswith(".staging-") for p in out.iterdir())
+
+
+def test_a_discarded_staging_leaves_the_previous_run_untouched(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "map.npz").write_text("old")
+    (out / MARKER).write_text(json.dumps({"format": "scfusion-run", "status": "complete"}))
+    staged = StagedOutputs(out)
+    (staged.staging / "map.npz").write_text("half written")
+    staged.discard()
+    assert (out / "map.npz").read_text() == "old" and require_complete_run(out)["status"] == "complete"
+    assert sorted(p.name for p in out.iterdir()) == sorted([MARKER, "map.npz"])
+
+
+def test_leftovers_of_a_killed_run_are_cleared_and_do_not_count_as_content(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    killed = out / ".staging-999999"
+    killed.mkdir(parents=True)
+    (killed / "map.npz").write_text("cut short")
+    (out / ".scfusion.lock").write_text("999999\n")
+    prepare_run_folder(out, overwrite=False)  # only our hidden files: not "not empty"
+    staged = StagedOutputs(out)
+    assert not killed.exists() and staged.staging.is_dir()
+    staged.discard()
+
+
+def test_a_folder_without_a_marker_is_an_incomplete_run(tmp_path: Path) -> None:
+    (tmp_path / "map.npz").write_text("x")
+    with pytest.raises(UserError, match="incomplete run folder"):
+        require_complete_run(tmp_path)
+    (tmp_path / MARKER).write_text("{not json")
+    with pytest.raises(UserError, match="unreadable run marker"):
+        require_complete_run(tmp_path)
+    (tmp_path / MARKER).write_text(json.dumps({"format": "something else"}))
+    with pytest.raises(UserError, match="not a run marker"):
+        require_complete_run(tmp_path)
+
+
+def test_a_second_lock_on_the_folder_is_refused_until_the_first_is_released(tmp_path: Path) -> None:
+    with RunFolderLock(tmp_path):
+        with pytest.raises(UserError, match=f"another scfusion run \\(pid {os.getpid()}\\) is writing"):
+            with RunFolderLock(tmp_path):
+                pass
+    with RunFolderLock(tmp_path):  # released: free again
+        pass
+
+
+def test_an_unwritable_folder_is_refused_before_any_frame(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Injected, since permissions do not stop root (CI's user, maybe): the first write fails.
+    def read_only(self: Path, data: bytes) -> int:
+        raise OSError(errno.EROFS, "Read-only file system", str(self))
+
+    out = tmp_path / "run"
+    out.mkdir()
+    monkeypatch.setattr(Path, "write_bytes", read_only)
+    with pytest.raises(UserError, match="run: cannot write into the run folder \\(Read-only file system\\)"):
+        StagedOutputs(out)
+    assert list(out.iterdir()) == []  # its staging folder went again
 
 
 def test_out_that_is_a_file_is_refused(tmp_path: Path) -> None:

@@ -20,6 +20,7 @@ from typer.testing import CliRunner
 from runners import run_cmd
 from runners.cli import app
 from scfusion_ti.config import Config, replace
+from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import world_to_map_for_up
 from scfusion_ti.mapping import DepthIntegrator, OccupancyMap
 from scfusion_ti.pipeline import INPUT_PROCESSING, MAPPING, SCFusion
@@ -152,3 +153,50 @@ def test_ctrl_c_stops_the_run_exits_130_and_still_writes_complete_outputs(
     with np.load(out / "map.npz") as arrays:
         assert (arrays["state"] == 2).sum() > 100
     assert "interrupted" in (out / "summary.md").read_text()
+    marker = json.loads((out / "run.json").read_text())
+    assert (marker["status"], marker["stopped_by"]) == ("interrupted", "SIGINT")
+    assert marker["frames"] == timings["frames"]
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file() and not p.name.startswith(".")}
+
+
+def test_a_write_failure_leaves_the_previous_run_whole_and_is_one_line(
+    taichi_cpu, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    sequence = write_room_sequence(tmp_path / "scan")
+    out = tmp_path / "run"
+    first = CliRunner().invoke(app, ["run", str(sequence), "--no-completion", "--out", str(out), "--no-progress"])
+    assert first.exit_code == 0, first.output
+    before = _files(out)
+    assert json.loads(before["run.json"])["status"] == "complete"
+
+    def disk_full(folder: Path, text: str) -> str:  # the last output written, after all the others
+        raise OSError(28, "No space left on device", str(folder / "summary.md"))
+
+    monkeypatch.setattr("scfusion_ti.run.outputs.write_summary", disk_full)
+    again = CliRunner().invoke(
+        app, ["run", str(sequence), "--no-completion", "--frames", "3", "--out", str(out), "--overwrite", "--no-progress"]
+    )
+    # A UserError: `scfusion` (runners.cli.main) prints it as one line and exits 2.
+    assert isinstance(again.exception, UserError), again.output
+    message = str(again.exception)
+    assert "\n" not in message and "No space left on device" in message and "unchanged" in message
+    assert _files(out) == before  # every old file byte for byte, nothing of the failed run
+    assert not any(p.name.startswith(".staging-") for p in out.iterdir())
+
+
+def test_a_second_run_on_a_folder_being_written_is_refused(taichi_cpu, tmp_path: Path) -> None:
+    from scfusion_ti.run.folder import RunFolderLock
+
+    sequence = write_room_sequence(tmp_path / "scan")
+    out = tmp_path / "run"
+    out.mkdir()
+    with RunFolderLock(out):  # as a first run holds it while it maps and writes
+        result = CliRunner().invoke(
+            app, ["run", str(sequence), "--no-completion", "--out", str(out), "--overwrite", "--no-progress"]
+        )
+    assert isinstance(result.exception, UserError), result.output
+    assert "another scfusion run" in str(result.exception) and "\n" not in str(result.exception)
+    assert _files(out) == {}

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from scfusion_ti.errors import UserError
 from scfusion_ti.evaluation.scene import (
     MapPrediction,
     VoxelGrid,
@@ -166,6 +167,10 @@ def test_eval_scene_cli_writes_json_and_markdown(tmp_path: Path) -> None:
     np.savez(tmp_path / "map.npz", state=np.where(label != 0, 2, 1).astype(np.uint8), label=label,
              observed=np.ones(label.shape, bool), completion_stamp=np.zeros(label.shape, np.int32),
              origin=truth.origin, voxel_size=np.float64(VOXEL), world_to_map=np.eye(4))
+    incomplete = CliRunner().invoke(app, ["eval-scene", str(tmp_path)])  # no run.json: the run never finished
+    assert isinstance(incomplete.exception, UserError) and "incomplete run folder" in str(incomplete.exception)
+    assert not (tmp_path / "scene_eval.json").exists()
+    (tmp_path / "run.json").write_text(json.dumps({"format": "scfusion-run", "status": "complete"}))
     result = CliRunner().invoke(app, ["eval-scene", str(tmp_path)])
     assert result.exit_code == 0, result.output
     scores = json.loads((tmp_path / "scene_eval.json").read_text())

@@ -57,6 +57,11 @@ def completion_line(completion: dict[str, Any]) -> str:
             f"{completion['queue_dropped']} dropped from the due queue, {completion['worker_errors']} worker errors")
 
 
+def stop_text(signal_name: str) -> str:
+    """How the summary names the signal that stopped a run."""
+    return "Ctrl-C" if signal_name == "SIGINT" else signal_name
+
+
 @dataclass(frozen=True)
 class RunFacts:
     """What a run was and what it made, for the summary."""
@@ -69,6 +74,7 @@ class RunFacts:
     warm_up_ms: float  # kernel compilation before playback started, not in the timings
     interrupted: bool
     mapping_only: bool
+    stopped_by: str = "SIGINT"  # the signal that interrupted the run (SIGINT: Ctrl-C), if it was
     skip_reasons: dict[str, int] = field(default_factory=dict)
     map_counts: dict[str, int] = field(default_factory=dict)  # active blocks, voxels by state
     outputs: tuple[str, ...] = ()
@@ -138,7 +144,8 @@ def summary_markdown(facts: RunFacts, timings: dict[str, Any], off: set[str]) ->
         if facts.backend_counts:
             lines.append("- back-end: " + ", ".join(f"{count} {name}" for name, count in facts.backend_counts.items()))
     if facts.interrupted:
-        lines.append("- **interrupted** (Ctrl-C): the outputs hold the frames integrated until then")
+        lines.append(f"- **interrupted** ({stop_text(facts.stopped_by)}): the outputs hold the frames integrated "
+                     "until then")
     if facts.map_counts:
         lines.append("- map: " + ", ".join(f"{count} {name}" for name, count in facts.map_counts.items()))
     lines += ["", "## Runtime (ms per call)", "", "| Stage | mean ms | std ms | p95 ms | count |", "|---|---:|---:|---:|---:|"]

@@ -1,5 +1,6 @@
 """`RunPipeline`: one `scfusion run` from an opened source to a complete run folder. It owns the
-loop, the timing report and the output writing; `SCFusion` (no I/O) does the work."""
+loop, the stop signals, the timing report and the output writing (staged, then moved into place
+with the run.json marker last: run/folder.py); `SCFusion` (no I/O) does the work."""
 
 from __future__ import annotations
 
@@ -14,10 +15,12 @@ from scfusion_ti.config import Config, replace
 from scfusion_ti.errors import UserError
 from scfusion_ti.pipeline import SCFusion
 from scfusion_ti.run import outputs
+from scfusion_ti.run.folder import StagedOutputs
 from scfusion_ti.run.latency_plot import write_latency_plot
 from scfusion_ti.run.loop import LoopResult, run_frames
 from scfusion_ti.run.pictures import write_views
 from scfusion_ti.run.report import RunFacts, mode_text, stages_off, summary_markdown
+from scfusion_ti.run.signals import StopSignals, stop_signals
 from scfusion_ti.run.timings import FrameCounts, timings_document
 from scfusion_ti.sensor.base import SequenceReader
 from scfusion_ti.sensor.playback import SensorPlayback
@@ -69,6 +72,20 @@ class RunPipeline:
         self.network = "injected completer" if completer is not None else ""
 
     def run(self) -> RunResult:
+        """Map every frame, then write the run folder. The caller holds the folder's RunFolderLock.
+        SIGINT, SIGTERM and SIGHUP end the frame loop early (facts.interrupted, facts.stopped_by)
+        and the outputs are written all the same; anything else that fails leaves the folder's
+        previous outputs untouched."""
+        with stop_signals() as signals:
+            staged = StagedOutputs(self.folder)  # before any frame: an unwritable folder fails now
+            try:
+                result = self._run(signals, staged)
+            except BaseException:
+                staged.discard()
+                raise
+        return result
+
+    def _run(self, signals: StopSignals, staged: StagedOutputs) -> RunResult:
         started = datetime.now().isoformat(timespec="seconds")
         first_pose = self.reader.first_valid_pose()
         if first_pose is None:
@@ -87,7 +104,9 @@ class RunPipeline:
             playback = SensorPlayback(self.reader, self.rate_hz, self.config.pipeline.input_queue_size)
             loop = run_frames(system, playback, len(self.reader), self.progress)
             interrupted = self._finish(system, loop.interrupted)
-            return self._write_outputs(system, loop, started, warm_up_ms, interrupted, threads)
+            stopped_by = (signals.name or "SIGINT") if interrupted else None
+            with signals.deferred():
+                return self._write_outputs(system, loop, started, warm_up_ms, stopped_by, threads, staged)
         finally:
             system.close()
 
@@ -113,25 +132,43 @@ class RunPipeline:
         )
 
     def _write_outputs(self, system: SCFusion, loop: LoopResult, started: str, warm_up_ms: float,
-                       interrupted: bool, threads: int) -> RunResult:
+                       stopped_by: str | None, threads: int, staged: StagedOutputs) -> RunResult:
+        try:
+            return self._write_staged(system, loop, started, warm_up_ms, stopped_by, threads, staged)
+        except OSError as error:  # a full disk, a folder made read-only during the run, ...
+            where = error.filename or self.folder
+            raise UserError(f"{where}: cannot write the run outputs ({error.strerror or error}); "
+                            f"the outputs already in {self.folder} are unchanged") from None
+
+    def _write_staged(self, system: SCFusion, loop: LoopResult, started: str, warm_up_ms: float,
+                      stopped_by: str | None, threads: int, staged: StagedOutputs) -> RunResult:
+        folder = staged.staging
         exported = system.export()
-        written = outputs.write_map_files(self.folder, system.map, exported)
-        written.append(outputs.write_config(self.folder, self.config))
-        written += outputs.copy_ground_truth(self.folder, self.reader.root)
+        written = outputs.write_map_files(folder, system.map, exported)
+        written.append(outputs.write_config(folder, self.config))
+        written += outputs.copy_ground_truth(folder, self.reader.root)
         timings = timings_document(
             system.timer, system.front_end_ms, self._frame_counts(system, loop), system.completion_counts()
         )
-        written.append(outputs.write_timings(self.folder, timings))
+        written.append(outputs.write_timings(folder, timings))
         middle_pose = system.poses[len(system.poses) // 2] if system.poses else None
-        written += write_views(self.folder, system.map, exported, middle_pose, system.mapping_only,
+        written += write_views(folder, system.map, exported, middle_pose, system.mapping_only,
                                self.config.sensor_model.observed_weight)
-        written += write_latency_plot(self.folder, system.backend_stats.trace, self.rate_hz, system.mapping_only)
-        facts = self._facts(system, loop, started, warm_up_ms, interrupted, threads, exported, written)
+        written += write_latency_plot(folder, system.backend_stats.trace, self.rate_hz, system.mapping_only)
+        facts = self._facts(system, loop, started, warm_up_ms, stopped_by, threads, exported, written)
         off = stages_off(self.config)
-        outputs.write_summary(self.folder, summary_markdown(facts, timings, off))
+        outputs.write_summary(folder, summary_markdown(facts, timings, off))
+        staged.commit({
+            "status": "interrupted" if stopped_by else "complete",
+            "stopped_by": stopped_by,
+            "source": self.source,
+            "started": started,
+            "finished": datetime.now().isoformat(timespec="seconds"),
+            "frames": timings["frames"],
+        })
         return RunResult(self.folder, timings, facts, off)
 
-    def _facts(self, system: SCFusion, loop: LoopResult, started: str, warm_up_ms: float, interrupted: bool,
+    def _facts(self, system: SCFusion, loop: LoopResult, started: str, warm_up_ms: float, stopped_by: str | None,
                threads: int, exported: dict, written: list[str]) -> RunFacts:
         reasons = dict(self.reader.skipped.reasons)
         if system.frames_rejected:
@@ -151,9 +188,10 @@ class RunPipeline:
         )
         return RunFacts(
             source=self.source, folder=str(self.folder), started=started, wall_s=loop.wall_s,
-            rate_hz=self.rate_hz, warm_up_ms=warm_up_ms, interrupted=interrupted, mapping_only=system.mapping_only,
+            rate_hz=self.rate_hz, warm_up_ms=warm_up_ms, interrupted=stopped_by is not None,
+            stopped_by=stopped_by or "SIGINT", mapping_only=system.mapping_only,
             skip_reasons=reasons, map_counts=outputs.map_counts(system.map, exported),
-            outputs=(*written, "summary.md"), mode=mode_text(self.config), network=self.network,
+            outputs=(*written, "summary.md", "run.json"), mode=mode_text(self.config), network=self.network,
             threads=thread_text, backend_counts=backend_counts,
             owner_extras={} if system.mapping_only else system.timer.summary(OWNER_EXTRAS),
         )
