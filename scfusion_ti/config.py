@@ -7,16 +7,35 @@ Every error names the offending key, e.g. ``config: map.voxel_size: must be > 0 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from scfusion_ti.errors import ConfigError
 
 
+def _takes_numbers(annotation: Any) -> bool:
+    if annotation in (int, float):
+        return True
+    return any(_takes_numbers(argument) for argument in get_args(annotation))
+
+
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    # No NaN or infinity in any number (a NaN passes `gt=0`).
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_boolean_for_a_number(cls, value: Any, info: ValidationInfo) -> Any:
+        # YAML reads `true` as a bool, which pydantic would take as 1 (or 1.0).
+        annotation = cls.model_fields[info.field_name].annotation
+        if annotation is bool or bool in get_args(annotation) or not _takes_numbers(annotation):
+            return value
+        values = value if isinstance(value, (list, tuple)) else [value]
+        if any(isinstance(item, bool) for item in values):
+            raise ValueError("expected a number, not true/false")
+        return value
 
 
 class MapConfig(_Section):

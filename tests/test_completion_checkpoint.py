@@ -130,3 +130,41 @@ def test_load_completer_follows_the_config(tmp_path: Path) -> None:
         load_completer(NetworkConfig(variant="gated", width=0.5, checkpoint=str(tmp_path / "c.pt")))
     with pytest.raises(UserError, match="not found"):
         load_completer(NetworkConfig(variant="gated", width=0.25, checkpoint=str(tmp_path / "absent.pt")))
+
+
+def _weight_bytes_in_file(path: Path) -> tuple[int, int]:
+    """(offset, size) of the largest tensor's bytes inside the checkpoint's zip archive (stored)."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        entry = max((e for e in archive.infolist() if "/data/" in e.filename), key=lambda e: e.file_size)
+        assert entry.compress_type == zipfile.ZIP_STORED
+    with open(path, "rb") as raw:
+        raw.seek(entry.header_offset + 26)
+        name_length, extra_length = np.frombuffer(raw.read(4), "<u2")
+    return entry.header_offset + 30 + int(name_length) + int(extra_length), entry.file_size
+
+
+def test_flipped_bytes_inside_the_weights_are_refused(tmp_path: Path) -> None:
+    path = tmp_path / "c.pt"
+    _save(path, _net("gated", 0.25))
+    offset, size = _weight_bytes_in_file(path)
+    damaged = bytearray(path.read_bytes())
+    for position in range(offset + size // 4, offset + size // 4 + 400):
+        damaged[position] ^= 0xFF
+    path.write_bytes(bytes(damaged))
+    # The archive still reads (torch checks no CRC): only the recorded SHA-256 finds the damage.
+    assert torch.load(path, weights_only=True)["step"] == 42
+    assert "do not match their recorded SHA-256" in _error(path)
+
+
+def test_a_checkpoint_without_a_checksum_loads_with_a_warning(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    path = tmp_path / "c.pt"
+    net = _net("gated", 0.25)
+    _save(path, net)
+    document = torch.load(path, weights_only=True)
+    torch.save({k: v for k, v in document.items() if k != "weights_sha256"}, path)
+    with caplog.at_level("WARNING", logger="scfusion"):
+        loaded = load_checkpoint(path)
+    assert "no weights checksum" in caplog.text
+    assert all(torch.equal(loaded.network.state_dict()[n], t) for n, t in net.state_dict().items())

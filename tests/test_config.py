@@ -89,3 +89,26 @@ def test_missing_and_malformed_files_are_one_line_errors(tmp_path: Path) -> None
     broken.write_text("map: [unclosed\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(broken)
+
+
+@pytest.mark.parametrize(
+    ("assignment", "named_key", "says"),
+    [
+        ("map.voxel_size=true", "map.voxel_size", "not true/false"),  # YAML true would be taken as 1.0
+        ("submap.tau_t=false", "submap.tau_t", "not true/false"),
+        ("map.extent=[6.4, true, 6.4]", "map.extent", "not true/false"),
+        ("map.voxel_size=inf", "map.voxel_size", "finite"),
+        ("map.voxel_size=.nan", "map.voxel_size", "finite"),
+        ("sensor_model.mu=-.inf", "sensor_model.mu", "finite"),
+    ],
+)
+def test_booleans_and_non_finite_numbers_are_refused(assignment: str, named_key: str, says: str) -> None:
+    with pytest.raises(ConfigError) as caught:
+        load_config(overrides=[assignment])
+    message = str(caught.value)
+    assert named_key in message and says in message and "\n" not in message
+
+
+def test_booleans_still_set_boolean_keys() -> None:
+    config = load_config(overrides=["crf.enabled=true", "pipeline.completion=false"])
+    assert config.crf.enabled is True and config.pipeline.completion is False

@@ -383,3 +383,22 @@ def test_measured_memory_per_voxel_is_the_stored_bytes_and_within_16(occupancy_m
     stored = sum(np.dtype(dtype).itemsize for dtype in FIELD_DTYPES.values())  # 15 bytes
     measured = measured_bytes_per_voxel(occupancy_map.block_size)
     assert 0.95 * stored <= measured <= 16.0
+
+
+def test_a_map_that_cannot_fit_is_named_with_its_numbers_before_any_allocation(taichi_cpu) -> None:
+    from scfusion_ti.errors import UserError
+    from scfusion_ti.mapping.memory import estimated_map_bytes, map_size_problem
+
+    fine = Config().map
+    assert map_size_problem(fine.voxel_size, fine.block_size, fine.grid_blocks, budget_bytes=2**30) is None
+    # 0.005 m: 1000x the blocks and voxels of 0.05 m; a 7 x 7 x 3 m scan alone is 150 / 0.005^3 voxels.
+    small = load_config(overrides=["map.voxel_size=0.005"]).map
+    needed = estimated_map_bytes(small.voxel_size, small.block_size, small.grid_blocks)
+    assert needed >= 15 * 150 / 0.005**3
+    problem = map_size_problem(small.voxel_size, small.block_size, small.grid_blocks, budget_bytes=needed - 1)
+    assert "GiB" in problem and "--set map.voxel_size" in problem
+    assert map_size_problem(small.voxel_size, small.block_size, small.grid_blocks, budget_bytes=needed) is None
+    huge = load_config(overrides=["map.extent=[1e9, 1e9, 1e9]"]).map
+    assert "2^31" in map_size_problem(huge.voxel_size, huge.block_size, huge.grid_blocks, budget_bytes=2**60)
+    with pytest.raises(UserError, match="config: map: .*2\\^31"):
+        OccupancyMap(huge, ORIGIN, WORLD_TO_MAP)

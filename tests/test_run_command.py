@@ -173,6 +173,11 @@ def test_run_on_the_redwood_sample(redwood_sample: Path, tmp_path: Path) -> None
         (("run", "{missing}", "--no-completion", "--out", "{out}"), "folder not found"),
         (("run", "{unknown}", "--no-completion", "--out", "{out}"), "unknown sequence layout"),
         (("run", "{all_lost}", "--no-completion", "--out", "{out}"), "no frame with a usable pose"),
+        (("run", "{room}", "--no-completion", "--set", "map.voxel_size=true", "--out", "{out}"), "not true/false"),
+        (("run", "{room}", "--no-completion", "--set", "map.voxel_size=.inf", "--out", "{out}"), "finite number"),
+        # About 2 TiB for a room scan at 1 mm: refused with the numbers before any frame.
+        (("run", "{room}", "--no-completion", "--set", "map.voxel_size=0.001", "--out", "{out}"), "GiB"),
+        (("run", "{room}", "--no-completion", "--set", "map.extent=[1e9, 1e9, 1e9]", "--out", "{out}"), "2^31"),
     ],
 )
 def test_fatal_inputs_are_one_line_errors_with_exit_2(

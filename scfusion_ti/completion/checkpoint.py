@@ -2,13 +2,18 @@
 
 A checkpoint records its architecture (variant, width), the class list, the config it was trained
 with, the SHA-256 of the training data's manifest and the training step. Weights may be stored as
-float16 (half the size; they are widened to float32 on load). A training checkpoint also carries
+float16 (half the size; they are widened to float32 on load). `weights_sha256` is the SHA-256 of
+the generator's weights as stored (names, dtypes, shapes and bytes, in name order), checked on
+load, so a file damaged inside its weights is refused instead of silently changing the labels
+(checkpoints saved before it was added load with a warning). A training checkpoint also carries
 `training`: discriminator, optimisers, RNG states and the loop's bookkeeping, for resuming.
 Anything that does not fit is a UserError naming the file and the problem.
 """
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import os
 import pickle
 import zipfile
@@ -21,6 +26,8 @@ import torch
 from scfusion_ti.completion.network import VARIANTS, CompletionNet
 from scfusion_ti.errors import UserError
 from scfusion_ti.labels import NAMES
+
+log = logging.getLogger("scfusion")
 
 FORMAT = "scfusion-completion"
 VERSION = 1
@@ -66,6 +73,7 @@ def save_checkpoint(path: Path | str, network: CompletionNet, *, config: dict[st
         "dtype": "float16" if half else "float32",
         "train_options": dict(train_options or {}),
         "generator": weights,
+        "weights_sha256": weights_sha256(weights),
     }
     if training is not None:
         document["training"] = training
@@ -73,6 +81,25 @@ def save_checkpoint(path: Path | str, network: CompletionNet, *, config: dict[st
     temporary = path.with_name(path.name + ".tmp")
     torch.save(document, temporary)
     os.replace(temporary, path)
+
+
+def weights_sha256(weights: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over each tensor's name, dtype, shape and bytes, in name order."""
+    digest = hashlib.sha256()
+    for name in sorted(weights):
+        tensor = weights[name].detach().cpu().contiguous()
+        digest.update(f"{name}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _check_weights(path: Path, weights: dict[str, Any], recorded: Any) -> None:
+    if recorded is None:
+        log.warning("%s: no weights checksum (saved before checkpoints had one): not verified", path)
+        return
+    if weights_sha256(weights) != recorded:
+        raise UserError(f"{path}: the weights do not match their recorded SHA-256 (the file is damaged or was "
+                        "edited); use an intact copy or train again")
 
 
 def _read(path: Path) -> dict[str, Any]:
@@ -119,6 +146,8 @@ def load_checkpoint(path: Path | str, variant: str | None = None, width: float |
     if not isinstance(weights, dict):
         raise UserError(f"{path}: the generator's weights are not a state dict")
     expected = network.state_dict()
+    if any(not isinstance(tensor, torch.Tensor) for tensor in weights.values()):
+        raise UserError(f"{path}: the generator's weights are not all tensors")
     missing = sorted(set(expected) - set(weights))
     unexpected = sorted(set(weights) - set(expected))
     if missing or unexpected:
@@ -129,6 +158,7 @@ def load_checkpoint(path: Path | str, variant: str | None = None, width: float |
             got = getattr(weights[name], "shape", type(weights[name]).__name__)
             raise UserError(f"{path}: weight '{name}' is {tuple(got) if isinstance(got, torch.Size) else got}, "
                             f"expected {tuple(tensor.shape)}")
+    _check_weights(path, weights, document.get("weights_sha256"))
     network.load_state_dict({name: weights[name].to(expected[name].dtype) for name in expected})
     network.eval()
     training = document.get("training")

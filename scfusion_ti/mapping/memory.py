@@ -4,7 +4,7 @@ A scratch SNode tree of a map's fields (pool.VoxelStorage) allocates and writes 
 growth of the process's resident memory over the voxels allocated is the figure. It runs in a fresh
 process: in one whose maps freed blocks, Taichi would hand back pages that are already resident and
 the growth would read low. Host memory (Linux /proc/self/statm); the layout is the same on CUDA.
-Imports no map code at module level; the map itself does not use it (bench and tests call it).
+Imports no map code at module level (occupancy_map.py uses its size check; bench and tests the probe).
 """
 
 from __future__ import annotations
@@ -18,6 +18,58 @@ from pathlib import Path
 import numpy as np
 
 _PROBE_GRID = (16, 8, 16)  # 2047 blocks written: 1 M voxels, about 16 MB
+
+
+# Per block of the grid, allocated or not: the pointer SNode's slot (8 bytes) and the mapping
+# kernels' dense bookkeeping, touched_stamp (4) and touched_list (16).
+GRID_BYTES_PER_BLOCK = 28
+STORED_BYTES_PER_VOXEL = 15  # the six fields (block_data.FIELD_DTYPES); Taichi adds about 0-5 %
+# What a room scan observes and so allocates (free space included): a 7 x 7 x 3 m room. The estimate
+# is for refusing settings that cannot fit, not for sizing a machine.
+TYPICAL_SCAN_M3 = 150.0
+# Taichi indexes a field with 32-bit integers.
+MAX_VOXELS_PER_AXIS = 2**31 - 1
+
+
+def estimated_map_bytes(voxel_size: float, block_size: int, grid_blocks: tuple[int, int, int]) -> int:
+    """Host memory a map of this layout is expected to take after a room scan: the grid's
+    bookkeeping plus the voxels of TYPICAL_SCAN_M3 (or the whole extent, if smaller)."""
+    blocks = int(np.prod(np.array(grid_blocks, dtype=np.float64)))
+    extent_m3 = float(np.prod(np.array(grid_blocks, np.float64) * block_size * voxel_size))
+    scanned_voxels = min(extent_m3, TYPICAL_SCAN_M3) / voxel_size**3
+    return int(GRID_BYTES_PER_BLOCK * blocks + STORED_BYTES_PER_VOXEL * scanned_voxels)
+
+
+def available_bytes() -> int | None:
+    """MemAvailable of /proc/meminfo (Linux), None elsewhere."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def map_size_problem(voxel_size: float, block_size: int, grid_blocks: tuple[int, int, int],
+                     budget_bytes: int | None = None) -> str | None:
+    """Why a map of this layout cannot be made here (too many voxels along an axis for Taichi's
+    indices, or more memory expected than `budget_bytes`, default: 80 % of what is available),
+    with the numbers and the setting to change; None if it fits."""
+    if any(n * block_size > MAX_VOXELS_PER_AXIS for n in grid_blocks):
+        return (f"a grid of {grid_blocks} blocks of {block_size} voxels exceeds Taichi's 2^31 voxels per axis; "
+                "reduce map.extent or raise map.voxel_size")
+    if budget_bytes is None:
+        available = available_bytes()
+        budget_bytes = None if available is None else int(0.8 * available)
+    if budget_bytes is None:
+        return None
+    needed = estimated_map_bytes(voxel_size, block_size, grid_blocks)
+    if needed <= budget_bytes:
+        return None
+    return (f"the map needs about {needed / 2**30:.1f} GiB (voxel {voxel_size:g} m, {int(np.prod(grid_blocks))} "
+            f"blocks over the extent) but {budget_bytes / 2**30:.1f} GiB is free to use; raise "
+            "map.voxel_size (--set map.voxel_size=0.05) or shrink map.extent")
 
 
 def resident_bytes() -> int:

@@ -22,6 +22,7 @@ from scfusion_ti.config import MapConfig
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import intrinsics_problem, pose_problem
 from scfusion_ti.kernels import mapping, raycast
+from scfusion_ti.mapping import memory
 from scfusion_ti.mapping.block_data import FIELD_DTYPES, UNALLOCATED_VALUES, BlockData
 from scfusion_ti.mapping.export import MapLayout, map_npz_arrays, read_map_state, write_map_state
 from scfusion_ti.mapping.placement import origin_around_camera
@@ -47,7 +48,12 @@ class OccupancyMap:
         # comes back as this very object, so that its kernels do not compile again.
         if runtime.current_arch() is None:
             raise RuntimeError("OccupancyMap needs Taichi: call scfusion_ti.runtime.init_taichi first")
-        return POOL.take(cls, voxel_layout(settings))
+        layout = voxel_layout(settings)
+        if POOL.tree_count(layout) == 0:  # a layout this process already holds has shown it fits
+            problem = memory.map_size_problem(settings.voxel_size, layout.block_size, layout.grid_blocks)
+            if problem is not None:
+                raise UserError(f"config: map: {problem}")
+        return POOL.take(cls, layout)
 
     def __init__(self, settings: MapConfig, origin: np.ndarray, world_to_map: np.ndarray) -> None:
         """A map of the `map` config section's layout whose voxel (0, 0, 0) has its low corner at
