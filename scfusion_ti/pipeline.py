@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -156,11 +157,12 @@ class SCFusion:
         """Due boxes waiting for the worker."""
         return 0 if self._scheduler is None else len(self._scheduler.queue)
 
-    def finish(self, complete_queued: bool = True) -> None:
+    def finish(self, complete_queued: bool = True, stop_requested: Callable[[], bool] = lambda: False) -> None:
         """Complete what is still queued and in flight (complete_queued False: only what is in
-        flight, e.g. after Ctrl-C), then wait for the device."""
+        flight, e.g. after Ctrl-C; `stop_requested()` true, checked between sub-maps: no more from
+        the queue), then wait for the device."""
         if self._scheduler is not None:
-            self._scheduler.finish(complete_queued)
+            self._scheduler.finish(complete_queued, stop_requested)
         ti.sync()
         self.backend_stats.mark_end()
 

@@ -154,3 +154,25 @@ def test_timings_list_every_stage_with_zeros_for_those_that_are_off() -> None:
     assert rows[1][1:] == ["5.000", "1.000", "5.900", "2"] and rows[5][1] == "off"
     assert stages_off(replace(Config(), crf={"enabled": True})) == set()
     assert stages_off(Config()) == {"crf"}  # the CRF is off by default
+
+
+def test_stop_signals_are_recorded_while_deferred_and_raised_at_a_safe_point() -> None:
+    import signal
+    import time
+
+    from scfusion_ti.run.signals import RunStopped, stop_exit_code, stop_signals
+
+    before = signal.getsignal(signal.SIGTERM)
+    with stop_signals() as signals:
+        with signals.deferred():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)  # the handler runs here, and only records
+            assert signals.stop_requested and signals.name == "SIGTERM"
+        with pytest.raises(RunStopped) as caught:
+            signals.raise_if_stopped()
+        assert caught.value.signum == signal.SIGTERM and stop_exit_code(caught.value.signum) == 143
+        with pytest.raises(RunStopped) as caught:  # not deferred: at once, as Ctrl-C would
+            os.kill(os.getpid(), signal.SIGHUP)
+            time.sleep(1)
+        assert caught.value.signum == signal.SIGHUP and signals.name == "SIGTERM"  # the first one counts
+    assert signal.getsignal(signal.SIGTERM) is before

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -119,11 +120,12 @@ class CompletionScheduler:
             self._dispatch()
         return 0.0
 
-    def finish(self, complete_queued: bool = True) -> None:
+    def finish(self, complete_queued: bool = True, stop_requested: Callable[[], bool] = lambda: False) -> None:
         """Complete every box still due in the queue (or, with complete_queued False, only the jobs
-        already out) and handle their outcomes."""
+        already out) and handle their outcomes; `stop_requested()` true (checked between boxes)
+        stops handing out more."""
         if complete_queued:
-            self._complete_due_boxes()
+            self._complete_due_boxes(stop_requested)
         else:
             self._wait_until_idle()
 
@@ -171,9 +173,9 @@ class CompletionScheduler:
         self.worker.submit(job)
         self._outstanding += 1
 
-    def _complete_due_boxes(self) -> float:
+    def _complete_due_boxes(self, stop_requested: Callable[[], bool] = lambda: False) -> float:
         waited = self._wait_until_idle()
-        while self._dispatch():
+        while not stop_requested() and self._dispatch():
             waited += self._wait_until_idle()
         return waited
 

@@ -1,11 +1,12 @@
-"""The frame loop: sensor playback into the map owner, with a progress bar; Ctrl-C ends it early
-and cleanly (the caller still writes complete outputs)."""
+"""The frame loop: sensor playback into the map owner, with a progress bar; a stop signal (checked
+between frames) or Ctrl-C ends it early and cleanly (the caller still writes complete outputs)."""
 
 from __future__ import annotations
 
 import logging
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from tqdm import tqdm
@@ -24,8 +25,10 @@ class LoopResult:
     wall_s: float
 
 
-def run_frames(system: SCFusion, playback: SensorPlayback, total: int | None, progress: bool = True) -> LoopResult:
-    """Integrate every frame playback delivers, until the sequence ends or Ctrl-C."""
+def run_frames(system: SCFusion, playback: SensorPlayback, total: int | None, progress: bool = True,
+               stop_requested: Callable[[], bool] = lambda: False) -> LoopResult:
+    """Integrate every frame playback delivers, until the sequence ends, `stop_requested()` turns
+    true (checked after each frame) or a KeyboardInterrupt."""
     bar = tqdm(total=total, unit="frame", desc="mapping", file=sys.stderr, disable=not progress, dynamic_ncols=True)
     interrupted = False
     start = time.perf_counter()
@@ -35,6 +38,10 @@ def run_frames(system: SCFusion, playback: SensorPlayback, total: int | None, pr
                 system.integrate(frame)
                 bar.update(playback.received - bar.n)
                 bar.set_postfix(dropped=playback.dropped, rejected=system.frames_rejected, refresh=False)
+                if stop_requested():
+                    interrupted = True
+                    log.warning("stopped after %d integrated frames: writing the outputs", system.frames_integrated)
+                    break
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted after %d integrated frames: writing the outputs", system.frames_integrated)

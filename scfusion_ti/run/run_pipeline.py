@@ -76,7 +76,7 @@ class RunPipeline:
         SIGINT, SIGTERM and SIGHUP end the frame loop early (facts.interrupted, facts.stopped_by)
         and the outputs are written all the same; anything else that fails leaves the folder's
         previous outputs untouched."""
-        with stop_signals() as signals:
+        with stop_signals() as signals, signals.deferred():  # signals are checked at safe points only
             staged = StagedOutputs(self.folder)  # before any frame: an unwritable folder fails now
             try:
                 result = self._run(signals, staged)
@@ -90,37 +90,43 @@ class RunPipeline:
         first_pose = self.reader.first_valid_pose()
         if first_pose is None:
             raise UserError(f"{self.reader.root}: no frame with a usable pose among {len(self.reader)} selected")
+        # Loading torch and Taichi, compiling: a stop signal is acted on between the steps.
         if self.completer is None:
             self.completer, self.config, self.network = load_network(self.config)
+        signals.raise_if_stopped()
         threads = self.config.pipeline.taichi_threads
         runtime.init_taichi(self.config.pipeline.arch, threads)
+        signals.raise_if_stopped()
         system = SCFusion.around_first_camera(
             self.config, self.reader.world_to_map, first_pose, self.reader.floor_height,
             self.completer if self.config.pipeline.completion else None,
         )
         try:
+            signals.raise_if_stopped()
             size = self.reader.image_size()
             warm_up_ms = system.warm_up(*size, self.reader.intrinsics, first_pose) if size is not None else 0.0
+            signals.raise_if_stopped()
             playback = SensorPlayback(self.reader, self.rate_hz, self.config.pipeline.input_queue_size)
-            loop = run_frames(system, playback, len(self.reader), self.progress)
-            interrupted = self._finish(system, loop.interrupted)
-            stopped_by = (signals.name or "SIGINT") if interrupted else None
-            with signals.deferred():
-                return self._write_outputs(system, loop, started, warm_up_ms, stopped_by, threads, staged)
+            loop = run_frames(system, playback, len(self.reader), self.progress, lambda: signals.stop_requested)
+            interrupted = self._finish(system, loop.interrupted, signals)
+            stopped_by = (signals.name or "SIGINT") if interrupted else None  # SIGINT: a KeyboardInterrupt
+            return self._write_outputs(system, loop, started, warm_up_ms, stopped_by, threads, staged)
         finally:
             system.close()
 
-    def _finish(self, system: SCFusion, interrupted: bool) -> bool:
-        """Complete what is queued (after Ctrl-C: only what is in flight); True if interrupted."""
+    def _finish(self, system: SCFusion, interrupted: bool, signals: StopSignals) -> bool:
+        """Complete what is queued (after a stop: only what is in flight; a stop signal meanwhile
+        ends it after the sub-map in flight); True if interrupted."""
         if not system.mapping_only and not interrupted and system.queue_length:
             log.info("completing the %d sub-maps still queued", system.queue_length)
         try:
-            system.finish(complete_queued=not interrupted)
-        except KeyboardInterrupt:
-            log.warning("interrupted while completing the queued sub-maps: writing the outputs")
+            system.finish(complete_queued=not interrupted, stop_requested=lambda: signals.stop_requested)
+        except KeyboardInterrupt:  # raised by code (a reader, a test), not by our handlers
+            signals.note_interrupt(KeyboardInterrupt())
             system.stop_worker()
-            return True
-        return interrupted
+        if signals.stop_requested and not interrupted:
+            log.warning("stopped while completing the queued sub-maps: writing the outputs")
+        return interrupted or signals.stop_requested
 
     def _frame_counts(self, system: SCFusion, loop: LoopResult) -> FrameCounts:
         skipped = self.reader.skipped.total

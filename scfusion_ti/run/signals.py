@@ -1,7 +1,12 @@
 """Stopping a run cleanly on SIGINT (Ctrl-C), SIGTERM (`timeout`, systemd, schedulers) and SIGHUP
-(a closed terminal): the first such signal ends the frame loop as Ctrl-C always did, the outputs
-are written complete, and the run exits 128 + the signal's number (130, 143, 129). While the
-outputs are written, signals are recorded but do not interrupt, so no file is cut short."""
+(a closed terminal): the first such signal ends the frame loop, the outputs are written complete,
+and the run exits 128 + the signal's number (130, 143, 129).
+
+A run defers signals throughout (`deferred`): they are only recorded, and the run checks for one at
+safe points (`stop_requested` between frames and between queued sub-maps, `raise_if_stopped`
+between set-up steps). An exception raised from a handler at an arbitrary point could leave
+native code in a bad state or cut a file short: one raised while Taichi or torch was busy once
+aborted the process ("terminate called without an active exception")."""
 
 from __future__ import annotations
 
@@ -31,12 +36,21 @@ class StopSignals:
 
     def __init__(self) -> None:
         self.first: int | None = None
-        self._deferring = False
+        self._deferring = 0  # depth of nested `deferred` blocks
 
     def note_interrupt(self, error: BaseException) -> None:
         """Record a KeyboardInterrupt that did not come through the handler (one raised in code)."""
         if self.first is None:
             self.first = getattr(error, "signum", signal.SIGINT)
+
+    @property
+    def stop_requested(self) -> bool:
+        return self.first is not None
+
+    def raise_if_stopped(self) -> None:
+        """Raise RunStopped at a safe point if a stop signal arrived while deferred."""
+        if self.first is not None:
+            raise RunStopped(self.first)
 
     @property
     def name(self) -> str | None:
@@ -51,11 +65,11 @@ class StopSignals:
     @contextmanager
     def deferred(self) -> Iterator[None]:
         """Signals arriving inside are recorded only (the run then exits with the first one's code)."""
-        self._deferring = True
+        self._deferring += 1
         try:
             yield
         finally:
-            self._deferring = False
+            self._deferring -= 1
 
 
 @contextmanager
