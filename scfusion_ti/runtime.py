@@ -37,11 +37,12 @@ def init_taichi(arch: str = "cpu", threads: int = 0) -> None:
     options: dict = dict(
         arch=_ARCHES[arch],
         offline_cache=True,
-        offline_cache_file_path=str(default_cache_dir()),
         log_level=ti.WARN,
         default_fp=ti.f32,
         default_ip=ti.i32,
     )
+    if "TI_OFFLINE_CACHE_FILE_PATH" not in os.environ:  # Taichi reads the variable itself, and warns
+        options["offline_cache_file_path"] = str(default_cache_dir())  # when an argument overrides it
     if arch == "cpu" and threads > 0:
         options["cpu_max_num_threads"] = threads
     ti.init(**options)

@@ -50,9 +50,7 @@ class OccupancyMap:
             raise RuntimeError("OccupancyMap needs Taichi: call scfusion_ti.runtime.init_taichi first")
         layout = voxel_layout(settings)
         if POOL.tree_count(layout) == 0:  # a layout this process already holds has shown it fits
-            problem = memory.map_size_problem(settings.voxel_size, layout.block_size, layout.grid_blocks)
-            if problem is not None:
-                raise UserError(f"config: map: {problem}")
+            check_map_fits(settings)
         return POOL.take(cls, layout)
 
     def __init__(self, settings: MapConfig, origin: np.ndarray, world_to_map: np.ndarray) -> None:
@@ -252,6 +250,15 @@ class OccupancyMap:
 
 # The per-field arguments of gather_blocks and scatter_blocks, in their order.
 _FIELD_ORDER = tuple(FIELD_DTYPES)
+
+
+def check_map_fits(settings: MapConfig) -> None:
+    """A UserError naming the numbers if a map of the `map` section cannot be made here
+    (`memory.map_size_problem`); needs no Taichi, so callers can check before starting it."""
+    layout = voxel_layout(settings)
+    problem = memory.map_size_problem(settings.voxel_size, layout.block_size, layout.grid_blocks)
+    if problem is not None:
+        raise UserError(f"config: map: {problem}")
 
 
 def voxel_layout(settings: MapConfig) -> VoxelLayout:

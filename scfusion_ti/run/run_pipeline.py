@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 from scfusion_ti import runtime
 from scfusion_ti.config import Config, replace
 from scfusion_ti.errors import UserError
+from scfusion_ti.mapping.occupancy_map import check_map_fits
 from scfusion_ti.pipeline import SCFusion
 from scfusion_ti.run import outputs
 from scfusion_ti.run.folder import StagedOutputs
@@ -90,6 +91,7 @@ class RunPipeline:
         first_pose = self.reader.first_valid_pose()
         if first_pose is None:
             raise UserError(f"{self.reader.root}: no frame with a usable pose among {len(self.reader)} selected")
+        check_map_fits(self.config.map)  # before torch and Taichi start: seconds, not a crash later
         # Loading torch and Taichi, compiling: a stop signal is acted on between the steps.
         if self.completer is None:
             self.completer, self.config, self.network = load_network(self.config)
