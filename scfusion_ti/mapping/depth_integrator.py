@@ -22,7 +22,7 @@ import taichi as ti
 
 from scfusion_ti.config import InputConfig, SensorModelConfig
 from scfusion_ti.geometry import intrinsics_problem, pose_problem
-from scfusion_ti.kernels import input_processing, mapping
+from scfusion_ti.kernels import as_mat3, as_vec3, input_processing, mapping
 from scfusion_ti.mapping.occupancy_map import OccupancyMap
 
 log = logging.getLogger("scfusion")
@@ -69,6 +69,7 @@ class DepthIntegrator:
         self.input_settings = input_settings
         self.sensor_model = sensor_model
         self._depth: ti.Ndarray | None = None
+        self._compiled: dict[float, _CompiledSensorModel] = {}  # by the map's voxel size
 
     def integrate(
         self, occupancy_map: OccupancyMap, depth: np.ndarray, intrinsics: np.ndarray, pose: np.ndarray
@@ -133,7 +134,7 @@ class DepthIntegrator:
         model = self.sensor_model
         free_stride = max(model.allocation_stride, model.free_space_stride)
         mapping.allocate_blocks_along_rays(
-            occupancy_map, self._depth, _mat3(pixel_to_grid), _vec3(camera_in_grid),
+            occupancy_map, self._depth, as_mat3(pixel_to_grid), as_vec3(camera_in_grid),
             model.allocation_stride, free_stride, model.ray_start, model.mu, stamp,
         )
 
@@ -141,15 +142,16 @@ class DepthIntegrator:
         map_to_camera = np.linalg.inv(camera_to_map)
         voxel_to_pixel = intrinsics @ map_to_camera[:3, :3] * occupancy_map.voxel_size
         offset = intrinsics @ (map_to_camera[:3, :3] @ occupancy_map.origin + map_to_camera[:3, 3])
-        sensor = mapping.SensorConstants.from_settings(self.sensor_model, occupancy_map.voxel_size)
         mapping.update_touched_blocks(
-            occupancy_map, _compiled_sensor_model(sensor), self._depth, _mat3(voxel_to_pixel), _vec3(offset)
+            occupancy_map, self._sensor_for(occupancy_map.voxel_size), self._depth, as_mat3(voxel_to_pixel),
+            as_vec3(offset),
         )
 
+    def _sensor_for(self, voxel_size: float) -> _CompiledSensorModel:
+        # Looked up once per voxel size, not rebuilt and hashed every frame.
+        compiled = self._compiled.get(voxel_size)
+        if compiled is None:
+            sensor = mapping.SensorConstants.from_settings(self.sensor_model, voxel_size)
+            compiled = self._compiled[voxel_size] = _compiled_sensor_model(sensor)
+        return compiled
 
-def _mat3(matrix: np.ndarray) -> ti.Matrix:
-    return ti.Matrix(np.asarray(matrix, np.float64).tolist(), dt=ti.f32)
-
-
-def _vec3(vector: np.ndarray) -> ti.Vector:
-    return ti.Vector(np.asarray(vector, np.float64).tolist(), dt=ti.f32)

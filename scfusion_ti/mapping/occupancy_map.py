@@ -21,7 +21,7 @@ from scfusion_ti import runtime
 from scfusion_ti.config import MapConfig
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import intrinsics_problem, pose_problem
-from scfusion_ti.kernels import mapping, raycast
+from scfusion_ti.kernels import as_mat3, as_vec3, mapping, raycast
 from scfusion_ti.mapping import memory
 from scfusion_ti.mapping.block_data import FIELD_DTYPES, UNALLOCATED_VALUES, BlockData
 from scfusion_ti.mapping.export import MapLayout, map_npz_arrays, read_map_state, write_map_state
@@ -192,7 +192,7 @@ class OccupancyMap:
         if max_height is not None:
             y_limit = int(np.clip(np.floor((max_height - self.origin[1]) / self.voxel_size), 0, self.shape[1]))
         raycast.render_first_occupied(
-            self, depth, labels, _mat3(pixel_to_voxels), _vec3(camera_in_voxels), near, far, int(naive_label),
+            self, depth, labels, as_mat3(pixel_to_voxels), as_vec3(camera_in_voxels), near, far, int(naive_label),
             max(1, int(min_depth_weight)), y_limit,
         )
         return depth, labels
@@ -265,10 +265,3 @@ def voxel_layout(settings: MapConfig) -> VoxelLayout:
     """The layout of the SNode tree of a map made with the `map` config section `settings`."""
     return VoxelLayout(int(settings.block_size), tuple(int(n) for n in settings.grid_blocks))
 
-
-def _mat3(matrix: np.ndarray) -> ti.Matrix:
-    return ti.Matrix(np.asarray(matrix, np.float64).tolist(), dt=ti.f32)
-
-
-def _vec3(vector: np.ndarray) -> ti.Vector:
-    return ti.Vector(np.asarray(vector, np.float64).tolist(), dt=ti.f32)
