@@ -81,6 +81,10 @@ _register()
 
 def main() -> None:
     """Run the CLI; a user's mistake is one line on stderr and exit status 2, never a traceback."""
+    # A path that is not UTF-8 (scfusion_ti/text.py) is printed with escapes, not a UnicodeEncodeError.
+    for stream in (sys.stdout, sys.stderr):
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
     try:
         app()
     except UserError as error:

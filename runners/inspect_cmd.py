@@ -11,7 +11,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from runners.options import Every, Frames, Intrinsics, Trajectory, UpAxis
+from runners.options import DepthScale, Every, Frames, Intrinsics, Trajectory, UpAxis
 from scfusion_ti.cli_support import reader_options
 from scfusion_ti.sensor.base import SequenceReader
 from scfusion_ti.sensor.frame import Frame
@@ -77,12 +77,14 @@ def summary_table(source: str, reader: SequenceReader, stats: DepthStats) -> Tab
     table.add_row("poses", str(reader.pose_source))
     table.add_row("intrinsics", f"fx {fx:g}  fy {fy:g}  cx {cx:g}  cy {cy:g}  ({reader.intrinsics_source})")
     table.add_row("image size", f"{size[0]} x {size[1]}" if size else "unknown")
-    table.add_row("depth scale", f"{reader.depth_scale:g} units per metre")
+    table.add_row("depth scale", f"{reader.depth_scale:g} units per metre ({reader.depth_scale_source})")
     if stats.depth_max > 0:
         table.add_row("depth range", f"{stats.depth_min:.3f} to {stats.depth_max:.3f} m (valid pixels)")
     else:
         table.add_row("depth range", "no valid depth")
     table.add_row("holes", f"{100 * stats.hole_fraction:.1f} % of the pixels read")
+    if reader.depth_warning is not None:
+        table.add_row("depth warning", reader.depth_warning)
     for reason, count in sorted(reader.skipped.reasons.items()):
         table.add_row("skipped", f"{count} {reason}")
     if not reader.skipped.reasons:
@@ -100,6 +102,7 @@ def inspect(
     frames: Optional[int] = Frames,
     intrinsics: Optional[str] = Intrinsics,
     trajectory: Optional[Path] = Trajectory,
+    depth_scale: Optional[float] = DepthScale,
 ) -> None:
     """Summarise a recorded sequence: format, frames, intrinsics, depth, invalid frames, up axis.
 
@@ -115,7 +118,7 @@ def inspect(
 
       scfusion inspect rgbd_dataset_freiburg1_xyz --up -y
     """
-    reader = open_source(source, reader_options(up, every, frames, intrinsics, trajectory))
+    reader = open_source(source, reader_options(up, every, frames, intrinsics, trajectory, depth_scale))
     stats = depth_stats(reader)  # a UserError if no frame is usable
     Console(highlight=False, soft_wrap=True).print(summary_table(source, reader, stats))
 

@@ -25,3 +25,7 @@ Intrinsics = typer.Option(
 Trajectory = typer.Option(
     None, "--trajectory", help="Redwood: the .log to use (default trajectory.log, else the only .log)."
 )
+DepthScale = typer.Option(
+    None, "--depth-scale", help="Raw depth units per metre, overriding the format's (ScanNet and Redwood 1000, "
+    "TUM 5000; 1 for depth stored in metres)."
+)

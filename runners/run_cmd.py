@@ -14,6 +14,7 @@ from rich.console import Console
 
 from runners.options import (
     ConfigFile,
+    DepthScale,
     Every,
     Frames,
     Intrinsics,
@@ -24,8 +25,10 @@ from runners.options import (
 from scfusion_ti.cli_support import reader_options, resolve_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.folder import RunFolderLock, discard_failed_run, prepare_run_folder
+from scfusion_ti.run.resume import ResumePoint, check_resume_target, read_resume_point
 from scfusion_ti.run.signals import stop_exit_code
 from scfusion_ti.sensor.registry import open_source
+from scfusion_ti.text import printable
 from sim_sensor.source import SIM_DEFAULT_FRAMES, sim_seed
 
 # Taichi loads only when a run starts: the CLI imports every command at start-up.
@@ -126,6 +129,10 @@ def run(
         "Default: a new runs/<date>-<time> folder, linked as runs/latest."
     ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the run outputs already in --out."),
+    resume: Optional[Path] = typer.Option(
+        None, "--resume", help="Continue the run in this folder (interrupted or not) from its saved map and its "
+        "last frame, with its config.yaml (change values with --set); writes a new --out folder."
+    ),
     no_completion: bool = NoCompletion,
     crf: Optional[bool] = CRFSwitch,
     sync_completion: bool = SyncCompletion,
@@ -146,6 +153,7 @@ def run(
     frames: Optional[int] = Frames,
     intrinsics: Optional[str] = Intrinsics,
     trajectory: Optional[Path] = Trajectory,
+    depth_scale: Optional[float] = DepthScale,
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
@@ -166,20 +174,26 @@ def run(
       scfusion run scans/scene0000_00 --every 2 --frames 300 --rate 30 --checkpoint my.pt
 
       scfusion run sim:3 --no-crf --covering grid --set submap.tau_t=60 --out /tmp/r --overwrite
+
+      scfusion run scans/scene0000_00 --resume runs/stopped --out runs/continued
     """
     from scfusion_ti.run.report import mode_text, rate_text
     from scfusion_ti.run.run_pipeline import RunPipeline
 
     backend = BackendFlags(no_completion, crf, sync_completion, fusion, covering, checkpoint)
-    config = resolve_config(config_file, overrides, *_flag_overrides(backend, arch, threads))
+    point = _resume_point(resume, config_file, out)
+    config = resolve_config(point.config if point else config_file, overrides, *_flag_overrides(backend, arch, threads))
     length = parse_sim_frames(sim_frames, source)
-    reader = open_source(source, reader_options(up, every, frames, intrinsics, trajectory), frames=length)
+    options = reader_options(up, every, frames, intrinsics, trajectory, depth_scale,
+                             start_after=point.last_frame if point else None)
+    reader = open_source(source, options, frames=length)
     folder, created = prepare_run_folder(out, overwrite)
     console = Console(stderr=False, highlight=False, soft_wrap=True)
     try:
         with RunFolderLock(folder):
-            console.print(f"scfusion run {source}: {mode_text(config)}; {rate_text(rate)}; writing {folder}")
-            result = RunPipeline(reader, config, folder, source, rate, progress).run()
+            console.print(f"scfusion run {printable(source)}: {mode_text(config)}; {rate_text(rate)}; "
+                          f"writing {printable(folder)}")
+            result = RunPipeline(reader, config, folder, source, rate, progress, resume=point).run()
     except KeyboardInterrupt as stop:  # a stop signal before the first frame: nothing was written
         discard_failed_run(folder, created)
         signum = getattr(stop, "signum", 2)
@@ -189,6 +203,16 @@ def run(
         discard_failed_run(folder, created)
         raise
     _print_result(console, result)
+
+
+def _resume_point(resume: Optional[Path], config_file: Optional[Path], out: Optional[Path]) -> Optional[ResumePoint]:
+    if resume is None:
+        return None
+    if config_file is not None:
+        raise UserError("--resume runs with the resumed run's config.yaml; change values with --set, not --config")
+    point = read_resume_point(resume)
+    check_resume_target(point, out)
+    return point
 
 
 def _print_result(console: Console, result: RunResult) -> None:
@@ -202,9 +226,9 @@ def _print_result(console: Console, result: RunResult) -> None:
         console.print(f"interrupted ({stop_text(result.facts.stopped_by)}): the outputs hold the frames integrated "
                       "until then")
     pictures = [name for name in result.facts.outputs if name.endswith(".png")]
-    console.print(f"wrote {result.folder} (summary.md, timings.json, map.npz, mesh.ply, points.ply)")
+    console.print(f"wrote {printable(result.folder)} (summary.md, timings.json, map.npz, mesh.ply, points.ply)")
     if pictures:
-        console.print("pictures: " + ", ".join(str(result.folder / name) for name in pictures))
+        console.print("pictures: " + ", ".join(printable(result.folder / name) for name in pictures))
     if result.facts.interrupted:
         raise typer.Exit(stop_exit_code(signal.Signals[result.facts.stopped_by]))
 

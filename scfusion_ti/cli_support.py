@@ -1,6 +1,6 @@
 """Command-line text turned into library objects: the layered config of --config, --set and a
-command's own flags, and the reader options of --up, --every, --frames, --intrinsics and
---trajectory. No typer here: the command line defines the options and calls these, and so can
+command's own flags, and the reader options of --up, --every, --frames, --intrinsics,
+--trajectory and --depth-scale. No typer here: the command line defines the options and calls these, and so can
 anything else that takes the same text."""
 
 from __future__ import annotations
@@ -38,8 +38,12 @@ def reader_options(
     frames: Optional[int],
     intrinsics: Optional[str],
     trajectory: Optional[Path],
+    depth_scale: Optional[float] = None,
+    start_after: Optional[int] = None,
 ) -> ReaderOptions:
-    """The ReaderOptions of the --up, --every, --frames, --intrinsics and --trajectory flags."""
+    """The ReaderOptions of the --up, --every, --frames, --intrinsics, --trajectory and --depth-scale
+    flags; start_after: the last frame of the run --resume continues (only later frames are read)."""
     return ReaderOptions(
-        up=up, every=every, frames=frames, intrinsics=parse_intrinsics(intrinsics), trajectory=trajectory
+        up=up, every=every, frames=frames, intrinsics=parse_intrinsics(intrinsics), trajectory=trajectory,
+        depth_scale=depth_scale, start_after=start_after,
     )

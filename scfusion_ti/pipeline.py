@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -59,13 +60,19 @@ class FrameReport:
     def rejected(self) -> str | None:
         return self.stats.rejected
 
+    @property
+    def empty(self) -> str | None:
+        """Why the frame fused nothing (counted in `frames_empty`, not as integrated), if it did."""
+        return self.stats.fused_nothing
+
 
 class SCFusion:
     """Incremental mapping and semantic completion of a stream of depth frames.
 
     completer: what completes a sub-map (a `Completer`, or a test's fake); required when
     config.pipeline.completion is on, unused otherwise. The caller loads it (weights are I/O).
-    Counters: `frames_integrated`, `frames_rejected`; latency: `timer` (per stage, ms, ti.sync
+    Counters: `frames_integrated`, `frames_empty` (processed, fused nothing: all holes or outside
+    the extent; by reason in `empty_reasons`), `frames_rejected`; latency: `timer` (per stage, ms, ti.sync
     included; the worker's stages as it measured them) and `front_end_ms` (per integrated frame);
     the back-end's counts and trace in `backend_stats`."""
 
@@ -77,7 +84,10 @@ class SCFusion:
         self.timer = StageTimer(sync=ti.sync)
         self.front_end_ms: list[float] = []
         self.frames_integrated = 0
+        self.frames_empty = 0
+        self.empty_reasons: Counter[str] = Counter()
         self.frames_rejected = 0
+        self.last_frame_index: int | None = None  # the sequence index of the last frame given to `integrate`
         self.backend_stats = BackendStats()
         self.poses: list[np.ndarray] = []  # camera-to-world of each integrated frame, for pictures
         self._scheduler: CompletionScheduler | None = None
@@ -122,6 +132,22 @@ class SCFusion:
         ti.sync()
         return (time.perf_counter() - start) * 1e3
 
+    def resume_state(self) -> dict[str, object]:
+        """What a run resumed from this one needs besides the map (its frame count is in map_state.npz):
+        the last frame given to `integrate` and the back-end's floor estimate. JSON-ready."""
+        floor = None if self._scheduler is None else self._scheduler.floor.state()
+        return {"last_frame": self.last_frame_index, "floor": floor}
+
+    def restore(self, state: dict[str, object]) -> None:
+        """Continue from a `resume_state()` of a run whose saved map this object was made with; with
+        completion synchronous or off, the frames after it then give the map an uninterrupted run
+        would have made, bit for bit (the due queue is empty between frames then)."""
+        last_frame = state.get("last_frame")
+        self.last_frame_index = None if last_frame is None else int(last_frame)  # type: ignore[call-overload]
+        floor = state.get("floor")
+        if self._scheduler is not None and isinstance(floor, dict):
+            self._scheduler.floor.restore(floor)
+
     @property
     def mapping_only(self) -> bool:
         return self._scheduler is None
@@ -129,6 +155,7 @@ class SCFusion:
     def integrate(self, frame: Frame) -> FrameReport:
         """Process and map one frame, then do the owner's back-end work for it. A frame with an
         unusable pose or intrinsics is counted as rejected and changes nothing."""
+        self.last_frame_index = frame.index
         problem = intrinsics_problem(frame.intrinsics) or pose_problem(frame.pose)
         if problem is not None:
             return self._reject(frame, IntegrationStats(frame_index=self.map.frame_count, rejected=problem))
@@ -142,10 +169,21 @@ class SCFusion:
         waited_ms = self._scheduler.after_frame(frame) if self._scheduler is not None else 0.0
         elapsed_ms = (time.perf_counter() - start) * 1e3 - waited_ms
         self.front_end_ms.append(elapsed_ms)
-        self.frames_integrated += 1
-        self.poses.append(np.asarray(frame.pose, np.float64))
+        if stats.fused_nothing is not None:
+            self._count_empty(frame, stats.fused_nothing)
+        else:
+            self.frames_integrated += 1
+            self.poses.append(np.asarray(frame.pose, np.float64))
         self.backend_stats.record_frame(elapsed_ms, self.queue_length)
         return FrameReport(frame.index, stats, elapsed_ms)
+
+    def _count_empty(self, frame: Frame, reason: str) -> None:
+        # A sequence of such frames would otherwise print a line per frame: one warning per reason.
+        if not self.empty_reasons[reason]:
+            log.warning("frame %d (%s) fused nothing: %s; such frames are counted as empty, not as integrated "
+                        "(warned once)", frame.index, frame.source or "no file", reason)
+        self.empty_reasons[reason] += 1
+        self.frames_empty += 1
 
     def _reject(self, frame: Frame, stats: IntegrationStats) -> FrameReport:
         log.warning("frame %d (%s) not integrated: %s", frame.index, frame.source or "no file", stats.rejected)

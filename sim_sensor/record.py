@@ -13,12 +13,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
 from scfusion_ti.config import MapConfig
-from scfusion_ti.sensor.scannet_writer import ScanNetWriter
+from scfusion_ti.sensor.scannet_writer import ScanNetWriter, write_png
 from sim_sensor.sequence import SimulatedSequence, simulated_sequence
 from sim_sensor.preview import top_view
 from sim_sensor.scene import Scene, scene_mesh
@@ -88,7 +87,7 @@ def write_ground_truth(scene: Scene, out_dir: Path, voxel_size: float, sequence:
         path_xy = sequence.trajectory.positions[:, :2]
         path_yaw = yaw_of(sequence.trajectory.poses)
     image = top_view(grid, origin, voxel_size, path_xy, view_every=int(FPS), path_yaw=path_yaw)
-    cv2.imwrite(str(out_dir / "preview.png"), image[..., ::-1])
+    write_png(out_dir / "preview.png", np.ascontiguousarray(image[..., ::-1]))
 
 
 def _write_room_json(sequence: SimulatedSequence, out_dir: Path, noise: bool, voxel_size: float) -> None:

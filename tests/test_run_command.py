@@ -79,7 +79,10 @@ def check_timings_schema(timings: dict) -> None:
     for summary in timings["stages"].values():
         assert set(summary) == SUMMARY_KEYS
     assert set(timings["per_frame"]) == {"mean_ms", "std_ms", "p95_ms"}
-    assert set(timings["frames"]) == {"received", "integrated", "dropped", "rejected"}
+    frames = timings["frames"]
+    assert set(frames) == {"received", "integrated", "empty", "dropped", "rejected", "skipped"}
+    # Every frame received is in exactly one other count, interrupted or not.
+    assert frames["received"] == sum(frames[kind] for kind in ("integrated", "empty", "dropped", "rejected", "skipped"))
     assert set(timings["completion"]) == {
         "submaps", "per_second", "lag_frames_mean", "lag_frames_p95", "queue_dropped", "worker_errors"
     }
@@ -96,7 +99,7 @@ def test_run_writes_every_output_with_the_documented_keys(room_sequence: Path, t
 
     timings = json.loads((out / "timings.json").read_text())
     check_timings_schema(timings)
-    assert timings["frames"] == {"received": FRAMES, "integrated": FRAMES, "dropped": 0, "rejected": 0}
+    assert timings["frames"] == {"received": FRAMES, "integrated": FRAMES, "empty": 0, "dropped": 0, "rejected": 0, "skipped": 0}
     for stage in ("input_processing", "mapping"):
         assert timings["stages"][stage]["count"] == FRAMES and timings["stages"][stage]["mean_ms"] > 0
     for stage in ("submap_extraction", "completion", "submap_fusion", "crf"):  # off in a mapping-only run
@@ -122,11 +125,13 @@ def test_run_writes_every_output_with_the_documented_keys(room_sequence: Path, t
     assert marker["frames"] == timings["frames"] and set(marker["outputs"]) == {*RUN_FILES, "gt_voxels.npz"}
 
 
-def test_bad_frames_are_counted_as_rejected(bad_frame_sequence: Path, tmp_path: Path) -> None:
+def test_bad_frames_are_counted_as_skipped(bad_frame_sequence: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     run_mapping_only(bad_frame_sequence, out)
     timings = json.loads((out / "timings.json").read_text())
-    assert timings["frames"] == {"received": FRAMES, "integrated": FRAMES - 2, "dropped": 0, "rejected": 2}
+    assert timings["frames"] == {
+        "received": FRAMES, "integrated": FRAMES - 2, "empty": 0, "dropped": 0, "rejected": 0, "skipped": 2
+    }
     assert timings["stages"]["mapping"]["count"] == FRAMES - 2
     summary = (out / "summary.md").read_text()
     assert "lost tracking" in summary and "unreadable depth" in summary
@@ -160,7 +165,7 @@ def test_run_on_the_redwood_sample(redwood_sample: Path, tmp_path: Path) -> None
     run_mapping_only(redwood_sample, out)
     timings = json.loads((out / "timings.json").read_text())
     check_timings_schema(timings)
-    assert timings["frames"] == {"received": 5, "integrated": 5, "dropped": 0, "rejected": 0}
+    assert timings["frames"] == {"received": 5, "integrated": 5, "empty": 0, "dropped": 0, "rejected": 0, "skipped": 0}
     with np.load(out / "map.npz") as arrays:
         assert (arrays["state"] == 2).sum() > 1000
 

@@ -51,7 +51,9 @@ def test_a_completed_run_writes_every_output_and_times_every_stage(room_sequence
     check_timings_schema(timings)
     completed = timings["completion"]["submaps"]
     assert completed >= 1 and timings["completion"]["worker_errors"] == 0
-    assert timings["frames"] == {"received": FRAMES, "integrated": FRAMES, "dropped": 0, "rejected": 0}
+    assert timings["frames"] == {
+        "received": FRAMES, "integrated": FRAMES, "empty": 0, "dropped": 0, "rejected": 0, "skipped": 0
+    }
     for stage in BACKEND_STAGES:
         assert timings["stages"][stage]["count"] == completed and timings["stages"][stage]["mean_ms"] > 0
     with np.load(out / "map.npz") as arrays:
@@ -136,6 +138,7 @@ def test_sigterm_and_sighup_stop_the_run_cleanly_with_complete_outputs(
     for name in RUN_FILES:
         assert (out / name).is_file(), name
     timings = json.loads((out / "timings.json").read_text())
+    check_timings_schema(timings)  # the frame counts add up after the stop too
     assert 3 <= timings["frames"]["integrated"] < FRAMES
     marker = json.loads((out / "run.json").read_text())
     assert (marker["status"], marker["stopped_by"], marker["frames"]) == ("interrupted", sent.name, timings["frames"])

@@ -12,14 +12,16 @@ from pathlib import Path
 
 import pytest
 
-from scfusion_ti.config import Config, replace
+from scfusion_ti.config import Config, load_config, replace
 from scfusion_ti.errors import UserError
+from scfusion_ti.mapping.occupancy_map import expected_output_bytes
 from scfusion_ti.pipeline import STAGES
 from scfusion_ti.run.folder import (
     MARKER,
     RUN_OUTPUTS,
     RunFolderLock,
     StagedOutputs,
+    check_room_for_outputs,
     discard_failed_run,
     new_timestamped_folder,
     prepare_run_folder,
@@ -145,7 +147,7 @@ def test_timings_list_every_stage_with_zeros_for_those_that_are_off() -> None:
     assert timings["stages"]["mapping"] == {"mean_ms": 5.0, "std_ms": 1.0, "p95_ms": pytest.approx(5.9), "count": 2}
     assert timings["stages"]["crf"] == {"mean_ms": 0.0, "std_ms": 0.0, "p95_ms": 0.0, "count": 0}
     assert timings["per_frame"] == {"mean_ms": 6.0, "std_ms": 1.0, "p95_ms": pytest.approx(6.9)}
-    assert timings["frames"] == {"received": 3, "integrated": 2, "dropped": 0, "rejected": 1}
+    assert timings["frames"] == {"received": 3, "integrated": 2, "empty": 0, "dropped": 0, "rejected": 1, "skipped": 0}
     assert timings["completion"]["submaps"] == 0 and timings["completion"]["worker_errors"] == 0
 
     mapping_only = replace(Config(), pipeline={"completion": False})
@@ -176,3 +178,20 @@ def test_stop_signals_are_recorded_while_deferred_and_raised_at_a_safe_point() -
             time.sleep(1)
         assert caught.value.signum == signal.SIGHUP and signals.name == "SIGTERM"  # the first one counts
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_disk_without_room_for_the_outputs_is_refused_with_the_numbers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    expected = expected_output_bytes(Config().map)
+    assert 5e6 < expected < 5e7  # the run folder of a room at 5 cm: runs/demo holds 8.3 MB
+    # Finer voxels: the scanned voxels, and so the files, grow with the cube of the voxel count per metre.
+    finer = expected_output_bytes(load_config(overrides=["map.voxel_size=0.025", "map.extent=[12.8,6.4,12.8]"]).map)
+    assert finer == pytest.approx(8 * expected, rel=0.01)
+
+    check_room_for_outputs(tmp_path, expected)  # this disk has room
+    monkeypatch.setattr("shutil.disk_usage", lambda path: type("Usage", (), {"free": 3_000_000})())
+    with pytest.raises(UserError) as refused:
+        check_room_for_outputs(tmp_path, expected)
+    message = str(refused.value)
+    assert message.startswith(str(tmp_path)) and "3.0 MB free" in message and f"{expected / 1e6:.1f} MB" in message

@@ -44,6 +44,17 @@ class FloorTracker:
                 self._height = estimate
         return self._height
 
+    def state(self) -> dict[str, float | int | None]:
+        """The estimate and when it was made, for resuming a run (`restore`)."""
+        return {"height": self._height, "tried_frame": self._tried_frame, "estimates": self.estimates}
+
+    def restore(self, state: dict[str, float | int | None]) -> None:
+        """Continue from a `state()` of an earlier run on the same map."""
+        height, tried = state.get("height"), state.get("tried_frame")
+        self._height = None if height is None else float(height)
+        self._tried_frame = None if tried is None else int(tried)
+        self.estimates = int(state.get("estimates") or 0)
+
     @property
     def known(self) -> bool:
         """Whether the floor is given (by the config or the reader), so the map is never scanned for it."""

@@ -46,6 +46,14 @@ class IntegrationStats:
     def integrated(self) -> bool:
         return self.rejected is None
 
+    @property
+    def fused_nothing(self) -> str | None:
+        """Why an integrated frame changed no voxel (no valid depth, or every ray outside the
+        extent), or None if it touched the map."""
+        if not self.integrated or self.touched_blocks > 0:
+            return None
+        return "no depth in the input range (all holes)" if self.valid_pixels == 0 else "entirely outside the map extent"
+
 
 @ti.data_oriented
 class _CompiledSensorModel:

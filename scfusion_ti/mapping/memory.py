@@ -27,17 +27,29 @@ STORED_BYTES_PER_VOXEL = 15  # the six fields (block_data.FIELD_DTYPES); Taichi 
 # What a room scan observes and so allocates (free space included): a 7 x 7 x 3 m room. The estimate
 # is for refusing settings that cannot fit, not for sizing a machine.
 TYPICAL_SCAN_M3 = 150.0
+# The run folder's files per voxel of that scan (map.npz, map_state.npz, mesh, points, pictures):
+# runs/demo (sim:0, 0.05 m) measured 8.3 MB for its 1.2 M, about 7 bytes; with a margin.
+OUTPUT_BYTES_PER_SCANNED_VOXEL = 10
 # Taichi indexes a field with 32-bit integers.
 MAX_VOXELS_PER_AXIS = 2**31 - 1
+
+
+def _scanned_voxels(voxel_size: float, block_size: int, grid_blocks: tuple[int, int, int]) -> float:
+    """The voxels of TYPICAL_SCAN_M3, or of the whole extent if it is smaller."""
+    extent_m3 = float(np.prod(np.array(grid_blocks, np.float64) * block_size * voxel_size))
+    return min(extent_m3, TYPICAL_SCAN_M3) / voxel_size**3
 
 
 def estimated_map_bytes(voxel_size: float, block_size: int, grid_blocks: tuple[int, int, int]) -> int:
     """Host memory a map of this layout is expected to take after a room scan: the grid's
     bookkeeping plus the voxels of TYPICAL_SCAN_M3 (or the whole extent, if smaller)."""
     blocks = int(np.prod(np.array(grid_blocks, dtype=np.float64)))
-    extent_m3 = float(np.prod(np.array(grid_blocks, np.float64) * block_size * voxel_size))
-    scanned_voxels = min(extent_m3, TYPICAL_SCAN_M3) / voxel_size**3
-    return int(GRID_BYTES_PER_BLOCK * blocks + STORED_BYTES_PER_VOXEL * scanned_voxels)
+    return int(GRID_BYTES_PER_BLOCK * blocks + STORED_BYTES_PER_VOXEL * _scanned_voxels(voxel_size, block_size, grid_blocks))
+
+
+def estimated_output_bytes(voxel_size: float, block_size: int, grid_blocks: tuple[int, int, int]) -> int:
+    """Disk space the run folder's files are expected to take after a room scan of this layout."""
+    return int(OUTPUT_BYTES_PER_SCANNED_VOXEL * _scanned_voxels(voxel_size, block_size, grid_blocks))
 
 
 def available_bytes() -> int | None:

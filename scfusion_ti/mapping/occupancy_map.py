@@ -261,6 +261,12 @@ def check_map_fits(settings: MapConfig) -> None:
         raise UserError(f"config: map: {problem}")
 
 
+def expected_output_bytes(settings: MapConfig) -> int:
+    """The disk space a run folder of a map of the `map` section is expected to take (memory.py)."""
+    layout = voxel_layout(settings)
+    return memory.estimated_output_bytes(settings.voxel_size, layout.block_size, layout.grid_blocks)
+
+
 def voxel_layout(settings: MapConfig) -> VoxelLayout:
     """The layout of the SNode tree of a map made with the `map` config section `settings`."""
     return VoxelLayout(int(settings.block_size), tuple(int(n) for n in settings.grid_blocks))

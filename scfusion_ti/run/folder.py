@@ -135,6 +135,22 @@ class StagedOutputs:
         _remove(self.staging)
 
 
+def check_room_for_outputs(folder: Path, expected_bytes: int) -> None:
+    """A UserError with the numbers if the folder's file system has less free space than the run's
+    outputs are expected to take (found before the first frame, not after the whole run)."""
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return  # no answer (an exotic file system): the writing itself will say if it fails
+    if free < expected_bytes:
+        raise UserError(f"{folder}: not enough free disk space for the run outputs (about {_megabytes(expected_bytes)} "
+                        f"expected, {_megabytes(free)} free); free some space or choose another --out")
+
+
+def _megabytes(count: int) -> str:
+    return f"{count / 1e6:.1f} MB"
+
+
 def require_complete_run(folder: Path) -> dict[str, Any]:
     """The run.json of a run folder; a UserError if the run never finished writing it."""
     path = Path(folder) / MARKER

@@ -83,6 +83,8 @@ class RunFacts:
     threads: str = ""  # Taichi and torch thread counts
     backend_counts: dict[str, int] = field(default_factory=dict)  # voxels completed, CRF written / skipped
     owner_extras: dict[str, dict[str, float | int]] = field(default_factory=dict)  # other owner work, ms
+    warnings: tuple[str, ...] = ()  # about the input as a whole (depth implausible for its units)
+    resumed_from: str = ""  # the run this one continued, if it did (--resume)
 
 
 def _cells(summary: dict[str, float | int], off: bool) -> list[str]:
@@ -94,7 +96,7 @@ def _cells(summary: dict[str, float | int], off: bool) -> list[str]:
 def runtime_rows(timings: dict[str, Any], off: set[str]) -> list[list[str]]:
     """[stage title, mean, std, p95, count] per stage, then the per-frame row."""
     rows = [[STAGE_TITLES[name], *_cells(timings["stages"][name], name in off)] for name in STAGES]
-    frames = timings["frames"]["integrated"]
+    frames = timings["frames"]["integrated"] + timings["frames"]["empty"]  # every frame the front-end processed
     rows.append([PER_FRAME_TITLE, *_cells({**timings["per_frame"], "count": frames}, off=False)])
     return rows
 
@@ -113,8 +115,8 @@ def runtime_table(timings: dict[str, Any], off: set[str], title: str = "Runtime 
 
 
 def frames_line(frames: dict[str, int], skip_reasons: dict[str, int]) -> str:
-    line = (f"{frames['received']} received, {frames['integrated']} integrated, "
-            f"{frames['dropped']} dropped, {frames['rejected']} rejected")
+    line = (f"{frames['received']} received, {frames['integrated']} integrated, {frames['empty']} empty, "
+            f"{frames['dropped']} dropped, {frames['rejected']} rejected, {frames['skipped']} skipped")
     if skip_reasons:
         line += " (" + ", ".join(f"{count} {reason}" for reason, count in sorted(skip_reasons.items())) + ")"
     return line
@@ -136,6 +138,8 @@ def summary_markdown(facts: RunFacts, timings: dict[str, Any], off: set[str]) ->
         f"- playback: {rate_text(facts.rate_hz)}, after a {facts.warm_up_ms:.0f} ms warm-up (kernels, network)",
         f"- frames: {frames_line(frames, facts.skip_reasons)}",
     ]
+    if facts.resumed_from:
+        lines.append(f"- resumed from {facts.resumed_from}")
     if facts.threads:
         lines.append(f"- threads: {facts.threads}")
     if not facts.mapping_only:
@@ -143,6 +147,7 @@ def summary_markdown(facts: RunFacts, timings: dict[str, Any], off: set[str]) ->
         lines.append(f"- completion: {completion_line(timings['completion'])}")
         if facts.backend_counts:
             lines.append("- back-end: " + ", ".join(f"{count} {name}" for name, count in facts.backend_counts.items()))
+    lines += [f"- **warning**: {warning}" for warning in facts.warnings]
     if facts.interrupted:
         lines.append(f"- **interrupted** ({stop_text(facts.stopped_by)}): the outputs hold the frames integrated "
                      "until then")

@@ -10,22 +10,27 @@ from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from scfusion_ti import runtime
 from scfusion_ti.config import Config, replace
 from scfusion_ti.errors import UserError
-from scfusion_ti.mapping.occupancy_map import check_map_fits
+from scfusion_ti.mapping import OccupancyMap
+from scfusion_ti.mapping.occupancy_map import check_map_fits, expected_output_bytes
 from scfusion_ti.pipeline import SCFusion
 from scfusion_ti.run import outputs
-from scfusion_ti.run.folder import StagedOutputs
+from scfusion_ti.run.folder import StagedOutputs, check_room_for_outputs
 from scfusion_ti.run.latency_plot import write_latency_plot
 from scfusion_ti.run.loop import LoopResult, run_frames
 from scfusion_ti.run.pictures import write_views
 from scfusion_ti.run.report import RunFacts, mode_text, stages_off, summary_markdown
+from scfusion_ti.run.resume import ResumePoint
 from scfusion_ti.run.signals import StopSignals, stop_signals
 from scfusion_ti.run.timings import FrameCounts, timings_document
 from scfusion_ti.sensor.base import SequenceReader
 from scfusion_ti.sensor.playback import SensorPlayback
 from scfusion_ti.stages import OWNER_EXTRAS
+from scfusion_ti.text import printable
 
 if TYPE_CHECKING:
     from scfusion_ti.backend.worker import Completes
@@ -57,20 +62,22 @@ def load_network(config: Config) -> tuple[Completes | None, Config, str]:
 
 class RunPipeline:
     """Run `reader`'s frames through SCFusion at `rate_hz` (0: as fast as possible) and write
-    everything into `folder`. completer: inject one (tests); default: load_network(config)."""
+    everything into `folder`. completer: inject one (tests); default: load_network(config).
+    resume: continue the saved run's map (run/resume.py); the reader then starts after its last frame."""
 
     def __init__(
         self, reader: SequenceReader, config: Config, folder: Path, source: str, rate_hz: float = 0.0,
-        progress: bool = True, completer: Completes | None = None,
+        progress: bool = True, completer: Completes | None = None, resume: ResumePoint | None = None,
     ) -> None:
         self.reader = reader
         self.config = config
         self.folder = Path(folder)
-        self.source = source
+        self.source = printable(source)  # for the summary and run.json only: the reader has the path
         self.rate_hz = rate_hz
         self.progress = progress
         self.completer = completer
         self.network = "injected completer" if completer is not None else ""
+        self.resume = resume
 
     def run(self) -> RunResult:
         """Map every frame, then write the run folder. The caller holds the folder's RunFolderLock.
@@ -89,9 +96,13 @@ class RunPipeline:
     def _run(self, signals: StopSignals, staged: StagedOutputs) -> RunResult:
         started = datetime.now().isoformat(timespec="seconds")
         first_pose = self.reader.first_valid_pose()
+        if first_pose is None and self.resume is not None:
+            raise UserError(f"{self.reader.root}: no frame with a usable pose after frame {self.resume.last_frame}, "
+                            f"where the run in {self.resume.folder} stopped: nothing to resume")
         if first_pose is None:
             raise UserError(f"{self.reader.root}: no frame with a usable pose among {len(self.reader)} selected")
         check_map_fits(self.config.map)  # before torch and Taichi start: seconds, not a crash later
+        check_room_for_outputs(self.folder, expected_output_bytes(self.config.map))
         # Loading torch and Taichi, compiling: a stop signal is acted on between the steps.
         if self.completer is None:
             self.completer, self.config, self.network = load_network(self.config)
@@ -99,10 +110,7 @@ class RunPipeline:
         threads = self.config.pipeline.taichi_threads
         runtime.init_taichi(self.config.pipeline.arch, threads)
         signals.raise_if_stopped()
-        system = SCFusion.around_first_camera(
-            self.config, self.reader.world_to_map, first_pose, self.reader.floor_height,
-            self.completer if self.config.pipeline.completion else None,
-        )
+        system = self._make_system(first_pose)
         try:
             signals.raise_if_stopped()
             size = self.reader.image_size()
@@ -115,6 +123,26 @@ class RunPipeline:
             return self._write_outputs(system, loop, started, warm_up_ms, stopped_by, threads, staged)
         finally:
             system.close()
+
+    def _make_system(self, first_pose: np.ndarray) -> SCFusion:
+        completer = self.completer if self.config.pipeline.completion else None
+        if self.resume is None:
+            return SCFusion.around_first_camera(
+                self.config, self.reader.world_to_map, first_pose, self.reader.floor_height, completer
+            )
+        saved = OccupancyMap.load(self.resume.map_state, self.config.map)
+        try:
+            if not np.array_equal(saved.world_to_map, self.reader.world_to_map):
+                raise UserError(f"{self.resume.map_state}: the map was made with another up axis (world_to_map); "
+                                "pass the --up of the run resumed from")
+            system = SCFusion(self.config, saved, self.reader.floor_height, completer)
+        except BaseException:
+            saved.release()
+            raise
+        system.restore(self.resume.state)
+        log.info("resuming %s after frame %d (%d frames in its map)", self.resume.folder, self.resume.last_frame,
+                 saved.frame_count)
+        return system
 
     def _finish(self, system: SCFusion, interrupted: bool, signals: StopSignals) -> bool:
         """Complete what is queued (after a stop: only what is in flight; a stop signal meanwhile
@@ -132,12 +160,17 @@ class RunPipeline:
 
     def _frame_counts(self, system: SCFusion, loop: LoopResult) -> FrameCounts:
         skipped = self.reader.skipped.total
-        return FrameCounts(
+        counts = FrameCounts(
             received=loop.delivered + loop.dropped + skipped,
             integrated=system.frames_integrated,
+            empty=system.frames_empty,
             dropped=loop.dropped,
-            rejected=skipped + system.frames_rejected,
+            rejected=system.frames_rejected,
+            skipped=skipped,
         )
+        if counts.unaccounted:  # a bug, not the user's: say so, but keep the run's outputs
+            log.error("frame counts do not add up (%d unaccounted): %s", counts.unaccounted, counts)
+        return counts
 
     def _write_outputs(self, system: SCFusion, loop: LoopResult, started: str, warm_up_ms: float,
                        stopped_by: str | None, threads: int, staged: StagedOutputs) -> RunResult:
@@ -173,6 +206,11 @@ class RunPipeline:
             "started": started,
             "finished": datetime.now().isoformat(timespec="seconds"),
             "frames": timings["frames"],
+            "resume": system.resume_state(),  # what `scfusion run --resume` continues from
+            "resumed_from": None if self.resume is None else {
+                "folder": printable(self.resume.folder), "last_frame": self.resume.last_frame,
+                "frames": self.resume.frames,
+            },
         })
         return RunResult(self.folder, timings, facts, off)
 
@@ -181,6 +219,7 @@ class RunPipeline:
         reasons = dict(self.reader.skipped.reasons)
         if system.frames_rejected:
             reasons["unusable camera (refused by the map)"] = system.frames_rejected
+        reasons.update({f"fused nothing: {reason}": count for reason, count in system.empty_reasons.items()})
         stats = system.backend_stats
         backend_counts = {} if system.mapping_only else {
             "unknown voxels completed": stats.voxels_completed,
@@ -195,11 +234,16 @@ class RunPipeline:
             f"at nice +{pipeline.worker_niceness}"
         )
         return RunFacts(
-            source=self.source, folder=str(self.folder), started=started, wall_s=loop.wall_s,
+            source=self.source, folder=printable(self.folder), started=started, wall_s=loop.wall_s,
             rate_hz=self.rate_hz, warm_up_ms=warm_up_ms, interrupted=stopped_by is not None,
             stopped_by=stopped_by or "SIGINT", mapping_only=system.mapping_only,
             skip_reasons=reasons, map_counts=outputs.map_counts(system.map, exported),
             outputs=(*written, "summary.md", "run.json"), mode=mode_text(self.config), network=self.network,
             threads=thread_text, backend_counts=backend_counts,
             owner_extras={} if system.mapping_only else system.timer.summary(OWNER_EXTRAS),
+            warnings=(printable(self.reader.depth_warning),) if self.reader.depth_warning else (),
+            resumed_from="" if self.resume is None else (
+                f"`{printable(self.resume.folder)}` after frame {self.resume.last_frame} "
+                f"({self.resume.frames.get('integrated', '?')} frames integrated there)"
+            ),
         )

@@ -14,12 +14,19 @@ from scfusion_ti.timing import StageTimer, summarize_ms
 
 @dataclass(frozen=True)
 class FrameCounts:
-    """received = integrated + dropped + rejected for a run that went to its end."""
+    """received = integrated + empty + dropped + rejected + skipped, interrupted or not."""
 
     received: int = 0  # frames the sensor produced, including those the reader skipped
-    integrated: int = 0
+    integrated: int = 0  # fused into the map
+    empty: int = 0  # processed but fused nothing: no valid depth, or entirely outside the map extent
     dropped: int = 0  # lost by playback because the front-end fell behind
-    rejected: int = 0  # skipped by the reader (bad pose, unreadable depth) or refused by the map
+    rejected: int = 0  # refused by the map (unusable camera)
+    skipped: int = 0  # skipped by the reader (bad or missing pose, unreadable or wrong-size depth)
+
+    @property
+    def unaccounted(self) -> int:
+        """Frames received but in no other count: 0 unless something is wrong."""
+        return self.received - (self.integrated + self.empty + self.dropped + self.rejected + self.skipped)
 
 
 def timings_document(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import abc
 import logging
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +28,7 @@ from scfusion_ti.geometry import (
     world_to_map_for_up,
 )
 from scfusion_ti.sensor.depth_png import png_size, read_depth_png
+from scfusion_ti.sensor.depth_units import DepthUnitsCheck
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.sensor.pose_text import read_pose_file
 from scfusion_ti.sensor.skips import FrameSkip, SkipReason
@@ -43,6 +45,8 @@ class ReaderOptions:
     frames: int | None = None  # at most this many frames after `every`
     intrinsics: tuple[float, float, float, float] | None = None  # fx, fy, cx, cy override
     trajectory: Path | None = None  # Redwood: which .log
+    depth_scale: float | None = None  # raw depth units per metre, overriding the format's
+    start_after: int | None = None  # only frames whose index is above this (resuming a run), before --frames
 
     def __post_init__(self) -> None:
         if self.up is not None and self.up not in UP_CHOICES:
@@ -57,6 +61,9 @@ class ReaderOptions:
             problem = intrinsics_problem(intrinsics_matrix(*self.intrinsics))
             if problem is not None:
                 raise UserError(f"--intrinsics: {problem} (got {self.intrinsics})")
+        if self.depth_scale is not None and not (math.isfinite(self.depth_scale) and self.depth_scale > 0):
+            raise UserError(f"--depth-scale must be a finite number of raw units per metre above 0 "
+                            f"(got {self.depth_scale:g})")
 
 
 @dataclass
@@ -113,6 +120,12 @@ class SequenceReader(abc.ABC):
         self.root = Path(root)
         self.options = options
         self.skipped = SkipCounter()
+        if options.depth_scale is not None:
+            self.depth_scale = float(options.depth_scale)  # the instance's scale shadows the format's
+            self.depth_scale_source = "--depth-scale"
+        else:
+            self.depth_scale_source = f"{self.format_name} default"
+        self.depth_warning: str | None = None  # the last pass's DepthUnitsCheck warning, if any
         if options.intrinsics is not None:
             self.intrinsics = intrinsics_matrix(*options.intrinsics)
             self.intrinsics_source = "--intrinsics"
@@ -141,7 +154,9 @@ class SequenceReader(abc.ABC):
 
     # --- shared behaviour -------------------------------------------------------------------
     def _select(self, entries: list[Entry]) -> list[Entry]:
-        chosen = entries[:: self.options.every]
+        chosen = entries[:: self.options.every]  # --every keeps its phase when a run is resumed
+        if self.options.start_after is not None:
+            chosen = [entry for entry in chosen if entry.index > self.options.start_after]
         if self.options.frames is not None:
             chosen = chosen[: self.options.frames]
         return chosen
@@ -198,9 +213,12 @@ class SequenceReader(abc.ABC):
     def __iter__(self) -> Iterator[Frame]:
         """The usable selected frames in order; skips are counted afresh on each pass.
 
-        Raises UserError at the end of a full pass that yielded nothing, naming the reasons.
+        Raises UserError at the end of a full pass that yielded nothing, naming the reasons. Depth
+        implausible for its units (all zero, mostly under 5 cm or over 20 m) is warned of once, from
+        the first frames (`depth_warning`).
         """
         self.skipped = SkipCounter()
+        units = DepthUnitsCheck(str(self.root), self.depth_scale, self.depth_scale_source)
         yielded = 0
         for entry in self.entries:
             try:
@@ -209,7 +227,11 @@ class SequenceReader(abc.ABC):
                 self.skipped.add(skip)
                 continue
             yielded += 1
+            units.add(frame.depth)
+            self.depth_warning = units.warning
             yield frame
+        units.finish()
+        self.depth_warning = units.warning
         if yielded == 0:
             raise UserError(
                 f"{self.root}: no usable frame among {len(self.entries)} selected ({self.skipped.summary()})"

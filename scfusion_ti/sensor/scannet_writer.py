@@ -29,9 +29,18 @@ class ScanNetWriter:
         """Write one frame; `extra_images` maps a folder name to an image saved as `<folder>/<i>.png`."""
         millimetres = np.nan_to_num(frame.depth, nan=0.0, posinf=0.0, neginf=0.0) * DEPTH_SCALE
         depth_png = np.clip(np.round(millimetres), 0, np.iinfo(np.uint16).max).astype(np.uint16)
-        cv2.imwrite(str(self.root / "depth" / f"{frame.index}.png"), depth_png)
+        write_png(self.root / "depth" / f"{frame.index}.png", depth_png)
         np.savetxt(self.root / "pose" / f"{frame.index}.txt", frame.pose, fmt="%.9f")
         for folder, image in (extra_images or {}).items():
             (self.root / folder).mkdir(exist_ok=True)
-            cv2.imwrite(str(self.root / folder / f"{frame.index}.png"), image)
+            write_png(self.root / folder / f"{frame.index}.png", image)
         self.count += 1
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """Encode in memory, write with Python: cv2.imwrite crashes the process (SIGSEGV, OpenCV 4.x) on
+    a path that is not UTF-8, and returns False instead of raising when it cannot write."""
+    encoded, data = cv2.imencode(".png", image)
+    if not encoded:
+        raise ValueError(f"{path}: OpenCV could not encode a {image.dtype} image of shape {image.shape} as PNG")
+    path.write_bytes(data.tobytes())

@@ -1,0 +1,67 @@
+"""Resuming a run (`scfusion run SOURCE --resume RUN_DIR --out NEW`): the saved run's map state,
+config and last frame, read and checked before anything starts.
+
+A run folder holds what a resumed run needs: map_state.npz (every block, bit for bit, and the
+map's frame count), config.yaml (the settings it ran with) and, in run.json, "resume": the index of
+the last frame it processed and the back-end's floor estimate (`SCFusion.resume_state`). The new
+run reads the frames after that one and writes a complete run folder of its own; with completion
+off or synchronous its final map is the one an uninterrupted run would have made.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from scfusion_ti.errors import UserError
+from scfusion_ti.run.folder import require_complete_run
+
+MAP_STATE = "map_state.npz"
+CONFIG = "config.yaml"
+
+
+@dataclass(frozen=True)
+class ResumePoint:
+    """Where a saved run stopped."""
+
+    folder: Path
+    last_frame: int  # the sequence index of the last frame it processed
+    state: dict[str, Any]  # SCFusion.resume_state() of that run
+    frames: dict[str, int]  # its frame counts
+    source: str  # what it read, as run.json names it
+
+    @property
+    def map_state(self) -> Path:
+        return self.folder / MAP_STATE
+
+    @property
+    def config(self) -> Path:
+        return self.folder / CONFIG
+
+
+def read_resume_point(folder: Path) -> ResumePoint:
+    """The resume point of a complete (or interrupted) run folder; a UserError naming the folder and
+    what is missing otherwise."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise UserError(f"{folder}: --resume folder not found")
+    marker = require_complete_run(folder)
+    if marker.get("status") not in ("complete", "interrupted"):
+        raise UserError(f"{folder}: cannot resume a run whose status is {marker.get('status')!r}")
+    state = marker.get("resume")
+    if not isinstance(state, dict) or "last_frame" not in state:
+        raise UserError(f"{folder}: run.json has no resume point (written by an older scfusion); run it again")
+    if state["last_frame"] is None:
+        raise UserError(f"{folder}: the run processed no frame; there is nothing to resume, start a new run")
+    for needed in (MAP_STATE, CONFIG):
+        if not (folder / needed).is_file():
+            raise UserError(f"{folder}: incomplete run folder ({needed} missing); cannot resume from it")
+    frames = marker.get("frames") if isinstance(marker.get("frames"), dict) else {}
+    return ResumePoint(folder, int(state["last_frame"]), state, frames, str(marker.get("source", "")))
+
+
+def check_resume_target(point: ResumePoint, out: Path | None) -> None:
+    """A resumed run writes a new folder: never the one it reads from."""
+    if out is not None and Path(out).resolve() == point.folder.resolve():
+        raise UserError(f"{out}: --out must differ from the --resume folder (the run resumed from stays as it is)")
