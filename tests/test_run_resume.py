@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pytest
@@ -25,11 +24,11 @@ from scfusion_ti.run.folder import RunFolderLock, prepare_run_folder
 from scfusion_ti.run.resume import read_resume_point
 from scfusion_ti.run.run_pipeline import RunPipeline
 from scfusion_ti.sensor.base import ReaderOptions
-from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.sensor.scannet import ScanNetReader
 from test_run_command import FRAMES, check_timings_schema, write_room_sequence
+from test_run_pipeline import INTERRUPT_AFTER, InterruptingReader
 
-STOP_AFTER = 4  # frames in the first part
+STOP_AFTER = INTERRUPT_AFTER  # frames in the first part (InterruptingReader stops after as many)
 
 
 @pytest.fixture(scope="module")
@@ -67,16 +66,6 @@ def test_a_mapping_only_run_resumed_after_frames_equals_the_uninterrupted_run(
     assert "resumed from" in (tmp_path / "rest" / "summary.md").read_text()
     # the resumed run's config is the saved one: completion stays off without the flag
     assert "mapping only" in done.output
-
-
-class InterruptingReader(ScanNetReader):
-    """Raises KeyboardInterrupt (as Ctrl-C does) after yielding STOP_AFTER frames."""
-
-    def __iter__(self) -> Iterator[Frame]:
-        for number, frame in enumerate(super().__iter__()):
-            if number == STOP_AFTER:
-                raise KeyboardInterrupt
-            yield frame
 
 
 def test_an_interrupted_run_resumes_to_the_same_map(
