@@ -111,6 +111,7 @@ class SequenceReader(abc.ABC):
 
     format_name: ClassVar[str]
     default_up: ClassVar[str]
+    accepts_file: ClassVar[bool] = False  # whether `root` may be a single file (a ScanNet .sens), not a folder
     floor_at_world_zero: ClassVar[bool] = False  # ScanNet and our simulator put the floor at height 0
     depth_scale: ClassVar[float]  # raw depth units per metre
     nominal_rate_hz: ClassVar[float] = 30.0  # gives timestamps to formats that have none
@@ -205,7 +206,7 @@ class SequenceReader(abc.ABC):
         """(width, height) of the sequence: the most common size among the first few selected depth
         images (PNG headers only), so one odd image at the start does not condemn all the others."""
         if self._image_size is None:
-            sizes = [png_size(entry.depth_path) for entry in self.entries[:SIZE_VOTES]]
+            sizes = [self._depth_size(entry) for entry in self.entries[:SIZE_VOTES]]
             votes = Counter(size for size in sizes if size is not None)
             self._image_size = votes.most_common(1)[0][0] if votes else None
         return self._image_size
@@ -237,9 +238,18 @@ class SequenceReader(abc.ABC):
                 f"{self.root}: no usable frame among {len(self.entries)} selected ({self.skipped.summary()})"
             )
 
+    # --- how depth is stored: one 16-bit PNG per frame, unless a format says otherwise ------------
+    def _depth_size(self, entry: Entry) -> tuple[int, int] | None:
+        """(width, height) of the entry's depth image, cheaply (a PNG's header), or None if unknown."""
+        return png_size(entry.depth_path)
+
+    def _read_raw_depth(self, entry: Entry) -> np.ndarray:
+        """The entry's (H, W) raw depth (uint16, 0 = hole), or FrameSkip naming the file and the problem."""
+        return read_depth_png(entry.depth_path)
+
     def _load_frame(self, entry: Entry) -> Frame:
         pose = self._pose_of(entry)
-        raw = read_depth_png(entry.depth_path)
+        raw = self._read_raw_depth(entry)
         size = self.image_size()
         if size is not None and (raw.shape[1], raw.shape[0]) != size:
             raise FrameSkip(

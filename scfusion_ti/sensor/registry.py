@@ -50,9 +50,11 @@ def detect_format(root: Path, options: ReaderOptions) -> str:
     """The registry key of the folder's format, or a UserError naming the folder."""
     if not root.exists():
         raise UserError(f"{root}: folder not found")
-    if not root.is_dir():
+    if not root.is_dir() and not any(reader.accepts_file for reader in READERS.values()):
         raise UserError(f"{root}: not a folder (a sequence is a folder, or sim:SEED)")
     for name, reader in READERS.items():
+        if not root.is_dir() and not reader.accepts_file:
+            continue
         if reader.detect(root, options):
             return name
     raise UserError(
