@@ -230,6 +230,15 @@ class PipelineConfig(_Section):
     )
 
 
+class OutputConfig(_Section):
+    """What a run folder's files look like (docs/FORMATS.md)."""
+
+    frame: Literal["world", "map"] = Field(
+        "world", description="mesh.ply and points.ply coordinates: the recording's world frame, or the y-up map "
+        "frame (map.npz is always in the map frame, with its world_to_map)",
+    )
+
+
 class Config(_Section):
     map: MapConfig = MapConfig()
     input: InputConfig = InputConfig()
@@ -239,6 +248,7 @@ class Config(_Section):
     crf: CRFConfig = CRFConfig()
     network: NetworkConfig = NetworkConfig()
     pipeline: PipelineConfig = PipelineConfig()
+    output: OutputConfig = OutputConfig()
 
     @model_validator(mode="after")
     def _check_cross_section(self) -> "Config":

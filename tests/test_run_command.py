@@ -115,6 +115,13 @@ def test_run_writes_every_output_with_the_documented_keys(room_sequence: Path, t
     mesh = trimesh.load(out / "mesh.ply", process=False)
     points = trimesh.load(out / "points.ply", process=False)
     assert len(mesh.faces) > 100 and len(points.vertices) == (state == 2).sum()
+    # In the recording's world frame (z up): every mesh vertex within a voxel of the room's inside
+    # (vertices lie between an occupied and an empty voxel centre, the walls' inner faces).
+    interior = box_room().interior
+    assert np.all(mesh.vertices >= interior.low - 0.05) and np.all(mesh.vertices <= interior.high + 0.05)
+    assert mesh.vertices[:, 2].min() < 0.1 < 1.0 < mesh.vertices[:, 2].max()  # the floor at z = 0 and the walls: z up
+    labels = mesh.metadata["_ply_raw"]["vertex"]["data"]["label"]
+    assert labels.dtype == np.uint8 and len(labels) == len(mesh.vertices)
 
     config = yaml.safe_load((out / "config.yaml").read_text())
     assert config["pipeline"]["completion"] is False
@@ -123,6 +130,21 @@ def test_run_writes_every_output_with_the_documented_keys(room_sequence: Path, t
     marker = json.loads((out / "run.json").read_text())
     assert marker["format"] == "scfusion-run" and (marker["status"], marker["stopped_by"]) == ("complete", None)
     assert marker["frames"] == timings["frames"] and set(marker["outputs"]) == {*RUN_FILES, "gt_voxels.npz"}
+
+
+def test_the_map_frame_is_an_option_for_mesh_and_points(room_sequence: Path, tmp_path: Path) -> None:
+    world = tmp_path / "world"
+    map_frame = tmp_path / "map"
+    run_mapping_only(room_sequence, world, "--frames", "3")
+    run_mapping_only(room_sequence, map_frame, "--frames", "3", "--set", "output.frame=map")
+    with np.load(world / "map.npz") as arrays:
+        world_to_map = arrays["world_to_map"]
+    for name in ("mesh.ply", "points.ply"):
+        in_world = trimesh.load(world / name, process=False).vertices
+        in_map = trimesh.load(map_frame / name, process=False).vertices
+        np.testing.assert_allclose(in_map, in_world @ world_to_map[:3, :3].T, atol=1e-5)
+        assert b"map frame" in (map_frame / name).read_bytes()[:500]
+        assert b"world frame" in (world / name).read_bytes()[:500]
 
 
 def test_bad_frames_are_counted_as_skipped(bad_frame_sequence: Path, tmp_path: Path) -> None:

@@ -1,6 +1,7 @@
 """Pictures of the occupied space: a surface mesh (marching cubes on the occupied indicator) with
-per-vertex class colours, and a point cloud of occupied voxel centres with labels. Both are in the
-map frame (y up, metres), written as PLY."""
+per-vertex class colours, and a point cloud of occupied voxel centres with labels. Both are made in
+the map frame (y up, metres) and written as PLY in the recording's world frame (`in_frame`, the
+default of `output.frame`) or the map frame, with a per-vertex `label` property."""
 
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ from scfusion_ti.mapping.ply import write_ply
 
 UNLABELLED_COLOR = np.array([128, 128, 128], dtype=np.uint8)
 FRAME_COMMENT = "scfusion-ti map frame: y up, metres (world = inverse(world_to_map) * map)"
+WORLD_FRAME_COMMENT = "scfusion-ti world frame of the recording, metres (map = world_to_map * world)"
+FRAME_COMMENTS = {"map": FRAME_COMMENT, "world": WORLD_FRAME_COMMENT}
 
 
 @dataclass(frozen=True)
@@ -102,9 +105,21 @@ def occupied_points(exported: dict[str, np.ndarray]) -> tuple[np.ndarray, np.nda
     return centres, exported["label"][tuple(cells.T)].astype(np.uint8)
 
 
-def write_mesh_ply(path: Path | str, mesh: SurfaceMesh) -> None:
-    write_ply(path, mesh.vertices, mesh.colors, faces=mesh.faces, comments=(FRAME_COMMENT,))
+def in_frame(positions: np.ndarray, world_to_map: np.ndarray, frame: str) -> np.ndarray:
+    """Map-frame positions (N, 3) in `frame`: "map" as they are, "world" through inverse(world_to_map)."""
+    if frame == "map":
+        return positions
+    assert frame == "world", f"unknown frame {frame!r}"
+    map_to_world = np.linalg.inv(np.asarray(world_to_map, np.float64))
+    return positions @ map_to_world[:3, :3].T + map_to_world[:3, 3]
 
 
-def write_points_ply(path: Path | str, points: np.ndarray, labels: np.ndarray) -> None:
-    write_ply(path, points, label_colors(labels), extra_uchar={"label": labels}, comments=(FRAME_COMMENT,))
+def write_mesh_ply(path: Path | str, mesh: SurfaceMesh, frame: str = "map") -> None:
+    """The mesh as PLY; `frame` only names the frame its vertices are in (see `in_frame`)."""
+    write_ply(path, mesh.vertices, mesh.colors, faces=mesh.faces, extra_uchar={"label": mesh.labels},
+              comments=(FRAME_COMMENTS[frame],))
+
+
+def write_points_ply(path: Path | str, points: np.ndarray, labels: np.ndarray, frame: str = "map") -> None:
+    """The labelled points as PLY; `frame` only names the frame they are in (see `in_frame`)."""
+    write_ply(path, points, label_colors(labels), extra_uchar={"label": labels}, comments=(FRAME_COMMENTS[frame],))

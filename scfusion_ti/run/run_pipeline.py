@@ -185,7 +185,7 @@ class RunPipeline:
                       stopped_by: str | None, threads: int, staged: StagedOutputs) -> RunResult:
         folder = staged.staging
         exported = system.export()
-        written = outputs.write_map_files(folder, system.map, exported)
+        written = outputs.write_map_files(folder, system.map, exported, self.config.output.frame)
         written.append(outputs.write_config(folder, self.config))
         written += outputs.copy_ground_truth(folder, self.reader.root)
         timings = timings_document(
