@@ -50,6 +50,8 @@ def is_rigid(pose: np.ndarray, tolerance: float = 1e-3) -> bool:
     if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
         return False
     rotation = pose[:3, :3]
+    if np.abs(rotation).max() > 1.0 + tolerance:  # no entry of a rotation exceeds 1 (and no overflow below)
+        return False
     if not np.allclose(rotation.T @ rotation, np.eye(3), atol=tolerance):
         return False
     if abs(np.linalg.det(rotation) - 1.0) > tolerance:

@@ -1,6 +1,6 @@
 """Redwood (DESIGN.md section 7): `depth/NNNNN.png` uint16 mm and a `.log` trajectory whose records
-are a line "id id next_id" then a 4x4 camera-to-world matrix, one record per depth image in order
-(as Open3D reads it). The format has no intrinsics file: the PrimeSense default, or --intrinsics."""
+are a line "id id frame" (frame: the depth image's number in order, from 1) then a 4x4 camera-to-world
+matrix, one record per depth image (as Open3D reads it; matched by the header's frame number). The format has no intrinsics file: the PrimeSense default, or --intrinsics."""
 
 from __future__ import annotations
 
@@ -26,37 +26,54 @@ class LogRecord:
     pose: np.ndarray | None
     problem: str | None  # why the record's matrix does not parse
     line: int  # of the record's header, 1-based
+    frame: int  # the depth frame it belongs to: the header's third number, 1-based in the file, minus 1
 
 
-def _is_header(fields: list[str]) -> bool:
-    return len(fields) == 3 and all(field.lstrip("-").isdigit() for field in fields)
+ROWS = 4  # a record is its header line and the 4 rows of the matrix
+
+
+def _header(fields: list[str]) -> tuple[int, int, int] | None:
+    if len(fields) == 3 and all(field.lstrip("-").isdigit() for field in fields):
+        return int(fields[0]), int(fields[1]), int(fields[2])
+    return None
 
 
 def read_log(path: Path) -> list[LogRecord]:
-    """The records of a Redwood .log, in file order. A record is found by its 3-integer header, so one
-    damaged record (a missing or wordy row) spoils only itself, not every record after it."""
+    """The records of a Redwood .log, in file order. A record is a header "id id frame" and the next
+    4 lines; a line that looks like a header starts a record there only if it is the next one
+    (its id follows the last header's) or the current record is complete. So one damaged record (a
+    missing or wordy row, a row of three integers, a damaged header) spoils only itself: lines
+    outside any record are ignored with one warning, and no pose moves to another frame."""
     records: list[LogRecord] = []
-    header_line: int | None = None
+    header: tuple[int, int, int] | None = None
+    header_line = 0
     rows: list[str] = []
+    stray: list[int] = []
 
     def close_record() -> None:
-        if header_line is None:
+        if header is None:
             return
         try:
-            records.append(LogRecord(parse_matrix_rows(rows), None, header_line))
+            records.append(LogRecord(parse_matrix_rows(rows), None, header_line, header[2] - 1))
         except ValueError as error:
-            records.append(LogRecord(None, f"unreadable pose: {error}", header_line))
+            records.append(LogRecord(None, f"unreadable pose: {error}", header_line, header[2] - 1))
 
     for number, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
         fields = line.split()
         if not fields:
             continue
-        if _is_header(fields):
+        candidate = _header(fields)
+        starts = candidate is not None and (header is None or len(rows) == ROWS or candidate[0] == header[0] + 1)
+        if starts:
             close_record()
-            header_line, rows = number, []
-        elif header_line is not None:
+            header, header_line, rows = candidate, number, []
+        elif header is not None and len(rows) < ROWS:
             rows.append(line)
+        else:
+            stray.append(number)
     close_record()
+    if stray:
+        log.warning("%s: ignoring %d line(s) outside any record (from line %d)", path, len(stray), stray[0])
     return records
 
 
@@ -105,14 +122,27 @@ class RedwoodReader(SequenceReader):
                 "%s: %d records for %d depth images; the extra records are ignored",
                 self.pose_source, len(records), len(depth_files),
             )
+        by_frame = _records_by_frame(records, self.pose_source)
         entries = []
         for position, (number, depth_path) in enumerate(depth_files):
             entry = Entry(index=number, timestamp=number / self.nominal_rate_hz, depth_path=depth_path)
-            if position < len(records):
-                record = records[position]
+            record = by_frame.get(position)
+            if record is not None:
                 entry.pose, entry.bad_pose = record.pose, record.problem
                 entry.pose_origin = f"{self.pose_source.name} record {position} at line {record.line}"
+            elif position < len(records):
+                entry.missing_pose = f"{self.pose_source.name} has no record for frame {position + 1}"
             else:
                 entry.missing_pose = f"{self.pose_source.name} has only {len(records)} records"
             entries.append(entry)
         return entries
+
+
+def _records_by_frame(records: list[LogRecord], path: Path) -> dict[int, LogRecord]:
+    """Records by the 0-based depth frame they belong to: their headers' frame numbers, if those
+    are distinct (Redwood's own: "i i i+1"); else, for logs that number otherwise, by file order."""
+    frames = [record.frame for record in records]
+    if len(set(frames)) == len(frames) and min(frames) >= 0:
+        return {record.frame: record for record in records}
+    log.info("%s: the record headers do not number the frames; matching records to depth images in order", path)
+    return dict(enumerate(records))

@@ -66,13 +66,21 @@ def _floats(fields: list[str]) -> list[float] | None:
         return None
 
 
+def _timestamp(text: str) -> float | None:
+    """A finite time in seconds, or None."""
+    try:
+        value = float(text)
+    except ValueError:
+        return None
+    return value if np.isfinite(value) else None
+
+
 def read_groundtruth(path: Path) -> list[TimedPose]:
     """The poses of groundtruth.txt sorted by time; a line whose values do not parse keeps its problem."""
     poses = []
     for number, fields in _data_lines(path):
-        try:
-            timestamp = float(fields[0])
-        except ValueError:
+        timestamp = _timestamp(fields[0])
+        if timestamp is None:  # NaN would also break the sorted search for every other frame
             log.warning("ignoring %s line %d: no timestamp", path, number)
             continue
         values = _floats(fields[1:])
@@ -121,12 +129,11 @@ class TumReader(SequenceReader):
         times = np.array([timed.timestamp for timed in poses], dtype=np.float64)
         entries = []
         for number, fields in _data_lines(self.root / "depth.txt"):
-            try:
-                timestamp, name = float(fields[0]), fields[1]
-            except (ValueError, IndexError):
+            timestamp = _timestamp(fields[0])
+            if timestamp is None or len(fields) < 2:
                 log.warning("ignoring %s line %d: expected 'timestamp file'", self.root / "depth.txt", number)
                 continue
-            entry = Entry(index=len(entries), timestamp=timestamp, depth_path=self.root / name)
+            entry = Entry(index=len(entries), timestamp=timestamp, depth_path=self.root / fields[1])
             self._associate(entry, poses, times)
             entries.append(entry)
         return entries
