@@ -11,11 +11,12 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from runners.options import DepthScale, Every, Frames, Intrinsics, Trajectory, UpAxis
+from runners.options import DepthScale, Every, FormatName, Frames, Intrinsics, Trajectory, UpAxis
 from scfusion_ti.cli_support import reader_options
 from scfusion_ti.sensor.base import SequenceReader
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.sensor.registry import open_source
+from scfusion_ti.text import printable
 
 
 @dataclass
@@ -68,8 +69,8 @@ def summary_table(source: str, reader: SequenceReader, stats: DepthStats) -> Tab
     table = Table(title=f"scfusion inspect {source}", show_header=False, title_justify="left")
     table.add_column("what", style="bold")
     table.add_column("value")
-    table.add_row("folder", str(reader.root))
-    table.add_row("format", reader.format_name)
+    table.add_row("source", printable(reader.root))
+    table.add_row("format", f"{reader.format_name} ({'--format' if reader.options.format else 'detected'})")
     table.add_row(
         "frames",
         f"{reader.total_entries} listed, {len(reader)} selected, {stats.frames} usable, {reader.skipped.total} skipped",
@@ -96,13 +97,14 @@ def summary_table(source: str, reader: SequenceReader, stats: DepthStats) -> Tab
 
 
 def inspect(
-    source: str = typer.Argument(..., help="A ScanNet, TUM or Redwood folder, or sim:SEED."),
+    source: str = typer.Argument(..., help="A recorded sequence (ScanNet export or .sens, TUM, Redwood, 7-Scenes, Replica), or sim:SEED."),
     up: Optional[str] = UpAxis,
     every: int = Every,
     frames: Optional[int] = Frames,
     intrinsics: Optional[str] = Intrinsics,
     trajectory: Optional[Path] = Trajectory,
     depth_scale: Optional[float] = DepthScale,
+    format_name: Optional[str] = FormatName,
 ) -> None:
     """Summarise a recorded sequence: format, frames, intrinsics, depth, invalid frames, up axis.
 
@@ -118,7 +120,8 @@ def inspect(
 
       scfusion inspect rgbd_dataset_freiburg1_xyz --up -y
     """
-    reader = open_source(source, reader_options(up, every, frames, intrinsics, trajectory, depth_scale))
+    options = reader_options(up, every, frames, intrinsics, trajectory, depth_scale, format_name=format_name)
+    reader = open_source(source, options)
     stats = depth_stats(reader)  # a UserError if no frame is usable
     Console(highlight=False, soft_wrap=True).print(summary_table(source, reader, stats))
 

@@ -29,3 +29,7 @@ DepthScale = typer.Option(
     None, "--depth-scale", help="Raw depth units per metre, overriding the format's (ScanNet and Redwood 1000, "
     "TUM 5000; 1 for depth stored in metres)."
 )
+FormatName = typer.Option(
+    None, "--format", help="Read SOURCE as this format instead of detecting it: scannet, tum, redwood, 7scenes, "
+    "replica or sens (a ScanNet .sens file, or a folder holding one)."
+)

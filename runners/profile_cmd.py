@@ -29,7 +29,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def profile(
-    source: str = typer.Argument(..., help="A ScanNet, TUM or Redwood folder, or sim:SEED."),
+    source: str = typer.Argument(..., help="A recorded sequence (ScanNet export or .sens, TUM, Redwood, 7-Scenes, Replica), or sim:SEED."),
     size: Optional[list[str]] = typer.Option(
         None, "--size", help="Input size WIDTHxHEIGHT (repeatable; default 320x240 and 640x480); depth is "
         "resized by nearest neighbour, the intrinsics scaled."

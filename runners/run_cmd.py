@@ -16,6 +16,7 @@ from runners.options import (
     ConfigFile,
     DepthScale,
     Every,
+    FormatName,
     Frames,
     Intrinsics,
     SetOverrides,
@@ -123,7 +124,7 @@ CheckpointOption = typer.Option(
 
 
 def run(
-    source: str = typer.Argument(..., help="A ScanNet, TUM or Redwood folder, or sim:SEED (a simulated room)."),
+    source: str = typer.Argument(..., help="A recorded sequence (ScanNet export or .sens, TUM, Redwood, 7-Scenes, Replica), or sim:SEED (a simulated room)."),
     out: Optional[Path] = typer.Option(
         None, "--out", "-o", help="Write into exactly this folder (refused if not empty, unless --overwrite). "
         "Default: a new runs/<date>-<time> folder, linked as runs/latest."
@@ -154,6 +155,7 @@ def run(
     intrinsics: Optional[str] = Intrinsics,
     trajectory: Optional[Path] = Trajectory,
     depth_scale: Optional[float] = DepthScale,
+    format_name: Optional[str] = FormatName,
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
@@ -185,7 +187,7 @@ def run(
     config = resolve_config(point.config if point else config_file, overrides, *_flag_overrides(backend, arch, threads))
     length = parse_sim_frames(sim_frames, source)
     options = reader_options(up, every, frames, intrinsics, trajectory, depth_scale,
-                             start_after=point.last_frame if point else None)
+                             start_after=point.last_frame if point else None, format_name=format_name)
     reader = open_source(source, options, frames=length)
     folder, created = prepare_run_folder(out, overwrite)
     console = Console(stderr=False, highlight=False, soft_wrap=True)

@@ -28,7 +28,7 @@ def parse_intrinsics(text: Optional[str]) -> Optional[tuple[float, float, float,
     except ValueError:
         values = ()
     if len(values) != 4:
-        raise UserError(f"--intrinsics: expected four numbers fx,fy,cx,cy (got '{text}')")
+        raise UserError(f"--intrinsics: expected four numbers fx,fy,cx,cy (got {text!r})")  # repr: one line
     return values  # type: ignore[return-value]
 
 
@@ -40,10 +40,11 @@ def reader_options(
     trajectory: Optional[Path],
     depth_scale: Optional[float] = None,
     start_after: Optional[int] = None,
+    format_name: Optional[str] = None,
 ) -> ReaderOptions:
-    """The ReaderOptions of the --up, --every, --frames, --intrinsics, --trajectory and --depth-scale
-    flags; start_after: the last frame of the run --resume continues (only later frames are read)."""
+    """The ReaderOptions of the --up, --every, --frames, --intrinsics, --trajectory, --depth-scale and
+    --format flags; start_after: the last frame of the run --resume continues (only later frames are read)."""
     return ReaderOptions(
         up=up, every=every, frames=frames, intrinsics=parse_intrinsics(intrinsics), trajectory=trajectory,
-        depth_scale=depth_scale, start_after=start_after,
+        depth_scale=depth_scale, start_after=start_after, format=format_name,
     )

@@ -60,7 +60,7 @@ def test_inspect_redwood_sample_summary(redwood_sample: Path, args: tuple[str, .
     out = result.stdout
     raw = np.stack([cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted((redwood_sample / "depth").glob("*.png"))])
     valid = raw[raw > 0] / 1000.0
-    assert _table_row(out, "format") == "redwood"
+    assert _table_row(out, "format") == "redwood (detected)"
     assert _table_row(out, "frames") == "5 listed, 5 selected, 5 usable, 0 skipped"
     assert _table_row(out, "image size") == "640 x 480"
     assert _table_row(out, "intrinsics").startswith("fx 525  fy 525  cx 319.5  cy 239.5  (PrimeSense default")
@@ -77,7 +77,7 @@ def test_inspect_counts_skipped_frames_by_reason(tmp_path: Path) -> None:
     build_scannet(tmp_path, numbers=(2, 10, 1), lost=(5, 7))
     result = CliRunner().invoke(app, ["inspect", str(tmp_path), "--every", "1"], env=WIDE)
     assert result.exit_code == 0, result.output
-    assert _table_row(result.stdout, "format") == "scannet"
+    assert _table_row(result.stdout, "format") == "scannet (detected)"
     assert _table_row(result.stdout, "frames") == "5 listed, 5 selected, 3 usable, 2 skipped"
     assert _table_row(result.stdout, "skipped") == "2 lost tracking (-inf pose)"
     assert _table_row(result.stdout, "floor height") == "0 m (map frame)"

@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.base import ReaderOptions
 from scfusion_ti.sensor.redwood import RedwoodReader
 from scfusion_ti.sensor.registry import READERS, open_source
 from scfusion_ti.sensor.scannet import ScanNetReader
+from scfusion_ti.sensor.sens_writer import write_sens
 from scfusion_ti.sensor.skips import SkipReason
 from scfusion_ti.sensor.tum import TumReader
 from sequence_builders import SCANNET_INTRINSICS, build_redwood, build_scannet, build_tum, camera_pose, raw_depth
@@ -167,10 +169,13 @@ def test_registry_detects_each_format(tmp_path: Path) -> None:
     build_scannet(tmp_path / "scannet")
     build_tum(tmp_path / "tum_fr1", [1.0], [1.0])
     build_redwood(tmp_path / "redwood")
-    assert set(READERS) == {"scannet", "tum", "redwood"}
-    for name in READERS:
+    write_sens(tmp_path / "sens" / "scene.sens", list(open_source(tmp_path / "scannet")), SCANNET_INTRINSICS)
+    # 7-Scenes and Replica: their own builders, tests/test_reader_seven_scenes_replica.py
+    assert set(READERS) == {"scannet", "tum", "redwood", "7scenes", "replica", "sens"}
+    for name in ("scannet", "tum", "redwood", "sens"):
         folder = next(tmp_path.glob(f"{name}*"))
         assert type(open_source(folder)) is READERS[name]
+    assert type(open_source(tmp_path / "sens" / "scene.sens")) is READERS["sens"]  # the file itself too
 
 
 def test_redwood_poses_follow_the_log_order(tmp_path: Path) -> None:
@@ -197,3 +202,14 @@ def test_sim_source_opens_the_cached_recording_as_scannet(tmp_path: Path, monkey
     # --every is rendered by the simulator (only the frames asked for), not selected from a full render.
     reader = open_source("sim:7", ReaderOptions(every=200), frames=None, noise=True)
     assert calls[-1] == (7, None, True, 200) and reader.options.every == 1
+
+
+def test_format_option_forces_a_reader_and_names_the_known_ones(tmp_path: Path) -> None:
+    build_scannet(tmp_path / "scan")
+    write_sens(tmp_path / "scan" / "scene.sens", list(open_source(tmp_path / "scan")), SCANNET_INTRINSICS)
+    assert type(open_source(tmp_path / "scan")) is ScanNetReader  # detected: the export wins
+    assert type(open_source(tmp_path / "scan", ReaderOptions(format="sens"))).__name__ == "SensReader"
+    with pytest.raises(UserError, match=r"--format: unknown format 'kinect' \(known: scannet, tum, redwood"):
+        open_source(tmp_path / "scan", ReaderOptions(format="kinect"))
+    with pytest.raises(UserError, match="not a folder"):
+        open_source(tmp_path / "scan" / "scene.sens", ReaderOptions(format="tum"))

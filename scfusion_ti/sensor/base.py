@@ -47,6 +47,7 @@ class ReaderOptions:
     trajectory: Path | None = None  # Redwood: which .log
     depth_scale: float | None = None  # raw depth units per metre, overriding the format's
     start_after: int | None = None  # only frames whose index is above this (resuming a run), before --frames
+    format: str | None = None  # a registry name (sensor/registry.py): use that reader, do not detect
 
     def __post_init__(self) -> None:
         if self.up is not None and self.up not in UP_CHOICES:

@@ -12,14 +12,23 @@ from typing import Callable
 from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.base import ReaderOptions, SequenceReader
 from scfusion_ti.sensor.redwood import RedwoodReader
+from scfusion_ti.sensor.replica import ReplicaReader
 from scfusion_ti.sensor.scannet import ScanNetReader
+from scfusion_ti.sensor.sens import SENS_SUFFIX, SensReader
+from scfusion_ti.sensor.seven_scenes import SevenScenesReader
 from scfusion_ti.sensor.tum import TumReader
 
-# Detection order matters: a ScanNet export has depth/ and pose/, which a Redwood folder lacks.
+# Detection order matters: a ScanNet export has depth/ and pose/, which a Redwood folder lacks; a
+# folder holding a .sens is "sens" only when no folder layout claims it (e.g. a ScanNet scan folder
+# exported in place stays "scannet"). 7-Scenes (frame-NNNNNN.depth.png) and Replica (traj.txt and
+# results/depthNNNNNN.png) share no file with the others, and refuse folders with depth/ or depth.txt.
 READERS: dict[str, type[SequenceReader]] = {
     "scannet": ScanNetReader,
     "tum": TumReader,
     "redwood": RedwoodReader,
+    "7scenes": SevenScenesReader,
+    "replica": ReplicaReader,
+    "sens": SensReader,
 }
 
 # scheme name -> opener(source, options, **scheme_options); filled by register_scheme.
@@ -49,18 +58,30 @@ def source_scheme(source: str | Path) -> str | None:
 def detect_format(root: Path, options: ReaderOptions) -> str:
     """The registry key of the folder's format, or a UserError naming the folder."""
     if not root.exists():
-        raise UserError(f"{root}: folder not found")
-    if not root.is_dir() and not any(reader.accepts_file for reader in READERS.values()):
-        raise UserError(f"{root}: not a folder (a sequence is a folder, or sim:SEED)")
+        raise UserError(f"{root}: {'file' if root.suffix.lower() == SENS_SUFFIX else 'folder'} not found")
     for name, reader in READERS.items():
         if not root.is_dir() and not reader.accepts_file:
             continue
         if reader.detect(root, options):
             return name
+    if not root.is_dir():
+        raise UserError(f"{root}: not a folder (a sequence is a folder, a ScanNet .sens file, or sim:SEED)")
     raise UserError(
         f"{root}: unknown sequence layout (expected a ScanNet export with depth/ and pose/, "
-        "a TUM folder with depth.txt, or a Redwood folder with depth/ and a .log)"
+        "a TUM folder with depth.txt, a Redwood folder with depth/ and a .log, a 7-Scenes sequence with "
+        "frame-NNNNNN.depth.png, a Replica scene with traj.txt and results/, or a folder holding a .sens)"
     )
+
+
+def forced_format(root: Path, name: str) -> str:
+    """--format NAME: the registry key itself, checked (a UserError names the known ones)."""
+    if name not in READERS:
+        raise UserError(f"--format: unknown format '{name}' (known: {', '.join(READERS)})")
+    if not root.exists():
+        raise UserError(f"{root}: not found")
+    if not root.is_dir() and not READERS[name].accepts_file:
+        raise UserError(f"{root}: not a folder (the {name} format is a folder)")
+    return name
 
 
 def open_source(
@@ -78,7 +99,7 @@ def open_source(
     if scheme is not None and not root.exists():
         known = ", ".join(f"{name}:" for name in SCHEMES) or "none registered"
         raise UserError(f"{source}: unknown source scheme '{scheme}:' and no such folder (schemes: {known})")
-    name = detect_format(root, options)
+    name = forced_format(root, options.format) if options.format is not None else detect_format(root, options)
     if options.trajectory is not None and name != "redwood":
         log.warning("--trajectory applies to Redwood folders only; ignored for this %s folder", name)
     return READERS[name](root, options)
