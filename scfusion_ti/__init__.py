@@ -2,6 +2,33 @@
 
 The pipeline's stages live in sub-packages named after the data flow:
 sensor -> frame -> mapping -> submap -> completion -> fusion -> crf -> mapping.
+
+The Python API (README "Python API", scfusion_ti/api.py) is importable from here:
+`Config`, `load_config`, `open_sequence`, `reconstruction`, `write_mesh`, `SCFusion`, `Frame`,
+`UserError`. They load on first use, so `import scfusion_ti` starts neither Taichi nor torch.
 """
 
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
 __version__ = "0.1.0"
+
+_PUBLIC = {
+    "Config": "scfusion_ti.config",
+    "load_config": "scfusion_ti.config",
+    "open_sequence": "scfusion_ti.api",
+    "reconstruction": "scfusion_ti.api",
+    "write_mesh": "scfusion_ti.api",
+    "SCFusion": "scfusion_ti.pipeline",
+    "Frame": "scfusion_ti.sensor.frame",
+    "UserError": "scfusion_ti.errors",
+}
+__all__ = [*_PUBLIC, "__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _PUBLIC:
+        raise AttributeError(f"module 'scfusion_ti' has no attribute {name!r}")
+    return getattr(importlib.import_module(_PUBLIC[name]), name)

@@ -214,6 +214,12 @@ class SCFusion:
         """The map.npz arrays (docs/FORMATS.md)."""
         return self.map.export(self.config.sensor_model.observed_weight)
 
+    def __enter__(self) -> "SCFusion":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
     def close(self) -> None:
         """Stop the completion worker (after its current job) and give the map's storage back to the
         process's pool (mapping/pool.py); the object is unusable afterwards."""

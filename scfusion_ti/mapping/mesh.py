@@ -123,3 +123,16 @@ def write_mesh_ply(path: Path | str, mesh: SurfaceMesh, frame: str = "map") -> N
 def write_points_ply(path: Path | str, points: np.ndarray, labels: np.ndarray, frame: str = "map") -> None:
     """The labelled points as PLY; `frame` only names the frame they are in (see `in_frame`)."""
     write_ply(path, points, label_colors(labels), extra_uchar={"label": labels}, comments=(FRAME_COMMENTS[frame],))
+
+
+def write_map_mesh(path: Path | str, exported: dict[str, np.ndarray], frame: str = "world") -> None:
+    """The occupied surface of map.npz arrays as PLY, in `frame` ("world": the recording's; "map")."""
+    mesh = occupied_surface_mesh(exported)
+    moved = SurfaceMesh(in_frame(mesh.vertices, exported["world_to_map"], frame), mesh.faces, mesh.labels)
+    write_mesh_ply(path, moved, frame)
+
+
+def write_map_points(path: Path | str, exported: dict[str, np.ndarray], frame: str = "world") -> None:
+    """The occupied voxel centres of map.npz arrays, labelled, as PLY in `frame`."""
+    points, labels = occupied_points(exported)
+    write_points_ply(path, in_frame(points, exported["world_to_map"], frame), labels, frame)

@@ -13,14 +13,7 @@ import numpy as np
 from scfusion_ti.config import Config, config_to_yaml
 from scfusion_ti.mapping import STATE_EMPTY, STATE_OCCUPIED, STATE_UNKNOWN, OccupancyMap
 from scfusion_ti.mapping.export import write_map_npz
-from scfusion_ti.mapping.mesh import (
-    SurfaceMesh,
-    in_frame,
-    occupied_points,
-    occupied_surface_mesh,
-    write_mesh_ply,
-    write_points_ply,
-)
+from scfusion_ti.mapping.mesh import write_map_mesh, write_map_points
 
 GROUND_TRUTH = "gt_voxels.npz"
 
@@ -31,12 +24,8 @@ def write_map_files(folder: Path, occupancy_map: OccupancyMap, exported: dict[st
     `frame` (output.frame: "world", the recording's, or "map")."""
     write_map_npz(folder / "map.npz", exported)
     occupancy_map.save(folder / "map_state.npz")
-    world_to_map = exported["world_to_map"]
-    mesh = occupied_surface_mesh(exported)
-    mesh = SurfaceMesh(in_frame(mesh.vertices, world_to_map, frame), mesh.faces, mesh.labels)
-    write_mesh_ply(folder / "mesh.ply", mesh, frame)
-    points, labels = occupied_points(exported)
-    write_points_ply(folder / "points.ply", in_frame(points, world_to_map, frame), labels, frame)
+    write_map_mesh(folder / "mesh.ply", exported, frame)
+    write_map_points(folder / "points.ply", exported, frame)
     return ["map.npz", "map_state.npz", "mesh.ply", "points.ply"]
 
 
