@@ -11,6 +11,7 @@ from __future__ import annotations
 import abc
 import logging
 import math
+import re
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -293,4 +294,15 @@ def numbered_files(folder: Path, suffix: str) -> list[tuple[int, Path]]:
     """(number, path) of the files `<number><suffix>` (`12.png`, `00012.png`) in a folder, sorted
     numerically: ScanNet names are not zero-padded, so `10.png` sorts after `2.png`."""
     found = [(int(path.stem), path) for path in folder.iterdir() if path.suffix == suffix and path.stem.isdigit()]
+    return sorted(found)
+
+
+def matching_files(folder: Path, pattern: re.Pattern[str]) -> list[tuple[int, Path]]:
+    """(number, path) of the files whose name `pattern` matches, its first group the number, sorted
+    numerically; none if the folder cannot be listed."""
+    try:
+        children = list(folder.iterdir())
+    except OSError:
+        return []
+    found = [(int(match.group(1)), path) for path in children if (match := pattern.match(path.name)) is not None]
     return sorted(found)

@@ -20,7 +20,7 @@ import numpy as np
 
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import intrinsics_matrix
-from scfusion_ti.sensor.base import Entry, ReaderOptions, SequenceReader
+from scfusion_ti.sensor.base import Entry, ReaderOptions, SequenceReader, matching_files
 
 log = logging.getLogger("scfusion")
 
@@ -62,23 +62,11 @@ def read_traj(path: Path) -> list[TrajLine]:
 
 def depth_files(folder: Path) -> list[tuple[int, Path]]:
     """(number, path) of the folder's `depthNNNNNN.png` files, sorted by number."""
-    try:
-        children = list(folder.iterdir())
-    except OSError:
-        return []
-    found = []
-    for path in children:
-        match = _DEPTH_NAME.match(path.name)
-        if match is not None:
-            found.append((int(match.group(1)), path))
-    return sorted(found)
+    return matching_files(folder, _DEPTH_NAME)
 
 
 def _has_depth_file(folder: Path) -> bool:
-    try:
-        return any(_DEPTH_NAME.match(path.name) for path in folder.iterdir())
-    except OSError:
-        return False
+    return bool(depth_files(folder))
 
 
 class ReplicaReader(SequenceReader):

@@ -15,7 +15,7 @@ import numpy as np
 
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import intrinsics_matrix
-from scfusion_ti.sensor.base import Entry, ReaderOptions, SequenceReader
+from scfusion_ti.sensor.base import Entry, ReaderOptions, SequenceReader, matching_files
 
 DEPTH_INTRINSICS = (585.0, 585.0, 320.0, 240.0)  # fx, fy, cx, cy, as the dataset's page documents
 NO_DEPTH = 65535  # the dataset's value for a pixel without depth
@@ -25,19 +25,11 @@ _SEQUENCE_NAME = re.compile(r"^seq-\d+$")
 
 def depth_files(folder: Path) -> list[tuple[int, Path]]:
     """(number, path) of the folder's `frame-NNNNNN.depth.png` files, sorted by number."""
-    found = []
-    for path in folder.iterdir():
-        match = _DEPTH_NAME.match(path.name)
-        if match is not None:
-            found.append((int(match.group(1)), path))
-    return sorted(found)
+    return matching_files(folder, _DEPTH_NAME)
 
 
 def _has_depth_file(folder: Path) -> bool:
-    try:
-        return any(_DEPTH_NAME.match(path.name) for path in folder.iterdir())
-    except OSError:
-        return False
+    return bool(depth_files(folder))
 
 
 def sequence_folders(scene: Path) -> list[Path]:
