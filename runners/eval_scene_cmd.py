@@ -18,6 +18,10 @@ def eval_scene(
     ground_truth: Optional[Path] = typer.Argument(
         None, help="gt_voxels.npz in the recorded world frame (default: RUN_DIR/gt_voxels.npz)."
     ),
+    scannet_gt: Optional[Path] = typer.Option(
+        None, "--scannet-gt", help="A ScanNet labelled mesh (SCAN_vh_clean_2.labels.ply, NYU40 ids per vertex) as "
+        "ground truth, voxelized at the run's voxel size (surfaces only: read the -s columns)."
+    ),
     out: Optional[Path] = typer.Option(
         None, "--out", help="Write JSON here (default RUN_DIR/scene_eval.json, plus scene_eval.md)."
     ),
@@ -29,6 +33,8 @@ def eval_scene(
       scfusion eval-scene runs/latest
 
       scfusion eval-scene runs/room3 /data/room3/gt_voxels.npz --out room3.json
+
+      scfusion eval-scene runs/scene0000 --scannet-gt scans/scene0000_00/scene0000_00_vh_clean_2.labels.ply
     """
     from scfusion_ti.evaluation.scene import (
         load_ground_truth,
@@ -41,8 +47,15 @@ def eval_scene(
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: run folder not found")
     require_complete_run(run_dir)
-    truth = load_ground_truth(ground_truth or run_dir / "gt_voxels.npz")
+    if scannet_gt is not None and ground_truth is not None:
+        raise UserError("give either GROUND_TRUTH (gt_voxels.npz) or --scannet-gt, not both")
     prediction = load_map_prediction(run_dir / "map.npz", fusion_mode=_fusion_mode(run_dir))
+    if scannet_gt is not None:
+        from scfusion_ti.evaluation.scannet_mesh import scannet_ground_truth
+
+        truth = scannet_ground_truth(scannet_gt, prediction.voxel_size)
+    else:
+        truth = load_ground_truth(ground_truth or run_dir / "gt_voxels.npz")
     scores = scene_scores(scene_confusions(truth, prediction))
     table = table2_markdown({run_dir.name: scores})
     json_path = out or run_dir / "scene_eval.json"

@@ -32,16 +32,31 @@ COLORS = np.array(
     dtype=np.uint8,
 )
 
-_NYU40_TO_OURS = {
-    "wall": WALL, "floor": FLOOR, "bed": BED, "chair": CHAIR, "sofa": SOFA, "table": TABLE,
-    "window": WINDOW, "ceiling": CEILING, "television": TV, "tv": TV,
-    "door": WALL, "picture": WALL, "curtain": WALL, "whiteboard": WALL,
-    "cabinet": FURNITURE, "bookshelf": FURNITURE, "counter": FURNITURE, "shelves": FURNITURE,
-    "dresser": FURNITURE, "refridgerator": FURNITURE, "refrigerator": FURNITURE,
-    "night stand": FURNITURE, "desk": TABLE, "floor mat": FLOOR,
-    "pillow": OBJECTS, "books": OBJECTS, "towel": OBJECTS, "box": OBJECTS, "toilet": OBJECTS,
-    "lamp": OBJECTS, "bag": OBJECTS, "otherfurniture": OBJECTS,
+# NYU40 (ScanNet's nyu40id, 1-40): name and our class. Doors, pictures, curtains, whiteboards and
+# mirrors are part of the wall shell; other structure too; desks are tables, counters furniture.
+NYU40: dict[int, tuple[str, int]] = {
+    1: ("wall", WALL), 2: ("floor", FLOOR), 3: ("cabinet", FURNITURE), 4: ("bed", BED), 5: ("chair", CHAIR),
+    6: ("sofa", SOFA), 7: ("table", TABLE), 8: ("door", WALL), 9: ("window", WINDOW),
+    10: ("bookshelf", FURNITURE), 11: ("picture", WALL), 12: ("counter", FURNITURE), 13: ("blinds", WINDOW),
+    14: ("desk", TABLE), 15: ("shelves", FURNITURE), 16: ("curtain", WALL), 17: ("dresser", FURNITURE),
+    18: ("pillow", OBJECTS), 19: ("mirror", WALL), 20: ("floor mat", FLOOR), 21: ("clothes", OBJECTS),
+    22: ("ceiling", CEILING), 23: ("books", OBJECTS), 24: ("refridgerator", FURNITURE), 25: ("television", TV),
+    26: ("paper", OBJECTS), 27: ("towel", OBJECTS), 28: ("shower curtain", WALL), 29: ("box", OBJECTS),
+    30: ("whiteboard", WALL), 31: ("person", OBJECTS), 32: ("night stand", FURNITURE), 33: ("toilet", OBJECTS),
+    34: ("sink", OBJECTS), 35: ("lamp", OBJECTS), 36: ("bathtub", FURNITURE), 37: ("bag", OBJECTS),
+    38: ("otherstructure", WALL), 39: ("otherfurniture", OBJECTS), 40: ("otherprop", OBJECTS),
 }
+_NYU40_TO_OURS = {name: ours for name, ours in NYU40.values()} | {"tv": TV, "refrigerator": FURNITURE}
+# Index = NYU40 id (0: unannotated, and anything above 40): our label id.
+NYU40_ID_TO_OURS = np.zeros(256, np.uint8)
+for _nyu_id, (_, _ours) in NYU40.items():
+    NYU40_ID_TO_OURS[_nyu_id] = _ours
+
+
+def from_nyu40_ids(ids: np.ndarray) -> np.ndarray:
+    """Our label ids (uint8) of NYU40 ids (0 or unknown ids: 0, unlabelled)."""
+    ids = np.asarray(ids).astype(np.int64)
+    return np.where((ids >= 0) & (ids < len(NYU40_ID_TO_OURS)), NYU40_ID_TO_OURS[np.clip(ids, 0, 255)], 0).astype(np.uint8)
 
 
 def from_nyu40_name(name: str) -> int:
