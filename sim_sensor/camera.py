@@ -14,9 +14,14 @@ import threading
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # before pyrender is imported
 
 import numpy as np
-import pyrender
 
 from scfusion_ti.errors import UserError
+
+try:
+    import pyrender
+except ImportError as missing:  # the `sim` extra: only the simulator renders
+    raise UserError(f"the simulated depth camera needs pyrender and PyOpenGL ({missing.name} is not installed): "
+                    "pip install -e '.[sim]' (make does)") from None
 from scfusion_ti.geometry import intrinsics_matrix
 from sim_sensor.scene import Scene, meshes_by_label
 

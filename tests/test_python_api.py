@@ -50,3 +50,18 @@ def test_import_gives_the_public_names_lazily() -> None:
     done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "open_sequence" in done.stdout and "__version__" in done.stdout
+
+
+def test_without_the_sim_extra_the_simulator_says_what_to_install() -> None:
+    script = (
+        "import sys\n"
+        "sys.modules['pyrender'] = None  # as if the sim extra were not installed\n"
+        "from scfusion_ti.errors import UserError\n"
+        "try:\n"
+        "    import sim_sensor.camera\n"
+        "except UserError as error:\n"
+        "    print(error)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "pyrender" in done.stdout and "[sim]" in done.stdout and done.stdout.count("\n") == 1
