@@ -47,6 +47,10 @@ class Fusion(str, Enum):
     naive = "naive"
 
 
+class Viewer(str, Enum):
+    rerun = "rerun"
+
+
 class Covering(str, Enum):
     frustum = "frustum"
     grid = "grid"
@@ -159,6 +163,12 @@ def run(
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+    viewer: Optional[Viewer] = typer.Option(
+        None, "--viewer", help="Watch the map grow live: rerun spawns the rerun viewer (the rerun extra)."
+    ),
+    rerun_save: Optional[Path] = typer.Option(
+        None, "--rerun-save", help="Record what the viewer shows into this .rrd file (open it with `rerun FILE`)."
+    ),
 ) -> None:
     """Reconstruct a depth sequence with semantic scene completion and write a run folder: map.npz,
     map_state.npz, mesh.ply, points.ply, config.yaml, timings.json, summary.md, views.png (the map
@@ -180,7 +190,7 @@ def run(
       scfusion run scans/scene0000_00 --resume runs/stopped --out runs/continued
     """
     from scfusion_ti.run.report import mode_text, rate_text
-    from scfusion_ti.run.run_pipeline import RunPipeline
+    from scfusion_ti.run.run_pipeline import RunPipeline, ViewerSettings
 
     backend = BackendFlags(no_completion, crf, sync_completion, fusion, covering, checkpoint)
     point = _resume_point(resume, config_file, out)
@@ -195,7 +205,8 @@ def run(
         with RunFolderLock(folder):
             console.print(f"scfusion run {printable(source)}: {mode_text(config)}; {rate_text(rate)}; "
                           f"writing {printable(folder)}")
-            result = RunPipeline(reader, config, folder, source, rate, progress, resume=point).run()
+            view = ViewerSettings(spawn=viewer is Viewer.rerun, save=rerun_save)
+            result = RunPipeline(reader, config, folder, source, rate, progress, resume=point, viewer=view).run()
     except KeyboardInterrupt as stop:  # a stop signal before the first frame: nothing was written
         discard_failed_run(folder, created)
         signum = getattr(stop, "signum", 2)

@@ -24,6 +24,7 @@ from scfusion_ti.backend.stats import BackendStats, CompletionCounts
 from scfusion_ti.config import Config
 from scfusion_ti.geometry import intrinsics_problem, pose_problem
 from scfusion_ti.mapping import DepthIntegrator, IntegrationStats, OccupancyMap
+from scfusion_ti.observer import RunObserver
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.stages import (  # noqa: F401 - re-exported: the stage names' historical home
     COMPLETION,
@@ -77,8 +78,9 @@ class SCFusion:
     the back-end's counts and trace in `backend_stats`."""
 
     def __init__(self, config: Config, occupancy_map: OccupancyMap, floor_height: float | None = None,
-                 completer: Completes | None = None) -> None:
+                 completer: Completes | None = None, observer: RunObserver | None = None) -> None:
         self.config = config
+        self.observer = observer  # told of each frame and fused sub-map (observer.py), e.g. a live viewer
         self.map = occupancy_map
         self.integrator = DepthIntegrator(config.input, config.sensor_model)
         self.timer = StageTimer(sync=ti.sync)
@@ -107,15 +109,16 @@ class SCFusion:
                                   settings.pipeline.torch_threads, settings.pipeline.worker_niceness)
         worker.start()
         floor = FloorTracker(settings.map.floor_height, floor_height, settings.sensor_model.observed_weight)
-        return CompletionScheduler(settings, self.map, worker, self.timer, floor, self.backend_stats)
+        return CompletionScheduler(settings, self.map, worker, self.timer, floor, self.backend_stats, self.observer)
 
     @classmethod
     def around_first_camera(
         cls, config: Config, world_to_map: np.ndarray, first_pose: np.ndarray, floor_height: float | None = None,
-        completer: Completes | None = None,
+        completer: Completes | None = None, observer: RunObserver | None = None,
     ) -> "SCFusion":
         """A fresh map whose extent is placed around the first camera (DESIGN.md section 2)."""
-        return cls(config, OccupancyMap.around_camera(config.map, first_pose, world_to_map), floor_height, completer)
+        occupancy_map = OccupancyMap.around_camera(config.map, first_pose, world_to_map)
+        return cls(config, occupancy_map, floor_height, completer, observer)
 
     def warm_up(self, width: int, height: int, intrinsics: np.ndarray, pose: np.ndarray) -> float:
         """Compile (or load from Taichi's cache) the per-frame kernels on an all-hole frame, which
@@ -131,6 +134,12 @@ class SCFusion:
             self._scheduler.warm_up()
         ti.sync()
         return (time.perf_counter() - start) * 1e3
+
+    def set_observer(self, observer: RunObserver | None) -> None:
+        """Tell `observer` (observer.py) of each frame processed and sub-map fused from now on."""
+        self.observer = observer
+        if self._scheduler is not None:
+            self._scheduler.observer = observer
 
     def resume_state(self) -> dict[str, object]:
         """What a run resumed from this one needs besides the map (its frame count is in map_state.npz):
@@ -175,6 +184,8 @@ class SCFusion:
             self.frames_integrated += 1
             self.poses.append(np.asarray(frame.pose, np.float64))
         self.backend_stats.record_frame(elapsed_ms, self.queue_length)
+        if self.observer is not None:
+            self.observer.on_frame(frame.index, frame.pose, frame.depth, elapsed_ms, stats.fused_nothing is None)
         return FrameReport(frame.index, stats, elapsed_ms)
 
     def _count_empty(self, frame: Frame, reason: str) -> None:

@@ -40,6 +40,7 @@ from scfusion_ti.backend.worker import CompletionWorker
 from scfusion_ti.config import Config
 from scfusion_ti.crf import CRFResult
 from scfusion_ti.fusion import fuse_submap, read_crf_snapshot, write_back_crf
+from scfusion_ti.observer import RunObserver
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.stages import (
     COMPLETION,
@@ -66,8 +67,9 @@ class CompletionScheduler:
     """floor: the floor tracker, made with this config's map.floor_height and the reader's."""
 
     def __init__(self, config: Config, occupancy_map: OccupancyMap, worker: CompletionWorker, timer: StageTimer,
-                 floor: FloorTracker, stats: BackendStats) -> None:
+                 floor: FloorTracker, stats: BackendStats, observer: RunObserver | None = None) -> None:
         self.config = config
+        self.observer = observer
         self.map = occupancy_map
         self.worker = worker
         self.timer = timer
@@ -211,6 +213,8 @@ class CompletionScheduler:
         self.stats.voxels_completed += counts.completed
         self.stats.lag_frames.append(lag)
         self.stats.record_event("fused", ticket.anchor, lag)
+        if self.observer is not None:
+            self.observer.on_submap(ticket.anchor, done.labels)
         if self.use_crf:
             with self.timer.stage(CRF_SNAPSHOT):
                 snapshot = read_crf_snapshot(self.map, np.asarray(ticket.anchor), self.config.submap.size)

@@ -34,8 +34,28 @@ from scfusion_ti.text import printable
 
 if TYPE_CHECKING:
     from scfusion_ti.backend.worker import Completes
+    from scfusion_ti.run.viewer import RerunViewer
 
 log = logging.getLogger("scfusion")
+
+
+@dataclass(frozen=True)
+class ViewerSettings:
+    """--viewer rerun (spawn the rerun viewer) and --rerun-save FILE.rrd."""
+
+    spawn: bool = False
+    save: Path | None = None
+
+    @property
+    def enabled(self) -> bool:
+        return self.spawn or self.save is not None
+
+    def check(self) -> None:
+        from scfusion_ti.run.viewer import import_rerun
+
+        import_rerun()
+        if self.save is not None and not Path(self.save).parent.is_dir():
+            raise UserError(f"{self.save}: --rerun-save folder {Path(self.save).parent} not found")
 
 
 @dataclass(frozen=True)
@@ -63,11 +83,13 @@ def load_network(config: Config) -> tuple[Completes | None, Config, str]:
 class RunPipeline:
     """Run `reader`'s frames through SCFusion at `rate_hz` (0: as fast as possible) and write
     everything into `folder`. completer: inject one (tests); default: load_network(config).
-    resume: continue the saved run's map (run/resume.py); the reader then starts after its last frame."""
+    resume: continue the saved run's map (run/resume.py); the reader then starts after its last frame.
+    viewer: stream the run to rerun (run/viewer.py)."""
 
     def __init__(
         self, reader: SequenceReader, config: Config, folder: Path, source: str, rate_hz: float = 0.0,
         progress: bool = True, completer: Completes | None = None, resume: ResumePoint | None = None,
+        viewer: ViewerSettings | None = None,
     ) -> None:
         self.reader = reader
         self.config = config
@@ -78,6 +100,7 @@ class RunPipeline:
         self.completer = completer
         self.network = "injected completer" if completer is not None else ""
         self.resume = resume
+        self.viewer_settings = viewer
 
     def run(self) -> RunResult:
         """Map every frame, then write the run folder. The caller holds the folder's RunFolderLock.
@@ -103,6 +126,8 @@ class RunPipeline:
             raise UserError(f"{self.reader.root}: no frame with a usable pose among {len(self.reader)} selected")
         check_map_fits(self.config.map)  # before torch and Taichi start: seconds, not a crash later
         check_room_for_outputs(self.folder, expected_output_bytes(self.config.map))
+        if self.viewer_settings is not None and self.viewer_settings.enabled:
+            self.viewer_settings.check()  # the rerun package and the .rrd's folder, before anything starts
         # Loading torch and Taichi, compiling: a stop signal is acted on between the steps.
         if self.completer is None:
             self.completer, self.config, self.network = load_network(self.config)
@@ -111,7 +136,9 @@ class RunPipeline:
         runtime.init_taichi(self.config.pipeline.arch, threads)
         signals.raise_if_stopped()
         system = self._make_system(first_pose)
+        viewer = None
         try:
+            viewer = self._start_viewer(system)
             signals.raise_if_stopped()
             size = self.reader.image_size()
             warm_up_ms = system.warm_up(*size, self.reader.intrinsics, first_pose) if size is not None else 0.0
@@ -120,9 +147,25 @@ class RunPipeline:
             loop = run_frames(system, playback, len(self.reader), self.progress, lambda: signals.stop_requested)
             interrupted = self._finish(system, loop.interrupted, signals)
             stopped_by = (signals.name or "SIGINT") if interrupted else None  # SIGINT: a KeyboardInterrupt
+            if viewer is not None:
+                viewer.close()  # what it has queued is logged before the outputs are written
+                viewer = None
             return self._write_outputs(system, loop, started, warm_up_ms, stopped_by, threads, staged)
         finally:
+            if viewer is not None:
+                viewer.close()
             system.close()
+
+    def _start_viewer(self, system: SCFusion) -> RerunViewer | None:
+        settings = self.viewer_settings
+        if settings is None or not settings.enabled:
+            return None
+        from scfusion_ti.run.viewer import RerunViewer
+
+        viewer = RerunViewer(settings.save, settings.spawn, system.map.world_to_map, system.map.origin,
+                             system.map.voxel_size, self.reader.intrinsics, self.reader.image_size(), self.reader.up_axis)
+        system.set_observer(viewer)
+        return viewer
 
     def _make_system(self, first_pose: np.ndarray) -> SCFusion:
         completer = self.completer if self.config.pipeline.completion else None
