@@ -337,7 +337,7 @@ def test_inspect_a_sens_file(tmp_path: Path) -> None:
     result = CliRunner().invoke(app, ["inspect", str(sens)], env=WIDE)
     assert result.exit_code == 0, result.output
     out = result.stdout
-    assert _table_row(out, "format") == "sens"
+    assert _table_row(out, "format") == "sens (detected)"
     assert _table_row(out, "frames") == "4 listed, 4 selected, 3 usable, 1 skipped"
     assert _table_row(out, "skipped") == "1 lost tracking (-inf pose)"
     assert _table_row(out, "intrinsics") == "fx 20  fy 21  cx 7.5  cy 5.5  (intrinsic_depth of scene.sens)"
