@@ -22,7 +22,10 @@ register_sim_source()  # the `sim:SEED` scheme, as runners/__init__.py does for 
 
 
 def warnings_of(caplog: pytest.LogCaptureFixture) -> list[str]:
-    return [record.getMessage() for record in caplog.records if record.levelname == "WARNING"]
+    """The warnings, less the one about intrinsics made for another image size: the builders' 16x12
+    images meet TUM's and Redwood's 640x480 defaults (tests/test_readers.py checks that warning)."""
+    return [record.getMessage() for record in caplog.records
+            if record.levelname == "WARNING" and "principal point" not in record.getMessage()]
 
 
 # --- fatal -----------------------------------------------------------------------------------

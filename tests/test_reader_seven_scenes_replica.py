@@ -157,7 +157,7 @@ def test_seven_scenes_bad_frames_are_skipped_and_counted_by_reason(tmp_path: Pat
         SkipReason.LOST_TRACKING: 1,
         SkipReason.UNREADABLE_DEPTH: 1,
     }
-    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "principal point" not in r.getMessage()]
     assert len(warnings) == 5
     assert any("frame-000001.depth.png" in w and "no pose file frame-000001.pose.txt" in w for w in warnings)
     assert any("frame-000002.pose.txt" in w and "not a 4x4 pose matrix" in w for w in warnings)
@@ -239,7 +239,7 @@ def test_replica_bad_lines_and_frames_past_the_trajectory_are_skipped(tmp_path: 
     assert [frame.index for frame in frames] == [0, 4]
     np.testing.assert_array_equal(frames[1].pose, written[4][0])
     assert dict(reader.skipped.reasons) == {SkipReason.BAD_POSE: 3, SkipReason.NO_POSE: 2}
-    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "principal point" not in r.getMessage()]
     assert any("depth000001.png" in w and "traj.txt line 2" in w and "not a number" in w for w in warnings)
     assert any("depth000002.png" in w and "expected 16 numbers, found 15 values" in w for w in warnings)
     assert any("depth000003.png" in w and "not a rigid transform (traj.txt line 4)" in w for w in warnings)

@@ -87,7 +87,7 @@ def test_scannet_unpadded_names_sorted_numerically_and_inf_pose_skipped(tmp_path
     frames = list(reader)
     assert [frame.index for frame in frames] == [1, 2, 10]
     assert dict(reader.skipped.reasons) == {SkipReason.LOST_TRACKING: 1}
-    assert [r.getMessage() for r in caplog.records if r.levelname == "WARNING"] == [
+    assert [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "principal point" not in r.getMessage()] == [
         f"skipping {tmp_path / 'pose' / '5.txt'}: pose is infinite (invalid tracking)"
     ]
     for frame in frames:
@@ -136,7 +136,7 @@ def test_tum_association_by_nearest_timestamp(tmp_path: Path, caplog) -> None:
         np.testing.assert_allclose(frame.pose, poses[pose_time], atol=1e-6)
         np.testing.assert_allclose(frame.depth, raw_depth(frame.index) / 5000.0, rtol=1e-6)
     assert dict(reader.skipped.reasons) == {SkipReason.NO_POSE: 1}
-    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "principal point" not in r.getMessage()]
     assert len(warnings) == 1 and "10.500000.png" in warnings[0] and "no pose within 20 ms" in warnings[0]
     np.testing.assert_allclose(frames[0].intrinsics, [[520.9, 0, 325.1], [0, 521.0, 249.7], [0, 0, 1]])
     assert reader.up_axis == "z" and reader.floor_height is None
@@ -213,3 +213,19 @@ def test_format_option_forces_a_reader_and_names_the_known_ones(tmp_path: Path) 
         open_source(tmp_path / "scan", ReaderOptions(format="kinect"))
     with pytest.raises(UserError, match="not a folder"):
         open_source(tmp_path / "scan" / "scene.sens", ReaderOptions(format="tum"))
+
+
+def test_intrinsics_made_for_another_image_size_are_warned_of_once(tmp_path: Path, caplog) -> None:
+    root = tmp_path / "rgbd_dataset_freiburg1_xyz"
+    build_tum(root, [1.0, 2.0], [1.0, 2.0])  # 16x12 images, freiburg1's intrinsics are for 640x480
+    reader = open_source(root)
+    with caplog.at_level("WARNING", logger="scfusion"):
+        list(reader)
+        list(reader)  # a second pass: no second warning
+    warnings = [r.getMessage() for r in caplog.records if "principal point" in r.getMessage()]
+    assert len(warnings) == 1 and "(318.6, 255.3)" in warnings[0] and "16x12" in warnings[0]
+    assert "--intrinsics" in warnings[0] and warnings[0].startswith(str(root))
+    fitting = open_source(root, ReaderOptions(intrinsics=(20.0, 20.0, 7.5, 5.5)))
+    assert fitting.intrinsics_problem_for_size() is None
+    build_scannet(tmp_path / "scannet")  # its intrinsics file fits its images
+    assert open_source(tmp_path / "scannet").intrinsics_problem_for_size() is None

@@ -37,6 +37,8 @@ from scfusion_ti.sensor.skips import FrameSkip, SkipReason
 log = logging.getLogger("scfusion")
 
 SIZE_VOTES = 5  # depth images whose size decides the sequence's image size
+# A principal point more than this share of the image from its centre: intrinsics for another size.
+PRINCIPAL_POINT_SLACK = 0.2
 
 
 @dataclass(frozen=True)
@@ -140,6 +142,7 @@ class SequenceReader(abc.ABC):
         self.entries = self._select(self._all_entries)
         self._up_axis: str | None = None
         self._image_size: tuple[int, int] | None = None
+        self._intrinsics_checked = False  # warned once per reader, not per pass
 
     # --- what a format provides -------------------------------------------------------------
     @classmethod
@@ -221,6 +224,7 @@ class SequenceReader(abc.ABC):
         the first frames (`depth_warning`).
         """
         self.skipped = SkipCounter()
+        self._warn_if_intrinsics_do_not_fit()
         units = DepthUnitsCheck(str(self.root), self.depth_scale, self.depth_scale_source)
         yielded = 0
         for entry in self.entries:
@@ -239,6 +243,27 @@ class SequenceReader(abc.ABC):
             raise UserError(
                 f"{self.root}: no usable frame among {len(self.entries)} selected ({self.skipped.summary()})"
             )
+
+    def intrinsics_problem_for_size(self) -> str | None:
+        """Why the intrinsics look made for another image size (the principal point far from the
+        centre of the sequence's images: a default for 640x480 on 1200x680 images, say), or None."""
+        size = self.image_size()
+        if size is None:
+            return None
+        width, height = size
+        cx, cy = float(self.intrinsics[0, 2]), float(self.intrinsics[1, 2])
+        if abs(cx / width - 0.5) <= PRINCIPAL_POINT_SLACK and abs(cy / height - 0.5) <= PRINCIPAL_POINT_SLACK:
+            return None
+        return (f"{self.root}: the principal point ({cx:g}, {cy:g}) of the intrinsics ({self.intrinsics_source}) is far "
+                f"from the centre of the {width}x{height} depth images: they look made for another image size; "
+                "pass --intrinsics fx,fy,cx,cy")
+
+    def _warn_if_intrinsics_do_not_fit(self) -> None:
+        if not self._intrinsics_checked:
+            self._intrinsics_checked = True
+            problem = self.intrinsics_problem_for_size()
+            if problem is not None:
+                log.warning("%s", problem)
 
     # --- how depth is stored: one 16-bit PNG per frame, unless a format says otherwise ------------
     def _depth_size(self, entry: Entry) -> tuple[int, int] | None:
