@@ -5,5 +5,11 @@ class UserError(Exception):
     """A run cannot proceed because of its input (a path, a file, a config value)."""
 
 
+def missing_extra(what: str, packages: str, extra: str, missing: ImportError) -> UserError:
+    """The one-line error for a feature whose optional extra (one that make installs) is absent."""
+    return UserError(f"{what} needs {packages} ({missing.name} is not installed): pip install -e '.[{extra}]' "
+                     "(make does)")
+
+
 class ConfigError(UserError):
     """A configuration value or key is invalid; the message names the key."""

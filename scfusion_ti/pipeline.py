@@ -78,9 +78,9 @@ class SCFusion:
     the back-end's counts and trace in `backend_stats`."""
 
     def __init__(self, config: Config, occupancy_map: OccupancyMap, floor_height: float | None = None,
-                 completer: Completes | None = None, observer: RunObserver | None = None) -> None:
+                 completer: Completes | None = None) -> None:
         self.config = config
-        self.observer = observer  # told of each frame and fused sub-map (observer.py), e.g. a live viewer
+        self.observer: RunObserver | None = None  # set_observer: told of each frame and fused sub-map
         self.map = occupancy_map
         self.integrator = DepthIntegrator(config.input, config.sensor_model)
         self.timer = StageTimer(sync=ti.sync)
@@ -109,16 +109,15 @@ class SCFusion:
                                   settings.pipeline.torch_threads, settings.pipeline.worker_niceness)
         worker.start()
         floor = FloorTracker(settings.map.floor_height, floor_height, settings.sensor_model.observed_weight)
-        return CompletionScheduler(settings, self.map, worker, self.timer, floor, self.backend_stats, self.observer)
+        return CompletionScheduler(settings, self.map, worker, self.timer, floor, self.backend_stats)
 
     @classmethod
     def around_first_camera(
         cls, config: Config, world_to_map: np.ndarray, first_pose: np.ndarray, floor_height: float | None = None,
-        completer: Completes | None = None, observer: RunObserver | None = None,
+        completer: Completes | None = None,
     ) -> "SCFusion":
         """A fresh map whose extent is placed around the first camera (DESIGN.md section 2)."""
-        occupancy_map = OccupancyMap.around_camera(config.map, first_pose, world_to_map)
-        return cls(config, occupancy_map, floor_height, completer, observer)
+        return cls(config, OccupancyMap.around_camera(config.map, first_pose, world_to_map), floor_height, completer)
 
     def warm_up(self, width: int, height: int, intrinsics: np.ndarray, pose: np.ndarray) -> float:
         """Compile (or load from Taichi's cache) the per-frame kernels on an all-hole frame, which

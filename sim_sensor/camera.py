@@ -15,15 +15,14 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # before pyrender is imported
 
 import numpy as np
 
-from scfusion_ti.errors import UserError
+from scfusion_ti.errors import UserError, missing_extra
+from scfusion_ti.geometry import intrinsics_matrix
+from sim_sensor.scene import Scene, meshes_by_label
 
 try:
     import pyrender
 except ImportError as missing:  # the `sim` extra: only the simulator renders
-    raise UserError(f"the simulated depth camera needs pyrender and PyOpenGL ({missing.name} is not installed): "
-                    "pip install -e '.[sim]' (make does)") from None
-from scfusion_ti.geometry import intrinsics_matrix
-from sim_sensor.scene import Scene, meshes_by_label
+    raise missing_extra("the simulated depth camera", "pyrender and PyOpenGL", "sim", missing) from None
 
 SCANNET_SIZE = (640, 480)
 SCANNET_FX_FY_CX_CY = (577.87, 577.87, 319.5, 239.5)

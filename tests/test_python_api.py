@@ -14,6 +14,13 @@ import trimesh
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
+def python_script(script: str) -> subprocess.CompletedProcess:
+    """`python -c script` in a fresh process at the repository root; it must exit 0."""
+    done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done
+
+
 def readme_python_example() -> str:
     readme = (REPO_ROOT / "README.md").read_text()
     section = readme[readme.index("## Python API"):]
@@ -47,8 +54,7 @@ def test_import_gives_the_public_names_lazily() -> None:
         "assert load_config().map.voxel_size == Config().map.voxel_size\n"
         "print(sorted(scfusion_ti.__all__))\n"
     )
-    done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
+    done = python_script(script)
     assert "open_sequence" in done.stdout and "__version__" in done.stdout
 
 
@@ -62,6 +68,5 @@ def test_without_the_sim_extra_the_simulator_says_what_to_install() -> None:
         "except UserError as error:\n"
         "    print(error)\n"
     )
-    done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
+    done = python_script(script)
     assert "pyrender" in done.stdout and "[sim]" in done.stdout and done.stdout.count("\n") == 1

@@ -19,10 +19,10 @@ from scfusion_ti.geometry import world_to_map_for_up
 from scfusion_ti.run.folder import RunFolderLock, prepare_run_folder
 from scfusion_ti.run.run_pipeline import RunPipeline, ViewerSettings
 from scfusion_ti.sensor.scannet import ScanNetReader
+from test_python_api import python_script
 from test_run_command import FRAMES, K, write_room_sequence
 
 rerun = pytest.importorskip("rerun", reason="the rerun extra (rerun-sdk) is not installed")
-from scfusion_ti.run import viewer as viewer_module  # noqa: E402 - after the skip
 from scfusion_ti.run.viewer import QUEUE_SIZE, RerunViewer, submap_points  # noqa: E402
 
 RERUN_CLI = Path(sys.executable).parent / "rerun"
@@ -117,9 +117,5 @@ def test_without_rerun_the_viewer_is_a_one_line_error() -> None:
         "except UserError as error:\n"
         "    print(error)\n"
     )
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
-                          cwd=Path(__file__).resolve().parents[1])
-    assert done.returncode == 0, done.stderr[-2000:]
-    last = done.stdout.strip().splitlines()[-1]  # (after Taichi's banner)
+    last = python_script(script).stdout.strip().splitlines()[-1]  # (after Taichi's banner)
     assert "rerun-sdk" in last and "[rerun]" in last
-    assert viewer_module.DECIMATION == 4

@@ -67,9 +67,9 @@ class CompletionScheduler:
     """floor: the floor tracker, made with this config's map.floor_height and the reader's."""
 
     def __init__(self, config: Config, occupancy_map: OccupancyMap, worker: CompletionWorker, timer: StageTimer,
-                 floor: FloorTracker, stats: BackendStats, observer: RunObserver | None = None) -> None:
+                 floor: FloorTracker, stats: BackendStats) -> None:
         self.config = config
-        self.observer = observer
+        self.observer: RunObserver | None = None  # SCFusion.set_observer
         self.map = occupancy_map
         self.worker = worker
         self.timer = timer

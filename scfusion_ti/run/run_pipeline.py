@@ -147,13 +147,10 @@ class RunPipeline:
             loop = run_frames(system, playback, len(self.reader), self.progress, lambda: signals.stop_requested)
             interrupted = self._finish(system, loop.interrupted, signals)
             stopped_by = (signals.name or "SIGINT") if interrupted else None  # SIGINT: a KeyboardInterrupt
-            if viewer is not None:
-                viewer.close()  # what it has queued is logged before the outputs are written
-                viewer = None
             return self._write_outputs(system, loop, started, warm_up_ms, stopped_by, threads, staged)
         finally:
             if viewer is not None:
-                viewer.close()
+                viewer.close()  # logs what it still has queued
             system.close()
 
     def _start_viewer(self, system: SCFusion) -> RerunViewer | None:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scfusion_ti.errors import UserError
+from scfusion_ti.errors import missing_extra
 from scfusion_ti.labels import COLORS, NAMES
 
 log = logging.getLogger("scfusion")
@@ -64,8 +64,7 @@ def import_rerun():
     try:
         import rerun
     except ImportError as missing:
-        raise UserError(f"the viewer needs rerun-sdk ({missing.name} is not installed): "
-                        "pip install -e '.[rerun]' (make does)") from None
+        raise missing_extra("the viewer", "rerun-sdk", "rerun", missing) from None
     return rerun
 
 

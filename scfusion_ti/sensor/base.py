@@ -318,8 +318,7 @@ class SequenceReader(abc.ABC):
 def numbered_files(folder: Path, suffix: str) -> list[tuple[int, Path]]:
     """(number, path) of the files `<number><suffix>` (`12.png`, `00012.png`) in a folder, sorted
     numerically: ScanNet names are not zero-padded, so `10.png` sorts after `2.png`."""
-    found = [(int(path.stem), path) for path in folder.iterdir() if path.suffix == suffix and path.stem.isdigit()]
-    return sorted(found)
+    return matching_files(folder, re.compile(rf"^(\d+){re.escape(suffix)}$"))
 
 
 def matching_files(folder: Path, pattern: re.Pattern[str]) -> list[tuple[int, Path]]:
