@@ -12,7 +12,9 @@ from rich.console import Console
 from rich.table import Table
 
 from runners.options import ConfigFile, Every, SetOverrides, UpAxis
-from runners.run_cmd import BackendFlags, CheckpointOption, CRFSwitch, SimSensor, parse_sim_sensor
+from runners.run_cmd import (BackendFlags, CameraSpeed, CheckpointOption, CRFSwitch, SimSensor, parse_camera_speed,
+                             parse_sim_sensor)
+from sim_sensor.source import sim_seed
 from scfusion_ti.cli_support import reader_options, resolve_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.rate_sweep import parse_size, parse_sweep
@@ -58,10 +60,11 @@ def profile(
         "(2: a steadier, more conservative answer, twice the time)."
     ),
     sensor: Optional[str] = SimSensor,
+    camera_speed: Optional[float] = CameraSpeed,
     sweep: Optional[list[str]] = typer.Option(
         None, "--sweep", help="--find-max-rate over one setting, the others at their defaults: AXIS=V1,V2,... with "
-        "AXIS sensor (sim:), size, voxel, speed (the camera k times faster: every k-th frame at the same rate) or "
-        "threads (the completion worker's torch threads); repeatable, one axis at a time."
+        "AXIS sensor (sim:), size, voxel, speed (the camera k times faster: sim: renders the walk k times faster, a "
+        "recording plays every k-th frame, k whole) or threads (the completion worker's torch threads); repeatable, one axis at a time."
     ),
     plot: Optional[Path] = typer.Option(None, "--plot", help="--sweep: also draw the rates held per setting (PNG)."),
 ) -> None:
@@ -99,7 +102,12 @@ def profile(
             raise UserError("--sweep sensor=... and --sensor: give one of them")
         for name in axis.values:
             parse_sim_sensor(name, source)  # sim: only, known names: before anything runs
-    reader = open_source(source, reader_options(up, every, frames, None, None), **parse_sim_sensor(sensor, source))
+    for axis in (axis for axis in axes if axis.name == "speed"):
+        if camera_speed is not None:
+            raise UserError("--sweep speed=... and --camera-speed: give one of them")
+        _check_speeds(axis.values, source)
+    seen_by = {**parse_sim_sensor(sensor, source), **parse_camera_speed(camera_speed, source)}
+    reader = open_source(source, reader_options(up, every, frames, None, None), **seen_by)
     if reader.first_valid_pose() is None:
         raise UserError(f"{reader.root}: no frame with a usable pose among {len(reader)} selected")
     completer, config, network = load_network(config)
@@ -110,7 +118,8 @@ def profile(
     console.print(f"scfusion profile {source}: {len(reader)} frames per setting at {rate:g} Hz; network {network}; "
                   f"Taichi threads {threads or 'all'}, torch {config.pipeline.torch_threads}")
     if axes:
-        settings = _SweepBase(source, up, every, frames, size is not None, sizes[0], voxels[0], reader, config, completer)
+        settings = _SweepBase(source, up, every, frames, size is not None, sizes[0], voxels[0], seen_by, reader, config,
+                              completer)
         entries = _sweep(console, settings, axes, max_lag_s, verify, repeats)
         _write_outputs(console, entries, json_out, plot)
         return
@@ -203,6 +212,7 @@ class _SweepBase:
     size_given: bool
     size: tuple[int, int]
     voxel: float
+    seen_by: dict  # the sim: recording's options (--sensor, --camera-speed)
     reader: object
     config: object
     completer: object
@@ -219,13 +229,16 @@ def _sweep(console: Console, base: _SweepBase, axes, max_lag_s: float, verify: b
             reader, config, completer, size, voxel = base.reader, base.config, base.completer, base.size, base.voxel
             if axis.name == "sensor":
                 reader = open_source(base.source, reader_options(base.up, base.every, base.frames, None, None),
-                                     **parse_sim_sensor(value, base.source))
+                                     **{**base.seen_by, **parse_sim_sensor(value, base.source)})
                 size = base.size if base.size_given else (reader.image_size() or base.size)
             elif axis.name == "size":
                 size = parse_size(value)
             elif axis.name == "voxel":
                 voxel = float(value)
-            elif axis.name == "speed":
+            elif axis.name == "speed" and sim_seed(base.source) is not None:  # the walk rendered faster
+                reader = open_source(base.source, reader_options(base.up, base.every, base.frames, None, None),
+                                     **{**base.seen_by, **parse_camera_speed(float(value), base.source)})
+            elif axis.name == "speed":  # a recording: every k-th frame, so the camera moves k times as far
                 reader = open_source(base.source, reader_options(base.up, base.every * int(value), base.frames, None, None))
             elif axis.name == "threads":
                 config = replace(base.config, pipeline={"torch_threads": int(value)})
@@ -235,6 +248,15 @@ def _sweep(console: Console, base: _SweepBase, axes, max_lag_s: float, verify: b
             entries.append({"axis": axis.name, "value": value, **entry})
     console.print(_sweep_table(entries))
     return entries
+
+
+def _check_speeds(values: tuple[str, ...], source: str) -> None:
+    """A sim: walk renders at any speed > 0; a recording can only skip frames: whole numbers."""
+    if sim_seed(source) is None:
+        for value in values:
+            if not value.isdigit() or int(value) < 1:
+                raise UserError(f"--sweep speed: '{value}' is not a whole number >= 1 (a recording plays every k-th "
+                                "frame; sim: sources take any factor > 0)")
 
 
 def _sweep_table(entries: list[dict]) -> Table:

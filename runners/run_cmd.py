@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import signal
 from dataclasses import dataclass
 from enum import Enum
@@ -127,11 +128,27 @@ def parse_sim_sensor(name: Optional[str], source: str) -> dict[str, str]:
     return {"sensor": name}
 
 
+def parse_camera_speed(speed: Optional[float], source: str) -> dict[str, float]:
+    """--camera-speed: the sim: recording's camera that many times faster along the same walk, as
+    open_source's scheme options ({} when not given)."""
+    if speed is None:
+        return {}
+    if sim_seed(source) is None:
+        raise UserError("--camera-speed applies to sim: sources only (a recording's speed is its own)")
+    if not (math.isfinite(speed) and speed > 0):
+        raise UserError(f"--camera-speed: expected a factor > 0, e.g. 1.5 (got {speed:g})")
+    return {} if speed == 1.0 else {"speed": float(speed)}
+
+
 SimFrames = typer.Option(
     None, "--sim-frames", help=f"sim:SEED only: trajectory length in frames at 30 Hz (default {SIM_DEFAULT_FRAMES}), "
     "or 'full' for a whole scan of the room; rendered once into the cache."
 )
 SimSensor = typer.Option(None, "--sensor", help="sim:SEED only: the depth sensor " + SENSOR_CHOICES)
+CameraSpeed = typer.Option(
+    None, "--camera-speed", help="sim:SEED only: the camera this many times faster along the same walk, still at "
+    "30 Hz (e.g. 2: twice the distance between frames); rendered once into the cache."
+)
 NoCompletion = typer.Option(False, "--no-completion", help="Mapping only: no semantic completion.")
 CRFSwitch = typer.Option(
     None, "--crf/--no-crf", help="Regularise completed sub-maps with the dense CRF, or not (default: crf.enabled, off: "
@@ -178,6 +195,7 @@ def run(
     ),
     sim_frames: Optional[str] = SimFrames,
     sensor: Optional[str] = SimSensor,
+    camera_speed: Optional[float] = CameraSpeed,
     up: Optional[str] = UpAxis,
     every: int = Every,
     frames: Optional[int] = Frames,
@@ -230,7 +248,7 @@ def run(
     config = resolve_config(point.config if point else config_file, overrides,
                             *_flag_overrides(backend, arch, threads, colour))
     length = parse_sim_frames(sim_frames, source)
-    seen_by = parse_sim_sensor(sensor, source)
+    seen_by = {**parse_sim_sensor(sensor, source), **parse_camera_speed(camera_speed, source)}
     options = reader_options(up, every, frames, intrinsics, trajectory, depth_scale,
                              start_after=point.last_frame if point else None, format_name=format_name,
                              colour=config.output.colour == "rgb")

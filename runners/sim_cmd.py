@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import shutil
 from pathlib import Path
 from typing import Optional
@@ -42,6 +43,9 @@ def sim(
         "v1", "--generator", help="Room generator: v1 (the benchmark's rooms) or v2 (more varied rooms and scans, in families)."
     ),
     sensor: str = typer.Option(DEFAULT_SENSOR, "--sensor", help="The depth sensor " + SENSOR_CHOICES),
+    camera_speed: float = typer.Option(
+        1.0, "--camera-speed", help="The camera this many times faster along the same walk, still at 30 Hz."
+    ),
 ) -> None:
     """Render room SEED along a hand-held trajectory into a ScanNet export, plus gt_voxels.npz,
     gt_mesh.ply, preview.png, label/<i>.png and room.json.
@@ -55,13 +59,15 @@ def sim(
     width, height = check_sensor_option(sensor).resolution(width, height)
     if frames < 1:
         raise UserError(f"--frames must be at least 1 (got {frames})")
+    if not (math.isfinite(camera_speed) and camera_speed > 0):
+        raise UserError(f"--camera-speed: expected a factor > 0, e.g. 1.5 (got {camera_speed:g})")
     if width < 16 or height < 16:
         raise UserError(f"--width and --height must be at least 16 (got {width}x{height})")
     _prepare(out, overwrite)
     from sim_sensor.record import record  # pyrender loads only for this command
 
     summary = record(seed, out, frames=frames, noise=noise, width=width, height=height, generator=generator,
-                     sensor=sensor)
+                     sensor=sensor, speed=camera_speed)
     typer.echo(f"rendered and wrote {summary.frames} frames in {summary.render_seconds:.1f} s ({summary.fps:.1f} frames/s)")
     typer.echo(f"wrote {out} (look at {out / 'preview.png'})")
 

@@ -7,6 +7,7 @@ place only when complete, so an interrupted render never leaves a half recording
 from __future__ import annotations
 
 import logging
+import math
 import os
 import shutil
 import tempfile
@@ -35,6 +36,7 @@ def recording_key(
     every: int = 1,
     generator: str = "v1",
     sensor: str = DEFAULT_SENSOR,
+    speed: float = 1.0,
 ) -> str:
     """The cache folder's name; v1 rooms seen by the default sensor keep the names they had before
     v2 rooms and sensors existed, so that caches stay valid."""
@@ -42,7 +44,8 @@ def recording_key(
     skip = "" if every == 1 else f"_every{every}"
     rooms = "" if generator == "v1" else f"_{generator}rooms"
     seen_by = "" if sensor == DEFAULT_SENSOR else f"_{sensor}"
-    return (f"v{SIMULATOR_VERSION}{rooms}{seen_by}_room{seed}_{length}{skip}_{'noisy' if noise else 'clean'}"
+    faster = "" if speed == 1.0 else f"_speed{speed:g}x"
+    return (f"v{SIMULATOR_VERSION}{rooms}{seen_by}_room{seed}_{length}{skip}{faster}_{'noisy' if noise else 'clean'}"
             f"_{width}x{height}")
 
 
@@ -55,6 +58,7 @@ def recording_for(
     every: int = 1,
     generator: str = "v1",
     sensor: str = DEFAULT_SENSOR,
+    speed: float = 1.0,
 ) -> Path:
     """The folder of room `seed`'s recording (a ScanNet export with ground truth), rendered on first use.
 
@@ -63,6 +67,7 @@ def recording_for(
     every: render only one frame in `every` (the skip-frame protocol renders 1 in 200, not all).
     generator: the room generator, v1 (the benchmark's rooms) or v2.
     sensor: the depth sensor model (sim_sensor.sensors.SENSORS; kinect_v1 by default).
+    speed: the camera that many times faster along the same walk (still 30 Hz; > 0).
     """
     if generator not in GENERATORS:
         raise UserError(f"sim:{seed}: unknown room generator {generator!r} (choose from {', '.join(GENERATORS)})")
@@ -72,12 +77,14 @@ def recording_for(
         raise UserError(f"sim:{seed}: {error}") from None
     if every < 1:
         raise UserError(f"sim:{seed}: --every must be at least 1 (got {every})")
+    if not (math.isfinite(speed) and speed > 0):
+        raise UserError(f"sim:{seed}: the camera speed must be a factor > 0 (got {speed:g})")
     if seed < 0:
         raise UserError(f"sim:{seed}: the room seed must be >= 0")
     if frames is not None and frames < 1:
         raise UserError(f"sim:{seed}: a recording needs at least one frame (got {frames})")
     root = cache_root()
-    final = root / recording_key(seed, frames, noise, width, height, every, generator, sensor)
+    final = root / recording_key(seed, frames, noise, width, height, every, generator, sensor, speed)
     if _complete(final):
         return final
     try:
@@ -88,7 +95,7 @@ def recording_for(
     staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=root))
     try:
         record(seed, staging, frames=frames, noise=noise, width=width, height=height, every=every, generator=generator,
-               sensor=sensor)
+               sensor=sensor, speed=speed)
         _move_into_place(staging, final)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

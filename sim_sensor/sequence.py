@@ -86,14 +86,16 @@ def simulated_sequence(
     camera: DepthCamera | None = None,
     generator: str = "v1",
     sensor: str = DEFAULT_SENSOR,
+    speed: float = 1.0,
 ) -> SimulatedSequence:
     """Room `seed` of `generator`, a trajectory of `trajectory_frames` (None: a full scan, two
     rounds of the room), seen by `sensor` (sim_sensor.sensors) at width x height (each not given:
     the sensor's default) with its intrinsics, or by `camera` (reused across rooms); the sensor's
-    noise if asked; renders nothing yet."""
+    noise if asked; the camera `speed` times faster along the same walk (trajectory.sped_up);
+    renders nothing yet."""
     model = sensor_model(sensor)
     width, height = model.resolution(width, height)
     scene = build_scene(seed, generator)
-    trajectory = plan_trajectory(scene, trajectory_frames)
+    trajectory = plan_trajectory(scene, trajectory_frames, speed)
     camera = camera or DepthCamera(model.intrinsics(width, height), width, height)
     return SimulatedSequence(scene, trajectory, camera, every=every, noise=model if noise else None)

@@ -32,11 +32,12 @@ def sim_seed(source: str | Path) -> int | None:
 
 
 def open_sim(source: str, options: ReaderOptions, *, frames: int | None = SIM_DEFAULT_FRAMES,
-             noise: bool = True, sensor: str = DEFAULT_SENSOR) -> SequenceReader:
+             noise: bool = True, sensor: str = DEFAULT_SENSOR, speed: float = 1.0) -> SequenceReader:
     """The reader of `sim:SEED`. frames, noise: the trajectory length (None: a full scan) and the
     depth noise of the recording (not --frames, which selects from it); sensor: the depth sensor
-    model (sim_sensor.sensors.SENSORS) at its default resolution. Only the frames that
-    options.every selects are rendered."""
+    model (sim_sensor.sensors.SENSORS) at its default resolution; speed: the camera that many times
+    faster along the same walk (trajectory.sped_up). Only the frames that options.every selects are
+    rendered."""
     seed = sim_seed(source)
     assert seed is not None, "open_sim is called for sim: sources only"
     try:
@@ -45,9 +46,10 @@ def open_sim(source: str, options: ReaderOptions, *, frames: int | None = SIM_DE
         raise UserError(f"{source}: {error}") from None
     from sim_sensor.cache import recording_for  # the renderer (pyrender) loads only when asked for
 
-    # The default sensor's recording is asked for exactly as before sensors existed.
+    # The default sensor's recording is asked for exactly as before sensors and speeds existed.
     seen_by = {} if sensor == DEFAULT_SENSOR else {"sensor": sensor}
-    folder = recording_for(seed, frames, noise, every=options.every, **seen_by)
+    faster = {} if speed == 1.0 else {"speed": speed}
+    folder = recording_for(seed, frames, noise, every=options.every, **seen_by, **faster)
     return ScanNetReader(Path(folder), dataclasses.replace(options, every=1))
 
 

@@ -100,6 +100,7 @@ def test_verify_runs_twice_at_the_rate_and_twice_20_percent_above() -> None:
     ("sensor=kinect_v1,realsense_d435", "sensor", ("kinect_v1", "realsense_d435")),
     ("voxel=0.05, 0.08", "voxel", ("0.05", "0.08")),
     ("speed=1,2,3", "speed", ("1", "2", "3")),
+    ("speed=1.5", "speed", ("1.5",)),
     ("size=320x240", "size", ("320x240",)),
 ])
 def test_a_sweep_names_its_axis_and_values(text: str, axis: str, values: tuple[str, ...]) -> None:
@@ -111,7 +112,7 @@ def test_a_sweep_names_its_axis_and_values(text: str, axis: str, values: tuple[s
 
 @pytest.mark.parametrize("text, says", [
     ("colour=rgb", "AXIS one of"), ("voxel", "AXIS one of"), ("voxel=", "no values"), ("voxel=-0.1", "> 0"),
-    ("speed=0", "whole number"), ("threads=two", "whole number"), ("size=320", "WIDTHxHEIGHT"),
+    ("speed=0", "speed factor > 0"), ("speed=fast", "speed factor"), ("threads=two", "whole number"), ("size=320", "WIDTHxHEIGHT"),
 ])
 def test_a_bad_sweep_is_a_one_line_error(text: str, says: str) -> None:
     from scfusion_ti.errors import UserError

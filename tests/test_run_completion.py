@@ -156,36 +156,26 @@ def test_profile_reports_each_setting(room_sequence: Path) -> None:
 
 
 @pytest.mark.slow
-def test_profile_finds_the_highest_rate_and_writes_its_runs(room_sequence: Path, tmp_path: Path) -> None:
-    out = tmp_path / "max_rate.json"
-    done = scfusion_process("profile", str(room_sequence), "--find-max-rate", "--frames", "6", "--size", "160x120",
-                            "--json", str(out))
-    assert done.returncode == 0, done.stderr
-    assert "front-end (no frame dropped, p95 within the frame budget)" in done.stdout
-    (setting,) = json.loads(out.read_text())
-    runs = {run["rate_hz"]: run for run in setting["runs"]}
-    held = setting["front_end_max_hz"]
-    if held is not None:  # the rate it reports held in its own run; the failing one above did not
-        assert runs[held]["holds_rate"]
-    if setting["front_end_failed_hz"] is not None:
-        assert not runs[setting["front_end_failed_hz"]]["holds_rate"]
-    for run in runs.values():  # each run names its heaviest stage, as the load list's first
-        assert run["limited_by"] == run["stage_loads"][0]["stage"]
-        assert {load["stage"] for load in run["stage_loads"]} == {"front-end", "input queue", "completion", "reader"}
-
-
-@pytest.mark.slow
-def test_profile_sweeps_a_setting_into_a_table_json_and_plot(room_sequence: Path, tmp_path: Path) -> None:
+def test_profile_finds_the_highest_rate_per_swept_setting_with_its_runs_table_and_plot(
+    room_sequence: Path, tmp_path: Path
+) -> None:
+    # One search (a sweep of one value) serves both the max-rate report and the sweep's outputs: each
+    # search is a dozen live runs in a fresh process, the slowest kind of test here.
     out, plot = tmp_path / "sweep.json", tmp_path / "sweep.png"
     done = scfusion_process("profile", str(room_sequence), "--find-max-rate", "--frames", "6", "--size", "160x120",
                             "--sweep", "speed=2", "--json", str(out), "--plot", str(plot))
     assert done.returncode == 0, done.stderr
+    assert "front-end (no frame dropped, p95 within the frame budget)" in done.stdout
     assert "Highest sustained rate per setting" in done.stdout
-    entries = json.loads(out.read_text())
-    assert [(entry["axis"], entry["value"]) for entry in entries] == [("speed", "2")]  # one search: a slow test
-    for entry in entries:
-        assert (entry["width"], entry["height"]) == (160, 120)
-        held = entry["front_end_max_hz"]
-        if held is not None:
-            assert {run["rate_hz"]: run for run in entry["runs"]}[held]["holds_rate"]
+    (entry,) = json.loads(out.read_text())
+    assert (entry["axis"], entry["value"], entry["width"], entry["height"]) == ("speed", "2", 160, 120)
+    runs = {run["rate_hz"]: run for run in entry["runs"]}
+    held = entry["front_end_max_hz"]
+    if held is not None:  # the rate it reports held in its own run; the failing one above did not
+        assert runs[held]["holds_rate"]
+    if entry["front_end_failed_hz"] is not None:
+        assert not runs[entry["front_end_failed_hz"]]["holds_rate"]
+    for run in runs.values():  # each run names its heaviest stage, as the load list's first
+        assert run["limited_by"] == run["stage_loads"][0]["stage"]
+        assert {load["stage"] for load in run["stage_loads"]} == {"front-end", "input queue", "completion", "reader"}
     assert plot.stat().st_size > 1000

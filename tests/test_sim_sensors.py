@@ -215,7 +215,8 @@ def test_cache_keys_name_only_non_default_sensors(tmp_path: Path, monkeypatch: p
     assert recorded == []
     d435 = cache.recording_for(5, 20, sensor="realsense_d435")  # at its default resolution
     assert d435.name == "v1_realsense_d435_room5_20f_noisy_848x480"
-    assert recorded == [dict(frames=20, noise=True, width=848, height=480, every=1, generator="v1", sensor="realsense_d435")]
+    assert recorded == [dict(frames=20, noise=True, width=848, height=480, every=1, generator="v1", sensor="realsense_d435",
+                             speed=1.0)]
 
 
 def test_a_d435_sim_source_renders_at_its_resolution_with_its_intrinsics(tmp_path: Path, monkeypatch) -> None:

@@ -2,12 +2,13 @@
 setting varies while the others stay at their defaults, as a table and a plot (rate held vs setting).
 
 Axes: sensor (sim: sources; the simulator's sensor models, at each one's own resolution unless --size
-is given), size (WIDTHxHEIGHT), voxel (metres), speed (the camera k times faster: every k-th frame of
-the recording played at the same rate, so the camera moves k times as far between frames), threads
-(the completion worker's torch threads)."""
+is given), size (WIDTHxHEIGHT), voxel (metres), speed (the camera k times faster: a sim: source renders
+the same walk k times faster at 30 Hz, any k > 0; a recording plays every k-th frame at the same rate,
+k whole), threads (the completion worker's torch threads)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,14 +38,15 @@ def parse_sweep(text: str) -> SweepAxis:
 
 
 def _check_value(name: str, value: str) -> None:
-    if name == "voxel":
+    if name in ("voxel", "speed"):
         try:
-            ok = float(value) > 0
+            ok = math.isfinite(float(value)) and float(value) > 0
         except ValueError:
             ok = False
         if not ok:
-            raise UserError(f"--sweep voxel: '{value}' is not a voxel size > 0 (metres)")
-    elif name in ("speed", "threads"):
+            what = "a voxel size > 0 (metres)" if name == "voxel" else "a speed factor > 0"
+            raise UserError(f"--sweep {name}: '{value}' is not {what}")
+    elif name == "threads":
         if not value.isdigit() or int(value) < 1:
             raise UserError(f"--sweep {name}: '{value}' is not a whole number >= 1")
     elif name == "size":
