@@ -67,6 +67,11 @@ def profile(
         "recording plays every k-th frame, k whole) or threads (the completion worker's torch threads); repeatable, one axis at a time."
     ),
     plot: Optional[Path] = typer.Option(None, "--plot", help="--sweep: also draw the rates held per setting (PNG)."),
+    decode_live: bool = typer.Option(
+        False, "--decode-live", help="Decode the recording during each run, in the playback thread, as `scfusion run "
+        "--rate` does (default: decoded once before the runs, as a live sensor hands over images: the timings are "
+        "then the system's, not the PNG decoder's)."
+    ),
 ) -> None:
     """Short live runs with completion on at the sensor rate, one per input size and voxel size:
     whether the front-end holds the rate (no frame dropped, p95 within 1000 / rate ms), the front-end
@@ -116,20 +121,21 @@ def profile(
     # Twelve columns: at least 130 characters wide, never squeezed into ellipses.
     console = Console(highlight=False, soft_wrap=True, width=max(Console().width, 130))
     console.print(f"scfusion profile {source}: {len(reader)} frames per setting at {rate:g} Hz; network {network}; "
-                  f"Taichi threads {threads or 'all'}, torch {config.pipeline.torch_threads}")
+                  f"Taichi threads {threads or 'all'}, torch {config.pipeline.torch_threads}; frames "
+                  + ("decoded during each run" if decode_live else "decoded before the runs"))
     if axes:
         settings = _SweepBase(source, up, every, frames, size is not None, sizes[0], voxels[0], seen_by, reader, config,
-                              completer)
+                              completer, not decode_live)
         entries = _sweep(console, settings, axes, max_lag_s, verify, repeats)
         _write_outputs(console, entries, json_out, plot)
         return
     if find_max_rate:
         _write_outputs(console, _find_max_rates(console, reader, config, completer, sizes, voxels, max_lag_s, verify,
-                                                repeats), json_out, None)
+                                                repeats, not decode_live), json_out, None)
         return
     table = _table(rate)
     rows = []
-    for row in profile_rows(reader, config, completer, sizes, voxels, rate):
+    for row in profile_rows(reader, config, completer, sizes, voxels, rate, decode_ahead=not decode_live):
         rows.append(row)
         _add_row(table, row, max_lag_s)
         limit = limiting_stage(row, max_lag_s)
@@ -141,18 +147,19 @@ def profile(
 
 
 def _find_max_rates(console: Console, reader, config, completer, sizes: list[tuple[int, int]], voxels: list[float],
-                    max_lag_s: float, verify: bool, repeats: int = 1) -> list[dict]:
+                    max_lag_s: float, verify: bool, repeats: int = 1, decode_ahead: bool = True) -> list[dict]:
     from scfusion_ti.run.max_rate import find_max_rate
-    from scfusion_ti.run.profile import profile_setting
+    from scfusion_ti.run.profile import decoded_frames, profile_setting
 
     document = []
     for width, height in sizes:
+        frames = decoded_frames(reader, width, height) if decode_ahead else None  # once for every trial
         for voxel_size in voxels:
             setting = f"{width}x{height}, voxel {voxel_size:g} m"
             trials: dict[float, list] = {}  # `repeats` live runs per rate, shared by both searches
 
             def run_once(rate: float):
-                row = profile_setting(reader, config, completer, width, height, voxel_size, rate)
+                row = profile_setting(reader, config, completer, width, height, voxel_size, rate, frames)
                 console.print(f"  {setting} at {rate:.1f} Hz: {row.dropped}/{row.received} dropped, front-end "
                               f"p95 {row.front_end_p95_ms:.1f} ms, {row.submaps} sub-maps, lag {row.lag_s:.1f} s")
                 return row
@@ -165,7 +172,8 @@ def _find_max_rates(console: Console, reader, config, completer, sizes: list[tup
             # A trial holds only if every one of its runs holds: with repeats > 1 the answer is conservative.
             front_end = find_max_rate(lambda rate: all(row.holds_rate for row in trial(rate)))
             completion = find_max_rate(lambda rate: all(row.completion_keeps_up(max_lag_s) for row in trial(rate)))
-            entry = {"width": width, "height": height, "voxel_size": voxel_size, "max_lag_s": max_lag_s}
+            entry = {"width": width, "height": height, "voxel_size": voxel_size, "max_lag_s": max_lag_s,
+                     "decoded_ahead": decode_ahead}
             for name, criterion, search, holds in (
                 ("front_end", "front-end (no frame dropped, p95 within the frame budget)", front_end,
                  lambda row: row.holds_rate),
@@ -216,6 +224,7 @@ class _SweepBase:
     reader: object
     config: object
     completer: object
+    decode_ahead: bool
 
 
 def _sweep(console: Console, base: _SweepBase, axes, max_lag_s: float, verify: bool, repeats: int) -> list[dict]:
@@ -244,7 +253,8 @@ def _sweep(console: Console, base: _SweepBase, axes, max_lag_s: float, verify: b
                 config = replace(base.config, pipeline={"torch_threads": int(value)})
                 completer, config, _ = load_network(config)
             console.print(f"sweep {axis.name}={value}: {size[0]}x{size[1]}, voxel {voxel:g} m")
-            (entry,) = _find_max_rates(console, reader, config, completer, [size], [voxel], max_lag_s, verify, repeats)
+            (entry,) = _find_max_rates(console, reader, config, completer, [size], [voxel], max_lag_s, verify, repeats,
+                                       base.decode_ahead)
             entries.append({"axis": axis.name, "value": value, **entry})
     console.print(_sweep_table(entries))
     return entries

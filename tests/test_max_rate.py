@@ -134,3 +134,28 @@ def test_the_sweep_plot_is_a_png_with_a_panel_per_axis(tmp_path) -> None:
     write_sweep_plot(path, entries)
     image = matplotlib.image.imread(path)
     assert image.shape[1] > image.shape[0] > 100  # two panels side by side
+
+
+def test_frames_decoded_ahead_are_the_readers_frames_resized_once() -> None:
+    import numpy as np
+
+    from scfusion_ti.run.profile import decoded_frames
+    from scfusion_ti.sensor.frame import Frame
+
+    class CountingReader:
+        reads = 0
+
+        def __iter__(self):
+            for index in range(3):
+                CountingReader.reads += 1
+                depth = np.full((8, 12), 1.0 + index, dtype=np.float32)
+                depth[:2] = 0.0  # holes stay holes under nearest-neighbour resizing
+                yield Frame(index=index, timestamp=index / 30.0, depth=depth,
+                            intrinsics=np.array([[10.0, 0, 6], [0, 10.0, 4], [0, 0, 1]]), pose=np.eye(4))
+
+    frames = decoded_frames(CountingReader(), 6, 4)
+    assert CountingReader.reads == 3 and [frame.index for frame in frames] == [0, 1, 2]
+    for index, frame in enumerate(frames):
+        assert frame.depth.shape == (4, 6)
+        assert np.all(frame.depth[0] == 0.0) and np.all(frame.depth[1:] == 1.0 + index)
+        np.testing.assert_allclose(frame.intrinsics[0, 0], 5.0)  # the intrinsics follow the size

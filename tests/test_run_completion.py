@@ -152,7 +152,7 @@ def test_profile_reports_each_setting(room_sequence: Path) -> None:
     for setting in ("320x240", "640x480"):
         assert done.stdout.count(setting) >= 1, done.stdout
     assert done.stdout.count("0.05") >= 2 and done.stdout.count("0.08") >= 2
-    assert "holds" in done.stdout.lower()
+    assert "holds" in done.stdout.lower() and "decoded before the runs" in done.stdout
 
 
 @pytest.mark.slow

@@ -5,7 +5,7 @@ what completion throughput and lag they leave. Nothing is written."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Iterable, Iterator
+from typing import TYPE_CHECKING, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -139,10 +139,20 @@ def resized(frames: Iterable[Frame], width: int, height: int) -> Iterator[Frame]
         yield resize_frame(frame, width, height)
 
 
+def decoded_frames(reader: SequenceReader, width: int, height: int) -> list[Frame]:
+    """The reader's frames decoded and resized once, before any live run: played from memory, as a
+    live sensor's driver hands over images already decoded. Replayed from a recording instead, the
+    playback thread decodes each PNG while the front-end runs, and since a Taichi kernel holds the
+    GIL for as long as it runs, that thread then falls behind the rate long before the front-end
+    does (docs/RESULTS.md, "The highest sustainable rate")."""
+    return list(resized(reader, width, height))
+
+
 def profile_setting(reader: SequenceReader, config: Config, completer: Completes, width: int, height: int,
-                    voxel_size: float, rate_hz: float) -> ProfileRow:
+                    voxel_size: float, rate_hz: float, frames: Sequence[Frame] | None = None) -> ProfileRow:
     """One live run of `reader` at width x height and voxel_size; what was still queued at the end
-    is abandoned (only throughput while the sensor streams counts)."""
+    is abandoned (only throughput while the sensor streams counts). frames: the reader's frames
+    already decoded at that size (decoded_frames), played instead of reading the recording live."""
     config = replace(config, map={"voxel_size": voxel_size})
     first_pose = reader.first_valid_pose()
     system = SCFusion.around_first_camera(config, reader.world_to_map, first_pose, reader.floor_height, completer)
@@ -152,8 +162,8 @@ def profile_setting(reader: SequenceReader, config: Config, completer: Completes
             intrinsics = scaled_intrinsics(reader.intrinsics, width / size[0], height / size[1])
             system.warm_up(width, height, intrinsics, first_pose)
         # Unperturbed unless the config's stream section is on (then received excludes upstream drops).
-        playback, _ = stream_playback(resized(reader, width, height), rate_hz, config.pipeline.input_queue_size,
-                                      config.stream)
+        played = resized(reader, width, height) if frames is None else iter(frames)
+        playback, _ = stream_playback(played, rate_hz, config.pipeline.input_queue_size, config.stream)
         loop = run_frames(system, playback, len(reader), progress=False)
         system.finish(complete_queued=False)
         per_frame = summarize_ms(system.front_end_ms)
@@ -177,7 +187,9 @@ def _backlog_thirds(queue_length: list[int]) -> tuple[float, float]:
 
 
 def profile_rows(reader: SequenceReader, config: Config, completer: Completes, sizes: list[tuple[int, int]],
-                 voxel_sizes: list[float], rate_hz: float) -> Iterator[ProfileRow]:
+                 voxel_sizes: list[float], rate_hz: float, decode_ahead: bool = True) -> Iterator[ProfileRow]:
     for width, height in sizes:
+        frames = decoded_frames(reader, width, height) if decode_ahead else None
         for voxel_size in voxel_sizes:
-            yield profile_setting(reader, config, completer, width, height, float(np.float64(voxel_size)), rate_hz)
+            yield profile_setting(reader, config, completer, width, height, float(np.float64(voxel_size)), rate_hz,
+                                  frames)
