@@ -15,7 +15,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade "pip>=23.2"
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[dev,sim,rerun,engines]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[dev,sim,rerun,engines,ray]"
 	touch $(STAMP)
 
 # sim:0 at the sensor rate with completion on (the first time also renders the room, ~1 min).

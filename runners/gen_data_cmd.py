@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Optional
 
 import typer
 
-from runners.options import ConfigFile, SetOverrides
+from runners.options import ConfigFile, ExecutorKind, RayAddress, SetOverrides
 from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
 
@@ -28,7 +28,10 @@ DEFAULT_HELDOUT_FAMILY = "compact"
 def gen_data(
     rooms: int = typer.Option(..., "--rooms", help="Number of procedural rooms (seeds FIRST .. FIRST + N - 1)."),
     out: Path = typer.Option(..., "--out", help="Folder for manifest.json, shard_NNNNN.npz and gen_stats.json."),
-    workers: int = typer.Option(1, "--workers", help="Worker processes (one Taichi thread and one renderer each)."),
+    workers: int = typer.Option(
+        1, "--workers", help="Worker processes (one Taichi thread and one renderer each); with --executor ray and "
+        "no --ray-address, the CPUs of the Ray instance started here."
+    ),
     first_seed: int = typer.Option(
         RESERVED_SEEDS, "--first-seed",
         help=f"First room seed. The default {RESERVED_SEEDS} keeps seeds 0..{RESERVED_SEEDS - 1} (the sim:0 demo "
@@ -51,18 +54,26 @@ def gen_data(
     test_fraction: float = typer.Option(0.1, "--test-fraction", help="Share of rooms in the test split (by seed)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace data already in --out."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bar over rooms."),
+    executor_kind: str = ExecutorKind,
+    ray_address: Optional[str] = RayAddress,
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
 ) -> None:
     """Render procedural rooms (one frame in --every of a full scan, Kinect noise), fuse them with
     the real front-end, and keep sub-maps (network input and voxelized ground truth on the same
     grid) with at most 95% empty voxels and at least 2 non-empty labels; train / val / test by
-    room seed. Same seeds, same data, whatever --workers.
+    room seed. Same seeds, same data, whatever --workers or --executor. An interrupted generation
+    resumes: the same command again keeps the rooms it finished (the data folder's room_cache/).
 
     Example: scfusion gen-data --rooms 240 --out data/submaps_v1 --workers 2
+
+    On a Ray cluster: scfusion gen-data --rooms 240 --out data/submaps_v1 --executor ray --ray-address HEAD:6379
     """
+    from scfusion_ti.executors import make_executor
+
     _check_arguments(rooms, workers, first_seed, every, frames, submaps_per_room, val_fraction, test_fraction)
     heldout = _heldout_family(generator, heldout_family)
+    executor = make_executor(executor_kind, workers, ray_address)
     config = resolve_config(config_file, overrides)
     _prepare(out, overwrite)
     from scfusion_ti.datagen import RoomSettings, generate_dataset
@@ -73,7 +84,7 @@ def gen_data(
                             generator=generator)
     seeds = list(range(first_seed, first_seed + rooms))
     summary = generate_dataset(out, seeds, config, settings, workers, val_fraction, test_fraction, command,
-                               progress=progress, heldout_family=heldout)
+                               progress=progress, heldout_family=heldout, executor=executor)
     _report(summary)
 
 
@@ -117,15 +128,25 @@ def _check_arguments(rooms: int, workers: int, first_seed: int, every: int, fram
 
 
 def _prepare(out: Path, overwrite: bool) -> None:
-    from scfusion_ti.datagen import existing_data
+    """Make --out ready: refuse finished data without --overwrite, keep an interrupted generation's rooms."""
+    import shutil
+
+    from scfusion_ti.datagen import existing_data, resumable_rooms
 
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder")
     existing = existing_data(out)
+    resumable = resumable_rooms(out)
     if existing and not overwrite:
-        raise UserError(f"{out}: already holds data ({existing[0].name}); pass --overwrite to replace it")
+        if resumable is None:
+            raise UserError(f"{out}: already holds data ({existing[0].name}); pass --overwrite to replace it")
+        typer.echo(f"{out}: resuming an unfinished generation ({resumable} finished rooms kept)", err=True)
+        return
     for path in existing:
-        path.unlink()
+        if path.is_dir():  # the room cache
+            shutil.rmtree(path)
+        else:
+            path.unlink()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as error:
@@ -136,8 +157,9 @@ def _command_line(rooms: int, first_seed: int, every: int, frames: Optional[int]
                   val_fraction: float, test_fraction: float, config_file: Optional[Path],
                   overrides: Optional[list[str]], generator: str, heldout_family: Optional[str]) -> str:
     """The command with every option that shapes the data spelled out, so that it reproduces the data
-    even if defaults change. --out and --workers are left out: the manifest's hash is the data's
-    identity, and neither where it was written nor how many workers wrote it changes a byte."""
+    even if defaults change. --out, --workers, --executor and --ray-address are left out: the
+    manifest's hash is the data's identity, and neither where it was written nor what wrote it
+    changes a byte."""
     words = ["scfusion", "gen-data", "--rooms", rooms, "--first-seed", first_seed,
              "--every", every, "--submaps-per-room", submaps_per_room, "--val-fraction", val_fraction,
              "--test-fraction", test_fraction, "--generator", generator]

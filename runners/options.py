@@ -10,6 +10,16 @@ SetOverrides = typer.Option(
     None, "--set", help="Override one value, e.g. --set submap.tau_t=60 (repeatable)."
 )
 
+# --- where independent tasks run (gen-data's rooms, benchmark's runs; scfusion_ti.executors) -----
+ExecutorKind = typer.Option(
+    "local", "--executor", help="local (processes on this machine) or ray (one Ray task per room or run; "
+    "needs the ray extra). The outputs are the same either way."
+)
+RayAddress = typer.Option(
+    None, "--ray-address", help="With --executor ray: join this running cluster (HEAD:6379, as `ray start --head` "
+    "prints, or auto for one started on this machine); default: start a Ray instance here with --workers CPUs."
+)
+
 # --- reading a recorded sequence (inspect, run) -----------------------------------------------
 UpAxis = typer.Option(
     None,

@@ -6,7 +6,9 @@ command-line code (the typer entry points of the command line parse, call in her
 - frontend: our input processing + mapping against Open3D's TSDF integration (`scfusion bench frontend`);
 - completion: the completion network's forward time per width (`scfusion bench completion`);
 - drift: mapping accuracy under pose drift against a room's ground truth (`scfusion bench drift`);
-- scene: the paper's table 2 on held-out simulated rooms (`scfusion benchmark`).
+- scene: the paper's table 2 on held-out simulated rooms (`scfusion benchmark`);
+- baseline: a benchmark's record as a baseline file and the regression gate against one
+  (`scfusion benchmark --save-baseline / --baseline`).
 
 Torch, Taichi and Open3D are imported inside the functions that need them: the CLI imports these
 modules at start-up for their defaults.

@@ -2,6 +2,8 @@
 on a room, scfusion_ti.evaluation.benchmark) runs as its own `scfusion run` process, resumably
 (finished runs are kept) and in parallel, is scored against the room's ground truth, and the
 protocol's table is written beside the runs and, if asked, into a Markdown file's marked section.
+Jobs run in threads here or as Ray tasks (scfusion_ti.executors); a Ray task runs its job in a
+temporary folder of its own worker and sends the run folder back, which this process writes.
 
 The command that starts a run is the caller's `launcher` (the CLI, in a fresh interpreter): this
 package sits below the command line and does not name it.
@@ -15,12 +17,16 @@ import platform
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
-from concurrent.futures import ThreadPoolExecutor
+from contextlib import closing
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional, Sequence
 
 from scfusion_ti.errors import UserError
+from scfusion_ti.executors import Executor, map_unordered
 
 # The evaluation modules import the map (Taichi): loaded when the benchmark runs, not when the CLI starts.
 if TYPE_CHECKING:
@@ -64,33 +70,92 @@ def render_recordings(protocol: Protocol, seeds: list[int]) -> None:
         recording_for(seed, protocol.trajectory_frames, True, every=protocol.every)
 
 
+@dataclass(frozen=True)
+class RunOutcome:
+    """How a job ended; files: its run folder (relative path to bytes) when it ran elsewhere and
+    this process is to write it, None when it ran in its own folder."""
+
+    ok: bool
+    files: Optional[dict[str, bytes]] = None
+
+
 def run_jobs(jobs: list[Job], out: Path, workers: int, checkpoint: Optional[Path], overrides: tuple[str, ...],
-             launcher: Sequence[str]) -> list[Path]:
-    """Every job without scores yet, `workers` at a time, with a progress bar on stderr; returns the
-    folders of the runs that failed."""
+             launcher: Sequence[str], executor: Optional[Executor] = None) -> list[Path]:
+    """Every job without scores yet, `workers` at a time in threads (or one Ray task each on a ray
+    `executor`), with a progress bar on stderr; returns the folders of the runs that failed, in job
+    order. Live jobs run one at a time on either executor: parallel runs would take each other's CPU."""
     from tqdm import tqdm
 
     from scfusion_ti.evaluation.benchmark import CONFUSIONS_FILE
 
     pending = [job for job in jobs if not (job.folder(out) / CONFUSIONS_FILE).is_file()]
-    failed: list[Path] = []
-    with ThreadPoolExecutor(max_workers=workers) as pool, tqdm(
-        total=len(jobs), initial=len(jobs) - len(pending), desc="benchmark runs", unit="run", file=sys.stderr
-    ) as bar:
-        for folder, ok in pool.map(lambda job: _run_one(job, out, checkpoint, overrides, launcher), pending):
-            if not ok:
-                failed.append(folder)
+    one_at_a_time = 1 if any(not job.protocol.sync for job in pending) else None
+    if executor is not None and executor.kind == "ray":
+        task = partial(_run_shipped, checkpoint=_checkpoint_file(checkpoint), overrides=overrides,
+                       launcher=tuple(launcher), driver_python=sys.executable)
+        results = map_unordered(task, pending, executor, max_in_flight=one_at_a_time)
+    else:
+        task = partial(_run_here, out=out, checkpoint=checkpoint, overrides=overrides, launcher=tuple(launcher))
+        results = map_unordered(task, pending, Executor("local", workers), threads=True, max_in_flight=one_at_a_time)
+    failed: list[int] = []
+    with closing(results), tqdm(total=len(jobs), initial=len(jobs) - len(pending), desc="benchmark runs", unit="run",
+                                file=sys.stderr) as bar:
+        for index, outcome in results:
+            if outcome.files is not None:
+                write_run_folder(pending[index].folder(out), outcome.files)
+            if not outcome.ok:
+                failed.append(index)
             bar.update()
-    return failed
+    return [pending[index].folder(out) for index in sorted(failed)]
 
 
-def _run_one(job: Job, out: Path, checkpoint: Optional[Path], overrides: tuple[str, ...],
-             launcher: Sequence[str]) -> tuple[Path, bool]:
-    """One `scfusion run` in its own process (Taichi and torch state never shared), then its scores."""
+def _run_here(job: Job, out: Path, checkpoint: Optional[Path], overrides: tuple[str, ...],
+              launcher: Sequence[str]) -> RunOutcome:
+    """A job in its own folder under `out`."""
+    return RunOutcome(_run_in(job, job.folder(out), checkpoint, overrides, launcher))
+
+
+def _run_shipped(job: Job, checkpoint: Optional[tuple[str, bytes]], overrides: tuple[str, ...],
+                 launcher: Sequence[str], driver_python: str) -> RunOutcome:
+    """A Ray worker's side of a job: run it in a temporary folder (the worker shares no filesystem
+    with the driver: the checkpoint comes as bytes) and send every file of the run folder back."""
+    with tempfile.TemporaryDirectory(prefix="scfusion-benchmark-") as scratch:
+        weights = None
+        if checkpoint is not None:
+            weights = Path(scratch) / checkpoint[0]
+            weights.write_bytes(checkpoint[1])
+        # The driver's interpreter path means this machine's own (the same install, another path maybe).
+        here = [sys.executable if word == driver_python else word for word in launcher]
+        folder = Path(scratch) / "run"
+        ok = _run_in(job, folder, weights, overrides, here)
+        files = {path.relative_to(folder).as_posix(): path.read_bytes()
+                 for path in sorted(folder.rglob("*")) if path.is_file()}
+    return RunOutcome(ok, files)
+
+
+def _checkpoint_file(checkpoint: Optional[Path]) -> Optional[tuple[str, bytes]]:
+    return None if checkpoint is None else (checkpoint.name, checkpoint.read_bytes())
+
+
+def write_run_folder(folder: Path, files: dict[str, bytes]) -> None:
+    """Write a run folder sent back by a worker; the scores last, since they mark a finished run
+    (an interrupted write is run again on resume)."""
+    from scfusion_ti.evaluation.benchmark import CONFUSIONS_FILE
+
+    for name in sorted(files, key=lambda name: name == CONFUSIONS_FILE):
+        path = folder / name
+        assert not Path(name).is_absolute() and ".." not in Path(name).parts, f"unsafe name {name!r} from a worker"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(files[name])
+
+
+def _run_in(job: Job, folder: Path, checkpoint: Optional[Path], overrides: tuple[str, ...],
+            launcher: Sequence[str]) -> bool:
+    """One `scfusion run` in its own process (Taichi and torch state never shared) writing into
+    `folder`, then its scores there; False when the run failed (its run.log says why)."""
     from scfusion_ti.evaluation.benchmark import CONFUSIONS_FILE, save_confusions
     from scfusion_ti.evaluation.scene import load_ground_truth, load_map_prediction, scene_confusions
 
-    folder = job.folder(out)
     folder.mkdir(parents=True, exist_ok=True)
     arguments = [*launcher, *job.run_arguments(folder, checkpoint, overrides)]
     start = time.perf_counter()
@@ -99,12 +164,12 @@ def _run_one(job: Job, out: Path, checkpoint: Optional[Path], overrides: tuple[s
         log_file.flush()
         status = subprocess.run(arguments, stdout=log_file, stderr=subprocess.STDOUT, env=_child_env()).returncode
     if status != 0:
-        return folder, False
+        return False
     mode = "naive" if job.method.key == "naive" else "gated"
     confusions = scene_confusions(load_ground_truth(folder / "gt_voxels.npz"), load_map_prediction(folder / "map.npz", mode))
     save_confusions(folder / CONFUSIONS_FILE, confusions)
     (folder / JOB_FILE).write_text(json.dumps({"seconds": time.perf_counter() - start}))
-    return folder, True
+    return True
 
 
 def _child_env() -> dict[str, str]:

@@ -13,10 +13,12 @@ Filter (the paper keeps sub-maps with "at most 95% empty voxels and at least 2 l
 MIN_NONEMPTY_LABELS distinct non-empty labels in it.
 
 `room_submaps` is the core, one room in, numpy arrays out, no file I/O. `generate_dataset` runs
-rooms in worker processes (spawn; Taichi with one thread and one DepthCamera per worker, for all
-of its rooms) and writes shards and the manifest through `completion.shards`. Rooms come back in
-the order of their seeds whatever the worker count, and every random choice is drawn from the
-room's seed, so the same seeds give the same sub-maps, byte for byte.
+rooms in worker processes or Ray tasks (`scfusion_ti.executors`; Taichi with one thread and one
+DepthCamera per worker, for all of its rooms), keeps each finished room in the data folder's room
+cache (`room_cache.py`, so that an interrupted generation resumes) and then writes shards and the
+manifest through `completion.shards`, in the order of the seeds whatever the worker count or
+executor. Every random choice is drawn from the room's seed, so the same seeds give the same
+sub-maps, byte for byte.
 """
 
 from scfusion_ti.datagen.boxes import MAX_EMPTY_FRACTION, MIN_NONEMPTY_LABELS, candidate_anchors, passes_filters
@@ -24,6 +26,7 @@ from scfusion_ti.datagen.dataset import (
     DatasetSummary,
     existing_data,
     generate_dataset,
+    resumable_rooms,
     room_split,
     split_of,
 )
@@ -31,6 +34,6 @@ from scfusion_ti.datagen.room import RoomMaps, RoomSettings, RoomSubmaps, room_s
 
 __all__ = [
     "MAX_EMPTY_FRACTION", "MIN_NONEMPTY_LABELS", "DatasetSummary", "RoomMaps", "RoomSettings", "RoomSubmaps",
-    "candidate_anchors", "existing_data", "generate_dataset", "passes_filters", "room_split", "room_submaps",
-    "split_of",
+    "candidate_anchors", "existing_data", "generate_dataset", "passes_filters", "resumable_rooms", "room_split",
+    "room_submaps", "split_of",
 ]

@@ -1,15 +1,17 @@
-"""A training data set from many rooms (`scfusion gen-data`): rooms in worker processes, splits by
-seed (and a held-out family), shards and the manifest through completion.shards, statistics."""
+"""A training data set from many rooms (`scfusion gen-data`): rooms in worker processes or Ray tasks
+(scfusion_ti.executors), kept as they finish (datagen.room_cache, so an interrupted generation
+resumes), splits by seed (and a held-out family), shards and the manifest through
+completion.shards, statistics."""
 
 from __future__ import annotations
 
 import json
 import logging
-import multiprocessing
 import time
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -27,6 +29,8 @@ from scfusion_ti.completion.shards import (
 from scfusion_ti.config import Config, config_from_dict, config_to_dict
 from scfusion_ti.datagen.boxes import MAX_EMPTY_FRACTION, MIN_NONEMPTY_LABELS
 from scfusion_ti.datagen.room import RoomMaps, RoomSettings, RoomSubmaps, room_submaps
+from scfusion_ti.datagen.room_cache import ROOM_CACHE, RoomCache, cached_rooms, room_identity
+from scfusion_ti.executors import Executor, WorkerSetup, map_unordered
 from scfusion_ti.labels import NUM_CLASSES
 from scfusion_ti.runtime import init_taichi
 from sim_sensor.camera import SCANNET_SIZE, DepthCamera, scannet_intrinsics
@@ -148,24 +152,63 @@ def generate_dataset(
     shard_submaps: int = SHARD_SUBMAPS,
     progress: bool = True,
     heldout_family: str | None = None,
+    executor: Executor | None = None,
 ) -> DatasetSummary:
-    """Generate rooms `seeds` in `workers` processes into the folder `out` (which must hold no
-    data yet) and write the manifest last; rooms whose trajectory cannot be planned are skipped,
-    with a warning, and listed in the manifest's generator. heldout_family (v2 rooms only): the
-    rooms of that family go to the split HELDOUT_SPLIT instead of train / val / test, so training
-    never sees the family and its split measures generalisation."""
+    """Generate rooms `seeds` in `workers` processes (or on `executor`) into the folder `out`, which
+    holds no finished data (a manifest); the rooms an interrupted generation left there (made with
+    the same settings) are kept and not made again. Shards and the manifest are written last, from
+    every room in seed order, so neither the executor nor the order rooms finish in, nor an
+    interruption, changes a byte. Rooms whose trajectory cannot be planned are skipped, with a
+    warning, and listed in the manifest's generator. heldout_family (v2 rooms only): the rooms of
+    that family go to the split HELDOUT_SPLIT instead of train / val / test, so training never
+    sees the family and its split measures generalisation."""
     assert workers >= 1 and shard_submaps >= 1 and len(seeds) >= 1, "need rooms, workers and a shard size"
     assert len(set(seeds)) == len(seeds), "room seeds must be distinct"
     assert heldout_family is None or (settings.generator == "v2" and heldout_family in FAMILY_NAMES), \
         f"a held-out family needs v2 rooms and one of {FAMILY_NAMES}"
     out = Path(out)
+    executor = executor or Executor("local", workers)
     start = time.perf_counter()
+    cache = RoomCache(out, room_identity(config, settings))
+    cache.check()
+    _make_rooms(cache, seeds, config, settings, executor, progress)
+    summary = _write_dataset(out, cache, seeds, config, settings, val_fraction, test_fraction, command,
+                             shard_submaps, heldout_family, start)
+    _write_stats(out / STATS_NAME, summary, executor)
+    cache.remove()
+    return summary
+
+
+def _make_rooms(cache: RoomCache, seeds: Sequence[int], config: Config, settings: RoomSettings,
+                executor: Executor, progress: bool) -> None:
+    """Every room not in the cache yet, kept there as it finishes (in whatever order). The driver
+    (this process) never touches Taichi or the renderer, and writes every file itself."""
+    pending = [int(seed) for seed in seeds if not cache.has(seed)]
+    if len(pending) < len(seeds):
+        log.info("%d of %d rooms were generated already; making the other %d", len(seeds) - len(pending),
+                 len(seeds), len(pending))
+    jobs = [(seed, settings) for seed in pending]
+    setup = WorkerSetup(_start_worker, (config_to_dict(config),))
+    # closing: on an error here the pool or the Ray tasks stop now, not when the traceback is freed.
+    with closing(map_unordered(_run_room, jobs, executor, setup=setup)) as results:
+        for _, room in tqdm(results, total=len(seeds), initial=len(seeds) - len(pending), desc="rooms", unit="room",
+                            disable=not progress):
+            cache.save(room)
+
+
+def _write_dataset(out: Path, cache: RoomCache, seeds: Sequence[int], config: Config, settings: RoomSettings,
+                   val_fraction: float, test_fraction: float, command: str, shard_submaps: int,
+                   heldout_family: str | None, start: float) -> DatasetSummary:
+    """Shards, then the manifest, from the cached rooms in the order of `seeds`."""
+    for stale in out.glob("shard_*.npz"):  # from an interrupted writing of these same rooms
+        stale.unlink()
     split_names = SPLITS + ((HELDOUT_SPLIT,) if heldout_family is not None else ())
     tallies = {split: SplitTally() for split in split_names}
     writer = _ShardWriter(out, shard_submaps, tallies)
     failed: dict[int, str] = {}
     rooms: dict[int, dict[str, Any]] = {}
-    for room in _rooms_in_workers(seeds, config, settings, workers, progress):
+    for seed in seeds:
+        room = cache.load(seed)
         rooms[room.seed] = _room_record(room)
         if room.failure is not None:
             log.warning("room %d skipped: %s", room.seed, room.failure)
@@ -185,20 +228,7 @@ def generate_dataset(
         counts={split: tally.submaps for split, tally in tallies.items()},
         generator=generator,
     )
-    summary = DatasetSummary(out, sha, tallies, failed, rooms, time.perf_counter() - start)
-    _write_stats(out / STATS_NAME, summary, workers)
-    return summary
-
-
-def _rooms_in_workers(seeds: Sequence[int], config: Config, settings: RoomSettings, workers: int,
-                      progress: bool) -> Iterator[RoomSubmaps]:
-    """Each room's result, in the order of `seeds` (imap keeps it, so the shards do not depend on
-    which worker finishes first). The main process never touches Taichi or the renderer."""
-    context = multiprocessing.get_context("spawn")
-    jobs = [(int(seed), settings) for seed in seeds]
-    with context.Pool(min(workers, len(jobs)), initializer=_start_worker, initargs=(config_to_dict(config),)) as pool:
-        results = pool.imap(_run_room, jobs, chunksize=1)
-        yield from tqdm(results, total=len(jobs), desc="rooms", unit="room", disable=not progress)
+    return DatasetSummary(out, sha, tallies, failed, rooms, time.perf_counter() - start)
 
 
 # Per worker process: the config, the camera and the map, made once by `_start_worker`.
@@ -206,6 +236,7 @@ _worker_state: dict[str, Any] = {}
 
 
 def _start_worker(config_data: dict[str, Any]) -> None:
+    """Once per worker process (a local pool's or a Ray worker's), before its first room."""
     # One Taichi thread per worker: the workers are the parallelism.
     init_taichi("cpu", threads=1)
     width, height = SCANNET_SIZE
@@ -251,12 +282,14 @@ def _room_record(room: RoomSubmaps) -> dict[str, Any]:
     }
 
 
-def _write_stats(path: Path, summary: DatasetSummary, workers: int) -> None:
+def _write_stats(path: Path, summary: DatasetSummary, executor: Executor) -> None:
     """Timings and class statistics beside the manifest (not in it: timings differ from run to
-    run, and the manifest's bytes are the data's identity)."""
+    run, and the manifest's bytes are the data's identity). wall_seconds: this invocation's (a
+    resumed generation's rooms made before it are not in it)."""
     totals = summary.seconds_per_room
     document = {
-        "workers": workers,
+        "executor": executor.kind,
+        "workers": executor.workers,
         "wall_seconds": round(summary.wall_seconds, 3),
         "seconds_per_room": {
             "mean": float(totals.mean()), "median": float(np.median(totals)), "max": float(totals.max()),
@@ -273,9 +306,17 @@ def _write_stats(path: Path, summary: DatasetSummary, workers: int) -> None:
 
 
 def existing_data(folder: Path) -> list[Path]:
-    """What in `folder` a generation would overwrite: the manifest, shards and stats."""
+    """What in `folder` a generation would overwrite: the manifest, shards, stats and room cache."""
     if not folder.is_dir():
         return []
-    named = [folder / MANIFEST_NAME, folder / STATS_NAME]
+    named = [folder / MANIFEST_NAME, folder / STATS_NAME, folder / ROOM_CACHE]
     return [path for path in named if path.exists()] + sorted(folder.glob("shard_*.npz"))
+
+
+def resumable_rooms(folder: Path) -> int | None:
+    """How many rooms an interrupted generation left in `folder` to resume from; None where there is
+    none to resume (no room cache, or finished data: a manifest)."""
+    if not folder.is_dir() or (folder / MANIFEST_NAME).exists() or not (folder / ROOM_CACHE).is_dir():
+        return None
+    return cached_rooms(folder)
 

@@ -13,11 +13,12 @@ Scores over many rooms come from confusion matrices summed over the rooms (SSCNe
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from scfusion_ti.errors import UserError
 from scfusion_ti.evaluation.scene import SceneConfusions
 
 # Room seeds 0..999 never enter training data (`scfusion gen-data` starts at 1000).
@@ -67,6 +68,18 @@ PROTOCOLS: tuple[Protocol, ...] = (
              sync=False, rate_hz=30.0),
 )
 PROTOCOLS_BY_KEY = {protocol.key: protocol for protocol in PROTOCOLS}
+
+
+def with_frames(protocol: Protocol, frames: int | None) -> Protocol:
+    """The protocol on a trajectory of `frames` 30 Hz frames instead of its own (`--frames`, a quick
+    suite); None: unchanged. Its key names the length ("stream-20f"), so such runs never share folders,
+    tables, results sections or baselines with the protocol's full-length ones."""
+    if frames is None:
+        return protocol
+    if frames < 1:
+        raise UserError(f"--frames must be at least 1 (got {frames})")
+    return replace(protocol, key=f"{protocol.key}-{frames}f", label=f"{protocol.label}; here a trajectory of {frames} frames (--frames)",
+                   trajectory_frames=frames)
 
 
 @dataclass(frozen=True)
