@@ -54,9 +54,12 @@ def train(
     """Train the semantic completion network; resume across sittings with --resume.
 
     Example: scfusion train data/submaps --out runs/train_full --variant full --width 0.5 --minutes 45
+
+    On several processes: torchrun --nproc-per-node 2 -m runners.cli train ... (README: Data, training).
     """
     import torch
 
+    from scfusion_ti.completion.distributed import group_from_env
     from scfusion_ti.completion.train import Budget, train_model
     from scfusion_ti.config import config_to_dict
 
@@ -82,11 +85,15 @@ def train(
             given.setdefault("variant", config.network.variant)
         if config.network.width is not None:
             given.setdefault("width", config.network.width)
+    main = group_from_env().is_main  # under torchrun, rank 0 alone reports
     try:
         result = train_model(data, out, given, budget, config_to_dict(config), resume=resume)
     except KeyboardInterrupt:
-        typer.echo(f"interrupted; {out / 'last.pt'} saved, continue with --resume", err=True)
+        if main:
+            typer.echo(f"interrupted; {out / 'last.pt'} saved, continue with --resume", err=True)
         raise typer.Exit(130)
+    if not main:
+        return
     best = "n/a" if result.best_val_miou == float("-inf") else f"{result.best_val_miou:.3f}"
     dropped = f" ({result.dropped_steps} steps dropped: gradients not finite)" if result.dropped_steps else ""
     typer.echo(f"step {result.step}: best val mean IoU {best}; wrote {out}{dropped}", err=True)

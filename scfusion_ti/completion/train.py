@@ -10,6 +10,11 @@ Files in the output folder:
 `--resume` continues the step count, the optimiser state and every RNG, so a run split over
 sittings reaches the same weights as one uninterrupted run. The step budget counts the run's
 total steps; the minutes budget is this sitting's wall clock.
+
+Under torchrun (WORLD_SIZE > 1) the same call trains on several processes or machines
+(completion.distributed): each rank takes its share of every step's micro-batches, the gradients
+are summed, and rank 0 alone reads the run's folder, validates and writes; the others receive its
+stored state on --resume and need only the data folder.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import os
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -25,6 +31,7 @@ from typing import Any, Mapping
 import torch
 from tqdm import tqdm
 
+from scfusion_ti.completion import distributed
 from scfusion_ti.completion.checkpoint import load_checkpoint, save_checkpoint
 from scfusion_ti.completion.crops import CropSampler
 from scfusion_ti.completion.curve import plot_training_curve
@@ -132,13 +139,18 @@ class _Run:
     """The mutable state of one sitting; `train_model` drives it."""
 
     def __init__(self, data_dir: Path, out_dir: Path, given: Mapping[str, Any], config: dict[str, Any],
-                 resume: bool) -> None:
+                 resume: bool, group: distributed.Group = distributed.SINGLE) -> None:
         self.manifest = read_manifest(data_dir)
         self.out_dir = out_dir
-        stored = self._stored_training(resume)
+        self.group = group
+        # Only rank 0 looks into the run's folder (it need not exist on the other machines).
+        stored = distributed.on_main(lambda: self._stored_training(resume), group)
         self.options = _resumed_options(stored, given, out_dir) if stored else TrainOptions(**given)
         self.config = stored["config"] if stored else config
         self._check_data(stored)
+        distributed.check_same(self.manifest.sha256, group, f"{data_dir}: the data (manifest SHA-256)")
+        distributed.check_device(self.options.device, group)
+        self.mine = distributed.share(self.options.accumulation, group)
         self.train = load_split(self.manifest, "train")
         if len(self.train) == 0:
             raise UserError(f"{data_dir}: the train split holds no sub-maps")
@@ -146,18 +158,19 @@ class _Run:
         if self.options.crop > side or (self.options.crop_height or 0) > self.train.target.shape[2]:
             raise UserError(f"--crop {self.options.crop} / --crop-height {self.options.crop_height} "
                             f"exceed the sub-maps' side {side}")
-        self.val = load_split(self.manifest, "val", limit=self.options.val_limit)
+        self.val = load_split(self.manifest, "val", limit=self.options.val_limit if group.is_main else 0)
         lr, betas = self.options.adam
         self.trainer = Trainer(self.options.variant, self.options.width, lr, betas,
                                self.options.gan_weight, self.options.seed, self.options.device,
-                               self.options.precision)
+                               self.options.precision, group)
         self.sampler = CropSampler(self.train, self.options.crop, self.options.seed, self.options.augment,
                                    self.options.crop_height, self.options.balance)
         self.step, self.elapsed, self.best = 0, 0.0, -math.inf
         if stored:
             self._restore(stored)
         elif self.options.init is not None:
-            self._start_from(Path(self.options.init))
+            distributed.on_main(lambda: self._start_from(Path(self.options.init)), group)
+        distributed.broadcast_modules(self.trainer.networks(), group)  # --init's weights, and a guarantee
 
     def _start_from(self, path: Path) -> None:
         """The generator's weights from checkpoint `path` (same width; `full` trains a `gated`
@@ -215,6 +228,8 @@ class _Run:
         }
 
     def save(self, name: str) -> None:
+        if not self.group.is_main:
+            return
         common = dict(config=self.config, data_sha256=self.manifest.sha256, step=self.step,
                       train_options=asdict(self.options))
         if name == LAST:
@@ -223,8 +238,9 @@ class _Run:
             save_checkpoint(self.out_dir / BEST, self.trainer.generator, half=True, **common)
 
     def one_step(self) -> StepLosses:
+        # Every rank draws the whole step, so all samplers stay in the state rank 0 saves.
         batches = [self.sampler.sample(self.options.batch_size) for _ in range(self.options.accumulation)]
-        losses = self.trainer.step(batches)
+        losses = self.trainer.step([batches[i] for i in self.mine])
         self.step += 1
         return losses
 
@@ -281,35 +297,43 @@ def train_model(data_dir: Path | str, out_dir: Path | str, options: Mapping[str,
 
     options: TrainOptions fields; a fresh run fills the rest with defaults, a resumed run keeps
     its stored options and refuses different values. config: the resolved Config as a dict,
-    recorded in the checkpoints (a resumed run keeps its own).
+    recorded in the checkpoints (a resumed run keeps its own). Under torchrun every rank calls it
+    with the same arguments (distributed.join_group joins the process group).
     """
     out_dir = Path(out_dir)
     if not resume:
         TrainOptions(**options)  # a bad option fails before anything is written
-    out_dir.mkdir(parents=True, exist_ok=True)
-    run = _Run(Path(data_dir), out_dir, options, config, resume)
-    if len(run.val) == 0:
+    group = distributed.join_group()
+    main = group.is_main
+    if main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    run = _Run(Path(data_dir), out_dir, options, config, resume, group)
+    if len(run.val) == 0 and main:
         log.warning("%s: no validation sub-maps; best.pt will hold the final weights", data_dir)
-    handle, writer = _open_log(out_dir / LOG, run.step)
+    # The other ranks log into the null device: the loop stays one loop for all ranks.
+    handle, writer = _open_log(out_dir / LOG if main else Path(os.devnull), run.step)
     start, start_elapsed = time.perf_counter(), run.elapsed
     bar = tqdm(total=budget.steps, initial=run.step, desc=f"train {run.options.variant} w{run.options.width:g}",
-               unit="step", disable=not progress, dynamic_ncols=True)
+               unit="step", disable=not (progress and main), dynamic_ncols=True)
     last_val = math.nan
     dropped = 0
 
     def finished() -> bool:
+        # Rank 0's clock decides for all: a rank that stopped alone would leave the others waiting.
         over_time = budget.minutes is not None and time.perf_counter() - start >= budget.minutes * 60
-        return over_time or (budget.steps is not None and run.step >= budget.steps)
+        return distributed.from_main(over_time or (budget.steps is not None and run.step >= budget.steps), group)
 
+    done = finished()
     try:
-        while not finished():
+        while not done:
             losses = run.one_step()
             if not losses.applied:
                 dropped += 1
-                log.warning("step %d: gradients not finite, update dropped (weights unchanged)", run.step)
+                if main:
+                    log.warning("step %d: gradients not finite, update dropped (weights unchanged)", run.step)
             done = finished()
             val = math.nan
-            if (run.options.val_every and run.step % run.options.val_every == 0) or done:
+            if main and ((run.options.val_every and run.step % run.options.val_every == 0) or done):
                 val = last_val = validate(run.trainer, run.val)
             run.elapsed = start_elapsed + time.perf_counter() - start
             writer.writerow([run.step, f"{run.elapsed:.2f}", _fmt(losses.loss), _fmt(losses.nll),
@@ -329,8 +353,9 @@ def train_model(data_dir: Path | str, out_dir: Path | str, options: Mapping[str,
     finally:
         bar.close()
         handle.close()
-    if len(run.val) == 0 or not (out_dir / BEST).exists():
+    if main and (len(run.val) == 0 or not (out_dir / BEST).exists()):
         run.save(BEST)
-    plot_training_curve(out_dir / LOG, out_dir / CURVE,
-                        title=f"{run.options.variant}, width {run.options.width:g}, data {run.manifest.sha256[:12]}")
+    if main:
+        title = f"{run.options.variant}, width {run.options.width:g}, data {run.manifest.sha256[:12]}"
+        plot_training_curve(out_dir / LOG, out_dir / CURVE, title=title)
     return TrainResult(run.step, run.best, last_val, out_dir, dropped)

@@ -15,6 +15,10 @@ inputs (the discriminator's fourth layer) returned garbage of order 1e35 in torc
 
 A step whose gradients are not finite is not applied (the weights and the optimisers' state stay
 as they were) and is reported in StepLosses.applied, so one bad batch cannot poison a run.
+
+In a process group (completion.distributed) each rank is given its share of a step's micro-batches;
+the gradients and the reported losses are summed over the ranks, so every rank applies the
+one-process update.
 """
 
 from __future__ import annotations
@@ -29,7 +33,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.utils import parametrize
 
+from scfusion_ti.completion import distributed
 from scfusion_ti.completion.discriminator import MIN_SIDE, PatchDiscriminator
 from scfusion_ti.completion.losses import (
     GAN_WEIGHT,
@@ -47,6 +53,9 @@ OPTIMISER_PRESETS: dict[str, tuple[float, tuple[float, float]]] = {
 }
 log = logging.getLogger("scfusion")
 PRECISIONS = ("auto", "fp32", "bf16")
+# Discriminator forwards per micro-batch in Trainer._accumulate (real, fake, fake for the generator):
+# each advances spectral norm's power iteration once.
+DISCRIMINATOR_CALLS = 3
 NATIVE_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
@@ -93,8 +102,9 @@ def _frozen(module: nn.Module) -> Iterator[None]:
 class Trainer:
     def __init__(self, variant: str, width: float, lr: float, betas: tuple[float, float],
                  gan_weight: float = GAN_WEIGHT, seed: int = 0, device: str = "cpu",
-                 precision: str = "fp32") -> None:
+                 precision: str = "fp32", group: distributed.Group = distributed.SINGLE) -> None:
         torch.manual_seed(seed)
+        self.group = group
         self.device = torch.device(device)
         self.precision = resolved_precision(precision, device)
         if self.precision == "bf16" and resolved_precision("auto", device) != "bf16":
@@ -110,7 +120,8 @@ class Trainer:
         )
 
     def step(self, micro_batches: Sequence[tuple[np.ndarray, np.ndarray]]) -> StepLosses:
-        """micro_batches: (inputs float32 (B, 2, X, Y, Z), target int64 (B, X, Y, Z)) each."""
+        """micro_batches: (inputs float32 (B, 2, X, Y, Z), target int64 (B, X, Y, Z)) each; in a
+        process group, this rank's share (the same count on every rank) of the step's micro-batches."""
         if not micro_batches:
             raise ValueError("a step needs at least one micro-batch")
         self.generator.train()
@@ -118,11 +129,16 @@ class Trainer:
         if self.discriminator_optimiser is not None:
             self.discriminator_optimiser.zero_grad(set_to_none=True)
         sums = np.zeros(4)
-        share = 1.0 / len(micro_batches)
+        count = len(micro_batches) * self.group.world_size  # the step's micro-batches over all ranks
+        share = 1.0 / count
+        self._advance_power_iteration(self.group.rank * len(micro_batches))
         for inputs, target in micro_batches:
             sums += self._accumulate(torch.from_numpy(inputs).to(self.device),
                                      torch.from_numpy(target).to(self.device), share)
-        applied = self._gradients_finite()
+        self._advance_power_iteration((self.group.world_size - 1 - self.group.rank) * len(micro_batches))
+        distributed.sum_gradients(self.networks(), self.group)
+        sums = distributed.sum_values(sums, self.group)
+        applied = self._gradients_finite()  # the same verdict on every rank: the sums are the same
         if applied:
             self.generator_optimiser.step()
             if self.discriminator_optimiser is not None:
@@ -132,11 +148,26 @@ class Trainer:
             return StepLosses(loss, nll, applied=applied)
         return StepLosses(loss, nll, gan_g, gan_d, applied=applied)
 
+    def networks(self) -> list[nn.Module]:
+        """The trained networks: the generator and, for `full`, the discriminator."""
+        return [self.generator] + ([self.discriminator] if self.discriminator is not None else [])
+
+    def _advance_power_iteration(self, micro_batches: int) -> None:
+        """Run spectral norm's power iteration as `micro_batches` micro-batches of other ranks would
+        have, so each rank's discriminator normalises by the one-process estimate."""
+        if self.discriminator is None or micro_batches == 0:
+            return
+        convs = [m for m in self.discriminator.modules() if parametrize.is_parametrized(m, "weight")]
+        with torch.no_grad(), self._autocast():  # as inside the forwards
+            for _ in range(micro_batches * DISCRIMINATOR_CALLS):
+                for conv in convs:
+                    conv.weight  # noqa: B018 - reading the weight runs one power iteration
+
     def _gradients_finite(self) -> bool:
         # The norm of all gradients also catches finite values too large to square (Adam's second
         # moment would overflow to inf and turn the weights into NaN).
-        modules = [self.generator] + ([self.discriminator] if self.discriminator is not None else [])
-        norms = [p.grad.detach().float().norm() for m in modules for p in m.parameters() if p.grad is not None]
+        grads = [p.grad for m in self.networks() for p in m.parameters() if p.grad is not None]
+        norms = [grad.detach().float().norm() for grad in grads]
         return bool(torch.isfinite(torch.stack(norms).norm())) if norms else True
 
     def _autocast(self) -> torch.autocast:
