@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
@@ -33,7 +34,10 @@ def profile(
     voxel: Optional[list[float]] = typer.Option(
         None, "--voxel", help="Voxel size in metres (repeatable; default 0.05 and 0.08)."
     ),
-    frames: int = typer.Option(150, "--frames", min=1, help="Frames per setting."),
+    frames: int = typer.Option(
+        150, "--frames", min=1, help="Frames per setting (--find-max-rate: at least this many per run, and above "
+        "--frames / (2 x --max-lag-s) Hz as many as stream for twice the lag bound, so completion can be judged)."
+    ),
     rate: float = typer.Option(30.0, "--rate", min=1.0, help="Sensor rate in Hz."),
     every: int = Every,
     up: Optional[str] = UpAxis,
@@ -112,7 +116,9 @@ def profile(
             raise UserError("--sweep speed=... and --camera-speed: give one of them")
         _check_speeds(axis.values, source)
     seen_by = {**parse_sim_sensor(sensor, source), **parse_camera_speed(camera_speed, source)}
-    reader = open_source(source, reader_options(up, every, frames, None, None), **seen_by)
+    # A search plays at least --frames per run and more at high rates (_SearchOptions.frames_at).
+    selected = None if find_max_rate else frames
+    reader = open_source(source, reader_options(up, every, selected, None, None), **seen_by)
     if reader.first_valid_pose() is None:
         raise UserError(f"{reader.root}: no frame with a usable pose among {len(reader)} selected")
     completer, config, network = load_network(config)
@@ -120,18 +126,21 @@ def profile(
     runtime.init_taichi(config.pipeline.arch, threads)
     # Twelve columns: at least 130 characters wide, never squeezed into ellipses.
     console = Console(highlight=False, soft_wrap=True, width=max(Console().width, 130))
-    console.print(f"scfusion profile {source}: {len(reader)} frames per setting at {rate:g} Hz; network {network}; "
-                  f"Taichi threads {threads or 'all'}, torch {config.pipeline.torch_threads}; frames "
-                  + ("decoded during each run" if decode_live else "decoded before the runs"))
+    search = _SearchOptions(max_lag_s, verify, repeats, not decode_live, frames)
+    played = (f"at least {frames} frames per run (more above {frames / (2 * max_lag_s):.0f} Hz, up to {len(reader)})"
+              if find_max_rate else f"{len(reader)} frames per setting at {rate:g} Hz")
+    console.print(f"scfusion profile {source}: {played}; network {network}; Taichi threads {threads or 'all'}, torch "
+                  f"{config.pipeline.torch_threads}; frames " + ("decoded during each run" if decode_live else
+                                                                 "decoded before the runs"))
     if axes:
-        settings = _SweepBase(source, up, every, frames, size is not None, sizes[0], voxels[0], seen_by, reader, config,
-                              completer, not decode_live)
-        entries = _sweep(console, settings, axes, max_lag_s, verify, repeats)
+        settings = _SweepBase(source, up, every, size is not None, sizes[0], voxels[0], seen_by, reader, config,
+                              completer)
+        entries = _sweep(console, settings, axes, search)
         _write_outputs(console, entries, json_out, plot)
         return
     if find_max_rate:
-        _write_outputs(console, _find_max_rates(console, reader, config, completer, sizes, voxels, max_lag_s, verify,
-                                                repeats, not decode_live), json_out, None)
+        _write_outputs(console, _find_max_rates(console, reader, config, completer, sizes, voxels, search), json_out,
+                       None)
         return
     table = _table(rate)
     rows = []
@@ -146,20 +155,41 @@ def profile(
     _write_outputs(console, [_row_document(row, max_lag_s) for row in rows], json_out, None)
 
 
-def _find_max_rates(console: Console, reader, config, completer, sizes: list[tuple[int, int]], voxels: list[float],
-                    max_lag_s: float, verify: bool, repeats: int = 1, decode_ahead: bool = True) -> list[dict]:
-    from scfusion_ti.run.max_rate import find_max_rate
-    from scfusion_ti.run.profile import decoded_frames, profile_setting
+@dataclass(frozen=True)
+class _SearchOptions:
+    """How --find-max-rate searches: the lag bound, --verify, --repeats, whether frames are decoded
+    before the runs, and --frames, the fewest frames a run plays."""
 
+    max_lag_s: float
+    verify: bool
+    repeats: int
+    decode_ahead: bool
+    min_frames: int
+
+    def frames_at(self, rate: float, available: int) -> int:
+        """Frames a run at `rate` plays: --frames, or enough to stream for twice the lag bound (the
+        shortest run that can judge completion's lag), whichever is more, up to the recording's."""
+        return min(available, max(self.min_frames, math.ceil(rate * 2.0 * self.max_lag_s) + 1))
+
+
+def _find_max_rates(console: Console, reader, config, completer, sizes: list[tuple[int, int]], voxels: list[float],
+                    search: _SearchOptions) -> list[dict]:
+    from scfusion_ti.run.max_rate import find_max_rate
+    from scfusion_ti.run.profile import DecodedFrames, profile_setting
+
+    max_lag_s, verify, repeats = search.max_lag_s, search.verify, search.repeats
     document = []
     for width, height in sizes:
-        frames = decoded_frames(reader, width, height) if decode_ahead else None  # once for every trial
+        # Decoded once for every trial, as far as the longest run asks.
+        decoded = DecodedFrames(reader, width, height) if search.decode_ahead else None
         for voxel_size in voxels:
             setting = f"{width}x{height}, voxel {voxel_size:g} m"
             trials: dict[float, list] = {}  # `repeats` live runs per rate, shared by both searches
 
             def run_once(rate: float):
-                row = profile_setting(reader, config, completer, width, height, voxel_size, rate, frames)
+                count = search.frames_at(rate, len(reader))
+                frames = decoded.first(count) if decoded is not None else None
+                row = profile_setting(reader, config, completer, width, height, voxel_size, rate, frames, count)
                 console.print(f"  {setting} at {rate:.1f} Hz: {row.dropped}/{row.received} dropped, front-end "
                               f"p95 {row.front_end_p95_ms:.1f} ms, {row.submaps} sub-maps, lag {row.lag_s:.1f} s")
                 return row
@@ -173,7 +203,7 @@ def _find_max_rates(console: Console, reader, config, completer, sizes: list[tup
             front_end = find_max_rate(lambda rate: all(row.holds_rate for row in trial(rate)))
             completion = find_max_rate(lambda rate: all(row.completion_keeps_up(max_lag_s) for row in trial(rate)))
             entry = {"width": width, "height": height, "voxel_size": voxel_size, "max_lag_s": max_lag_s,
-                     "decoded_ahead": decode_ahead}
+                     "decoded_ahead": search.decode_ahead, "min_frames": search.min_frames}
             for name, criterion, search, holds in (
                 ("front_end", "front-end (no frame dropped, p95 within the frame budget)", front_end,
                  lambda row: row.holds_rate),
@@ -216,7 +246,6 @@ class _SweepBase:
     source: str
     up: Optional[str]
     every: int
-    frames: int
     size_given: bool
     size: tuple[int, int]
     voxel: float
@@ -224,10 +253,9 @@ class _SweepBase:
     reader: object
     config: object
     completer: object
-    decode_ahead: bool
 
 
-def _sweep(console: Console, base: _SweepBase, axes, max_lag_s: float, verify: bool, repeats: int) -> list[dict]:
+def _sweep(console: Console, base: _SweepBase, axes, search: _SearchOptions) -> list[dict]:
     """--find-max-rate once per value of each swept axis, the other settings at the base's."""
     from scfusion_ti.config import replace
     from scfusion_ti.run.run_pipeline import load_network
@@ -237,7 +265,7 @@ def _sweep(console: Console, base: _SweepBase, axes, max_lag_s: float, verify: b
         for value in axis.values:
             reader, config, completer, size, voxel = base.reader, base.config, base.completer, base.size, base.voxel
             if axis.name == "sensor":
-                reader = open_source(base.source, reader_options(base.up, base.every, base.frames, None, None),
+                reader = open_source(base.source, reader_options(base.up, base.every, None, None, None),
                                      **{**base.seen_by, **parse_sim_sensor(value, base.source)})
                 size = base.size if base.size_given else (reader.image_size() or base.size)
             elif axis.name == "size":
@@ -245,16 +273,15 @@ def _sweep(console: Console, base: _SweepBase, axes, max_lag_s: float, verify: b
             elif axis.name == "voxel":
                 voxel = float(value)
             elif axis.name == "speed" and sim_seed(base.source) is not None:  # the walk rendered faster
-                reader = open_source(base.source, reader_options(base.up, base.every, base.frames, None, None),
+                reader = open_source(base.source, reader_options(base.up, base.every, None, None, None),
                                      **{**base.seen_by, **parse_camera_speed(float(value), base.source)})
             elif axis.name == "speed":  # a recording: every k-th frame, so the camera moves k times as far
-                reader = open_source(base.source, reader_options(base.up, base.every * int(value), base.frames, None, None))
+                reader = open_source(base.source, reader_options(base.up, base.every * int(value), None, None, None))
             elif axis.name == "threads":
                 config = replace(base.config, pipeline={"torch_threads": int(value)})
                 completer, config, _ = load_network(config)
             console.print(f"sweep {axis.name}={value}: {size[0]}x{size[1]}, voxel {voxel:g} m")
-            (entry,) = _find_max_rates(console, reader, config, completer, [size], [voxel], max_lag_s, verify, repeats,
-                                       base.decode_ahead)
+            (entry,) = _find_max_rates(console, reader, config, completer, [size], [voxel], search)
             entries.append({"axis": axis.name, "value": value, **entry})
     console.print(_sweep_table(entries))
     return entries

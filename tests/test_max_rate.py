@@ -145,6 +145,9 @@ def test_frames_decoded_ahead_are_the_readers_frames_resized_once() -> None:
     class CountingReader:
         reads = 0
 
+        def __len__(self) -> int:
+            return 3
+
         def __iter__(self):
             for index in range(3):
                 CountingReader.reads += 1
@@ -159,3 +162,40 @@ def test_frames_decoded_ahead_are_the_readers_frames_resized_once() -> None:
         assert frame.depth.shape == (4, 6)
         assert np.all(frame.depth[0] == 0.0) and np.all(frame.depth[1:] == 1.0 + index)
         np.testing.assert_allclose(frame.intrinsics[0, 0], 5.0)  # the intrinsics follow the size
+
+
+def test_decoded_frames_decode_only_as_far_as_a_run_asks() -> None:
+    import numpy as np
+
+    from scfusion_ti.run.profile import DecodedFrames
+    from scfusion_ti.sensor.frame import Frame
+
+    reads = []
+
+    class Reader:
+        def __len__(self) -> int:
+            return 5
+
+        def __iter__(self):
+            for index in range(5):
+                reads.append(index)
+                yield Frame(index=index, timestamp=index / 30.0, depth=np.ones((4, 6), np.float32),
+                            intrinsics=np.eye(3), pose=np.eye(4))
+
+    decoded = DecodedFrames(Reader(), 6, 4)
+    assert [frame.index for frame in decoded.first(2)] == [0, 1] and reads == [0, 1]
+    assert [frame.index for frame in decoded.first(1)] == [0] and reads == [0, 1]  # nothing decoded twice
+    assert [frame.index for frame in decoded.first(9)] == [0, 1, 2, 3, 4] and reads == [0, 1, 2, 3, 4]
+
+
+@pytest.mark.parametrize("rate, available, expected", [
+    (20.0, 900, 150),  # 20 Hz x 6 s = 120 + 1 < --frames 150
+    (30.0, 900, 181),  # 30 Hz streams 6 s (twice the 3 s bound) in 180 frames, one more to pass the bound
+    (120.0, 900, 721),
+    (240.0, 900, 900),  # the recording ends first: the run is too short to judge completion there
+])
+def test_a_search_plays_long_enough_runs_to_judge_the_lag_bound(rate: float, available: int, expected: int) -> None:
+    from runners.profile_cmd import _SearchOptions
+
+    search = _SearchOptions(max_lag_s=3.0, verify=False, repeats=1, decode_ahead=True, min_frames=150)
+    assert search.frames_at(rate, available) == expected

@@ -4,6 +4,7 @@ what completion throughput and lag they leave. Nothing is written."""
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Iterable, Iterator, Sequence
 
@@ -139,20 +140,41 @@ def resized(frames: Iterable[Frame], width: int, height: int) -> Iterator[Frame]
         yield resize_frame(frame, width, height)
 
 
+class DecodedFrames:
+    """The reader's frames decoded and resized once, before the live runs that play them, as far as
+    the runs ask (`first`): played from memory, as a live sensor's driver hands over images already
+    decoded. Replayed from a recording instead, the playback thread decodes each PNG while the
+    front-end runs, and since a Taichi kernel holds the GIL for as long as it runs, that thread then
+    falls behind the rate long before the front-end does (docs/RESULTS.md, "The highest sustainable
+    rate")."""
+
+    def __init__(self, reader: SequenceReader, width: int, height: int) -> None:
+        self.available = len(reader)
+        self._source = resized(reader, width, height)
+        self._frames: list[Frame] = []
+
+    def first(self, count: int) -> list[Frame]:
+        """The first `count` frames (fewer where the recording ends first), decoding what is new."""
+        while len(self._frames) < count:
+            frame = next(self._source, None)
+            if frame is None:
+                break
+            self._frames.append(frame)
+        return self._frames[:count]
+
+
 def decoded_frames(reader: SequenceReader, width: int, height: int) -> list[Frame]:
-    """The reader's frames decoded and resized once, before any live run: played from memory, as a
-    live sensor's driver hands over images already decoded. Replayed from a recording instead, the
-    playback thread decodes each PNG while the front-end runs, and since a Taichi kernel holds the
-    GIL for as long as it runs, that thread then falls behind the rate long before the front-end
-    does (docs/RESULTS.md, "The highest sustainable rate")."""
-    return list(resized(reader, width, height))
+    """Every frame of the reader, decoded and resized once (DecodedFrames)."""
+    return DecodedFrames(reader, width, height).first(len(reader))
 
 
 def profile_setting(reader: SequenceReader, config: Config, completer: Completes, width: int, height: int,
-                    voxel_size: float, rate_hz: float, frames: Sequence[Frame] | None = None) -> ProfileRow:
+                    voxel_size: float, rate_hz: float, frames: Sequence[Frame] | None = None,
+                    count: int | None = None) -> ProfileRow:
     """One live run of `reader` at width x height and voxel_size; what was still queued at the end
     is abandoned (only throughput while the sensor streams counts). frames: the reader's frames
-    already decoded at that size (decoded_frames), played instead of reading the recording live."""
+    already decoded at that size (DecodedFrames), played instead of reading the recording live;
+    count: play only the first `count` frames (default: all)."""
     config = replace(config, map={"voxel_size": voxel_size})
     first_pose = reader.first_valid_pose()
     system = SCFusion.around_first_camera(config, reader.world_to_map, first_pose, reader.floor_height, completer)
@@ -163,8 +185,9 @@ def profile_setting(reader: SequenceReader, config: Config, completer: Completes
             system.warm_up(width, height, intrinsics, first_pose)
         # Unperturbed unless the config's stream section is on (then received excludes upstream drops).
         played = resized(reader, width, height) if frames is None else iter(frames)
+        played = played if count is None else itertools.islice(played, count)
         playback, _ = stream_playback(played, rate_hz, config.pipeline.input_queue_size, config.stream)
-        loop = run_frames(system, playback, len(reader), progress=False)
+        loop = run_frames(system, playback, count or len(reader), progress=False)
         system.finish(complete_queued=False)
         per_frame = summarize_ms(system.front_end_ms)
         counts = system.completion_counts()
