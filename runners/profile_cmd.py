@@ -204,7 +204,7 @@ def _find_max_rates(console: Console, reader, config, completer, sizes: list[tup
             completion = find_max_rate(lambda rate: all(row.completion_keeps_up(max_lag_s) for row in trial(rate)))
             entry = {"width": width, "height": height, "voxel_size": voxel_size, "max_lag_s": max_lag_s,
                      "decoded_ahead": search.decode_ahead, "min_frames": search.min_frames}
-            for name, criterion, search, holds in (
+            for name, criterion, found, holds in (
                 ("front_end", "front-end (no frame dropped, p95 within the frame budget)", front_end,
                  lambda row: row.holds_rate),
                 ("completion", f"completion (mean lag <= {max_lag_s:g} s)", completion,
@@ -212,15 +212,15 @@ def _find_max_rates(console: Console, reader, config, completer, sizes: list[tup
             ):
                 # Per rate, the run that decided the trial: the first that failed, else the first.
                 runs = {rate: next((row for row in rows if not holds(row)), rows[0]) for rate, rows in trials.items()}
-                console.print(_max_rate_line(setting, name, criterion, search, runs, max_lag_s))
-                entry[f"{name}_max_hz"] = search.held_hz
-                entry[f"{name}_failed_hz"] = search.failed_hz
+                console.print(_max_rate_line(setting, name, criterion, found, runs, max_lag_s))
+                entry[f"{name}_max_hz"] = found.held_hz
+                entry[f"{name}_failed_hz"] = found.failed_hz
                 # Which stage stopped the rate above the answer (None: even the highest rate held).
-                entry[f"{name}_limited_by"] = (None if search.failed_hz is None
-                                               else _failure_cause(name, runs[search.failed_hz], max_lag_s))
-                if verify and search.held_hz is not None:
-                    entry[f"{name}_verify"] = checks = _verify(search.held_hz, holds, run_once)
-                    console.print(f"  check of {name.replace('_', '-')} {search.held_hz:.1f} Hz: " + "; ".join(
+                entry[f"{name}_limited_by"] = (None if found.failed_hz is None
+                                               else _failure_cause(name, runs[found.failed_hz], max_lag_s))
+                if verify and found.held_hz is not None:
+                    entry[f"{name}_verify"] = checks = _verify(found.held_hz, holds, run_once)
+                    console.print(f"  check of {name.replace('_', '-')} {found.held_hz:.1f} Hz: " + "; ".join(
                         f"{c['rate_hz']:.1f} Hz held {c['held']}/{len(c['runs'])} (expected {c['expected']})"
                         for c in checks))
             entry["runs"] = [_row_document(row, max_lag_s) for rows in trials.values() for row in rows]

@@ -199,3 +199,40 @@ def test_a_search_plays_long_enough_runs_to_judge_the_lag_bound(rate: float, ava
 
     search = _SearchOptions(max_lag_s=3.0, verify=False, repeats=1, decode_ahead=True, min_frames=150)
     assert search.frames_at(rate, available) == expected
+
+
+def test_the_search_command_finds_and_checks_each_settings_rate_on_a_fake_pipeline(monkeypatch) -> None:
+    """_find_max_rates over two settings with --verify, on a fake live run whose front-end p95 is a
+    known 40 ms (so it holds up to 25 Hz) and whose completion lag is a known 2 s below 20 Hz, 4 s above."""
+    import io
+
+    from rich.console import Console
+
+    from runners import profile_cmd
+    from scfusion_ti.run import profile
+
+    def fake_run(reader, config, completer, width, height, voxel_size, rate, frames=None, count=None):
+        received = count or len(reader)
+        lag_s = 2.0 if rate < 20.0 else 4.0
+        return profile.ProfileRow(width, height, voxel_size, received, received, 0, 30.0, 40.0, 5, 0.5,
+                                  lag_s * rate, lag_s * rate, 0, rate)
+
+    class Reader:
+        def __len__(self) -> int:
+            return 900
+
+        def __iter__(self):
+            return iter(())
+
+    monkeypatch.setattr(profile, "profile_setting", fake_run)
+    search = profile_cmd._SearchOptions(max_lag_s=3.0, verify=True, repeats=1, decode_ahead=False, min_frames=150)
+    console = Console(file=io.StringIO(), width=200)
+    entries = profile_cmd._find_max_rates(console, Reader(), None, None, [(640, 480)], [0.05, 0.08], search)
+    assert [entry["voxel_size"] for entry in entries] == [0.05, 0.08]
+    for entry in entries:
+        assert 25.0 / 1.1 <= entry["front_end_max_hz"] <= 25.0 < entry["front_end_failed_hz"] <= 25.0 * 1.1
+        assert 20.0 / 1.1 <= entry["completion_max_hz"] < 20.0 <= entry["completion_failed_hz"] <= 20.0 * 1.1
+        for name in ("front_end", "completion"):
+            hold, fail = entry[f"{name}_verify"]
+            assert (hold["expected"], hold["held"], fail["expected"], fail["held"]) == ("hold", 2, "fail", 0)
+        assert all(run["received"] >= 150 and run["received"] >= 6.0 * run["rate_hz"] for run in entry["runs"])
