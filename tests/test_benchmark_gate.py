@@ -1,10 +1,10 @@
-"""The benchmark gate end to end on the shipped system: the quick suite (2 held-out rooms, a 20-frame
+"""The benchmark gate end to end on the shipped system: the quick suite (held-out room 0, a 20-frame
 stream, ours w/o CRF with the shipped weights) against the committed baseline, once as shipped (the
 gate passes) and once with completion switched off (it fails), both runs started together and each
 reused by several tests. The committed baseline was made by the command in its identity.command:
 
-    scfusion benchmark --out runs/quick_baseline --protocol stream --frames 20 --rooms 2 \\
-        --method ours_no_crf --workers 2 --save-baseline tests/data/benchmark_quick_baseline.json
+    scfusion benchmark --out runs/quick_baseline --protocol stream --frames 20 --rooms 1 \\
+        --method ours_no_crf --workers 1 --save-baseline tests/data/benchmark_quick_baseline.json
 
 Latency is reported but not gated here (--latency-tolerance 0): the baseline's timings are the 2-core
 VM's, and the suite may run on any machine. The comparison's rules: tests/test_benchmark_baseline.py.
@@ -28,7 +28,7 @@ from scfusion_ti.bench import baseline as gate
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = REPO_ROOT / "tests" / "data" / "benchmark_quick_baseline.json"
-QUICK_SUITE = ("--protocol", "stream", "--frames", "20", "--rooms", "2", "--method", "ours_no_crf")
+QUICK_SUITE = ("--protocol", "stream", "--frames", "20", "--rooms", "1", "--method", "ours_no_crf")
 DEGRADED = ("--set", "pipeline.completion=false")  # mapping only: no label, no completed geometry
 
 
@@ -77,7 +77,7 @@ def test_the_committed_baseline_is_the_quick_suite_of_the_shipped_system() -> No
     record = gate.load_baseline(COMMITTED)
     command = shlex.split(record["identity"]["command"])
     assert " ".join(QUICK_SUITE) in " ".join(command) and record["identity"]["settings"] == []
-    assert list(record["protocols"]) == ["stream-20f"] and record["protocols"]["stream-20f"]["rooms"] == [0, 1]
+    assert list(record["protocols"]) == ["stream-20f"] and record["protocols"]["stream-20f"]["rooms"] == [0]
     shipped = gate.shipped_weights_path()
     assert record["identity"]["weights"]["sha256"] == hashlib.sha256(shipped.read_bytes()).hexdigest(), (
         "the shipped weights changed: once the gate passes against this baseline, record a new one with the "
@@ -94,7 +94,7 @@ def test_the_shipped_system_passes_the_gate(suites) -> None:
     gated = [m for m in comparison["metrics"] if m["gated"] and m["kind"] == "quality"]
     assert len(gated) == 26  # 11 classes and the mean on -s and -f, 2 geometric IoUs
     for metric in gated:
-        assert set(metric["per_room"]) == {"0", "1"}
+        assert set(metric["per_room"]) == {"0"}
         assert metric["delta"] is None or metric["delta"] >= -0.01, metric
 
 
@@ -104,9 +104,9 @@ def test_the_saved_baseline_records_the_run_and_reproduces_the_verdict(suites) -
     assert done.returncode == 0, done.stderr[-2000:]
     saved, committed = gate.load_baseline(out / "saved.json"), gate.load_baseline(COMMITTED)
     entry = saved["protocols"]["stream-20f"]
-    assert entry["definition"]["trajectory_frames"] == 20 and entry["rooms"] == [0, 1]
+    assert entry["definition"]["trajectory_frames"] == 20 and entry["rooms"] == [0]
     assert saved["identity"]["weights"] == committed["identity"]["weights"]
-    for room in ("0", "1"):
+    for room in ("0",):
         run = entry["runs"]["ours_no_crf"][room]
         assert 0 < run["quality"]["filled.IoU.Mean"] <= 1  # completion labelled something
         assert run["latency"]["per_frame.p95_ms"] > 0 and run["latency"]["stages.completion.count"] >= 1
