@@ -127,7 +127,7 @@ def profile(
     # Twelve columns: at least 130 characters wide, never squeezed into ellipses.
     console = Console(highlight=False, soft_wrap=True, width=max(Console().width, 130))
     search = _SearchOptions(max_lag_s, verify, repeats, not decode_live, frames)
-    played = (f"at least {frames} frames per run (more above {frames / (2 * max_lag_s):.0f} Hz, up to {len(reader)})"
+    played = (f"at least {frames} frames per run (more above {search.longer_above_hz:.0f} Hz, up to {len(reader)})"
               if find_max_rate else f"{len(reader)} frames per setting at {rate:g} Hz")
     console.print(f"scfusion profile {source}: {played}; network {network}; Taichi threads {threads or 'all'}, torch "
                   f"{config.pipeline.torch_threads}; frames " + ("decoded during each run" if decode_live else
@@ -166,10 +166,22 @@ class _SearchOptions:
     decode_ahead: bool
     min_frames: int
 
+    @property
+    def _judging_s(self) -> float:
+        """The shortest stream that can judge completion's lag (ProfileRow.long_enough)."""
+        from scfusion_ti.run.profile import LAG_BOUNDS_PER_RUN
+
+        return LAG_BOUNDS_PER_RUN * self.max_lag_s
+
+    @property
+    def longer_above_hz(self) -> float:
+        """The rate above which --frames no longer stream long enough, so runs play more."""
+        return self.min_frames / self._judging_s
+
     def frames_at(self, rate: float, available: int) -> int:
-        """Frames a run at `rate` plays: --frames, or enough to stream for twice the lag bound (the
-        shortest run that can judge completion's lag), whichever is more, up to the recording's."""
-        return min(available, max(self.min_frames, math.ceil(rate * 2.0 * self.max_lag_s) + 1))
+        """Frames a run at `rate` plays: --frames, or enough to stream long enough to judge
+        completion's lag, whichever is more, up to the recording's."""
+        return min(available, max(self.min_frames, math.ceil(rate * self._judging_s) + 1))
 
 
 def _find_max_rates(console: Console, reader, config, completer, sizes: list[tuple[int, int]], voxels: list[float],
@@ -199,17 +211,19 @@ def _find_max_rates(console: Console, reader, config, completer, sizes: list[tup
                     trials[rate] = [run_once(rate) for _ in range(repeats)]
                 return trials[rate]
 
+            criteria = (
+                ("front_end", "front-end (no frame dropped, p95 within the frame budget)", lambda row: row.holds_rate),
+                ("completion", f"completion (mean lag <= {max_lag_s:g} s)",
+                 lambda row: row.completion_keeps_up(max_lag_s)),
+            )
+            # Both searches first (they share the trials), then each one's report and --verify.
             # A trial holds only if every one of its runs holds: with repeats > 1 the answer is conservative.
-            front_end = find_max_rate(lambda rate: all(row.holds_rate for row in trial(rate)))
-            completion = find_max_rate(lambda rate: all(row.completion_keeps_up(max_lag_s) for row in trial(rate)))
+            searches = {name: find_max_rate(lambda rate, holds=holds: all(holds(row) for row in trial(rate)))
+                        for name, _, holds in criteria}
             entry = {"width": width, "height": height, "voxel_size": voxel_size, "max_lag_s": max_lag_s,
                      "decoded_ahead": search.decode_ahead, "min_frames": search.min_frames}
-            for name, criterion, found, holds in (
-                ("front_end", "front-end (no frame dropped, p95 within the frame budget)", front_end,
-                 lambda row: row.holds_rate),
-                ("completion", f"completion (mean lag <= {max_lag_s:g} s)", completion,
-                 lambda row: row.completion_keeps_up(max_lag_s)),
-            ):
+            for name, criterion, holds in criteria:
+                found = searches[name]
                 # Per rate, the run that decided the trial: the first that failed, else the first.
                 runs = {rate: next((row for row in rows if not holds(row)), rows[0]) for rate, rows in trials.items()}
                 console.print(_max_rate_line(setting, name, criterion, found, runs, max_lag_s))
@@ -254,6 +268,12 @@ class _SweepBase:
     config: object
     completer: object
 
+    def open(self, every_factor: int = 1, **seen_by: object):
+        """The source again, every frame a search may play (`every_factor` times sparser), with these
+        sim: options over the command's."""
+        options = reader_options(self.up, self.every * every_factor, None, None, None)
+        return open_source(self.source, options, **{**self.seen_by, **seen_by})
+
 
 def _sweep(console: Console, base: _SweepBase, axes, search: _SearchOptions) -> list[dict]:
     """--find-max-rate once per value of each swept axis, the other settings at the base's."""
@@ -265,18 +285,16 @@ def _sweep(console: Console, base: _SweepBase, axes, search: _SearchOptions) -> 
         for value in axis.values:
             reader, config, completer, size, voxel = base.reader, base.config, base.completer, base.size, base.voxel
             if axis.name == "sensor":
-                reader = open_source(base.source, reader_options(base.up, base.every, None, None, None),
-                                     **{**base.seen_by, **parse_sim_sensor(value, base.source)})
+                reader = base.open(**parse_sim_sensor(value, base.source))
                 size = base.size if base.size_given else (reader.image_size() or base.size)
             elif axis.name == "size":
                 size = parse_size(value)
             elif axis.name == "voxel":
                 voxel = float(value)
             elif axis.name == "speed" and sim_seed(base.source) is not None:  # the walk rendered faster
-                reader = open_source(base.source, reader_options(base.up, base.every, None, None, None),
-                                     **{**base.seen_by, **parse_camera_speed(float(value), base.source)})
+                reader = base.open(**parse_camera_speed(float(value), base.source))
             elif axis.name == "speed":  # a recording: every k-th frame, so the camera moves k times as far
-                reader = open_source(base.source, reader_options(base.up, base.every * int(value), None, None, None))
+                reader = base.open(every_factor=int(value))
             elif axis.name == "threads":
                 config = replace(base.config, pipeline={"torch_threads": int(value)})
                 completer, config, _ = load_network(config)

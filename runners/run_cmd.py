@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import signal
 from dataclasses import dataclass
 from enum import Enum
@@ -24,7 +23,7 @@ from runners.options import (
     Trajectory,
     UpAxis,
 )
-from runners.sim_cmd import SENSOR_CHOICES, check_sensor_option
+from runners.sim_cmd import SENSOR_CHOICES, check_camera_speed, check_sensor_option
 from scfusion_ti.cli_support import reader_options, resolve_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.folder import RunFolderLock, discard_failed_run, prepare_run_folder
@@ -135,9 +134,8 @@ def parse_camera_speed(speed: Optional[float], source: str) -> dict[str, float]:
         return {}
     if sim_seed(source) is None:
         raise UserError("--camera-speed applies to sim: sources only (a recording's speed is its own)")
-    if not (math.isfinite(speed) and speed > 0):
-        raise UserError(f"--camera-speed: expected a factor > 0, e.g. 1.5 (got {speed:g})")
-    return {} if speed == 1.0 else {"speed": float(speed)}
+    speed = check_camera_speed(speed)
+    return {} if speed == 1.0 else {"speed": speed}
 
 
 SimFrames = typer.Option(

@@ -20,6 +20,13 @@ SENSOR_CHOICES = (f"model, with its default resolution, intrinsics and noise: {'
                   f"(default {DEFAULT_SENSOR}; the models and their sources: sim_sensor/sensors.py).")
 
 
+def check_camera_speed(speed: float) -> float:
+    """--camera-speed K: a finite factor > 0, or a one-line UserError."""
+    if not (math.isfinite(speed) and speed > 0):
+        raise UserError(f"--camera-speed: expected a factor > 0, e.g. 1.5 (got {speed:g})")
+    return float(speed)
+
+
 def check_sensor_option(name: str) -> SensorModel:
     """--sensor NAME: the sensor model, or a one-line UserError naming the known ones."""
     try:
@@ -59,8 +66,7 @@ def sim(
     width, height = check_sensor_option(sensor).resolution(width, height)
     if frames < 1:
         raise UserError(f"--frames must be at least 1 (got {frames})")
-    if not (math.isfinite(camera_speed) and camera_speed > 0):
-        raise UserError(f"--camera-speed: expected a factor > 0, e.g. 1.5 (got {camera_speed:g})")
+    check_camera_speed(camera_speed)
     if width < 16 or height < 16:
         raise UserError(f"--width and --height must be at least 16 (got {width}x{height})")
     _prepare(out, overwrite)

@@ -23,6 +23,11 @@ if TYPE_CHECKING:
     from scfusion_ti.backend.worker import Completes
 
 
+# A run judges a lag bound only if it streams for this many bounds: a shorter run's lag cannot exceed
+# its length, however far completion falls behind.
+LAG_BOUNDS_PER_RUN = 2.0
+
+
 @dataclass(frozen=True)
 class ProfileRow:
     width: int
@@ -76,9 +81,8 @@ class ProfileRow:
         return self.received / self.rate_hz if self.rate_hz > 0 else 0.0
 
     def long_enough(self, max_lag_s: float) -> bool:
-        """Whether the run streamed for at least twice the lag bound: a shorter run's lag cannot
-        exceed its length, however far completion falls behind."""
-        return self.run_s >= 2.0 * max_lag_s
+        """Whether the run streamed for at least LAG_BOUNDS_PER_RUN lag bounds (twice the bound)."""
+        return self.run_s >= LAG_BOUNDS_PER_RUN * max_lag_s
 
     def completion_keeps_up(self, max_lag_s: float) -> bool:
         """The rate was played for long enough to judge a lag bound (long_enough), sub-maps were
@@ -149,7 +153,6 @@ class DecodedFrames:
     rate")."""
 
     def __init__(self, reader: SequenceReader, width: int, height: int) -> None:
-        self.available = len(reader)
         self._source = resized(reader, width, height)
         self._frames: list[Frame] = []
 
