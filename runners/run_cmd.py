@@ -23,7 +23,7 @@ from runners.options import (
     Trajectory,
     UpAxis,
 )
-from runners.sim_cmd import SENSOR_CHOICES, check_camera_speed, check_sensor_option
+from runners.sim_cmd import PATH_CHOICES, SENSOR_CHOICES, check_camera_speed, check_path_option, check_sensor_option
 from scfusion_ti.cli_support import reader_options, resolve_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.folder import RunFolderLock, discard_failed_run, prepare_run_folder
@@ -138,15 +138,26 @@ def parse_camera_speed(speed: Optional[float], source: str) -> dict[str, float]:
     return {} if speed == 1.0 else {"speed": speed}
 
 
+def parse_scan_path(name: Optional[str], source: str) -> dict[str, str]:
+    """--path: the sim: recording's scan path, as open_source's scheme options ({} when not given
+    or the default walk, so that the walk's recording is asked for as before)."""
+    if name is None:
+        return {}
+    if sim_seed(source) is None:
+        raise UserError("--path applies to sim: sources only (a recording's path is its own)")
+    return {} if check_path_option(name) == "walk" else {"path": name}
+
+
 SimFrames = typer.Option(
     None, "--sim-frames", help=f"sim:SEED only: trajectory length in frames at 30 Hz (default {SIM_DEFAULT_FRAMES}), "
     "or 'full' for a whole scan of the room; rendered once into the cache."
 )
 SimSensor = typer.Option(None, "--sensor", help="sim:SEED only: the depth sensor " + SENSOR_CHOICES)
 CameraSpeed = typer.Option(
-    None, "--camera-speed", help="sim:SEED only: the camera this many times faster along the same walk, still at "
+    None, "--camera-speed", help="sim:SEED only: the camera this many times faster along the same path, still at "
     "30 Hz (e.g. 2: twice the distance between frames); rendered once into the cache."
 )
+ScanPath = typer.Option(None, "--path", help="sim:SEED only: the scan path: " + PATH_CHOICES)
 NoCompletion = typer.Option(False, "--no-completion", help="Mapping only: no semantic completion.")
 CRFSwitch = typer.Option(
     None, "--crf/--no-crf", help="Regularise completed sub-maps with the dense CRF, or not (default: crf.enabled, off: "
@@ -194,6 +205,7 @@ def run(
     sim_frames: Optional[str] = SimFrames,
     sensor: Optional[str] = SimSensor,
     camera_speed: Optional[float] = CameraSpeed,
+    path: Optional[str] = ScanPath,
     up: Optional[str] = UpAxis,
     every: int = Every,
     frames: Optional[int] = Frames,
@@ -246,7 +258,8 @@ def run(
     config = resolve_config(point.config if point else config_file, overrides,
                             *_flag_overrides(backend, arch, threads, colour))
     length = parse_sim_frames(sim_frames, source)
-    seen_by = {**parse_sim_sensor(sensor, source), **parse_camera_speed(camera_speed, source)}
+    seen_by = {**parse_sim_sensor(sensor, source), **parse_camera_speed(camera_speed, source),
+               **parse_scan_path(path, source)}
     options = reader_options(up, every, frames, intrinsics, trajectory, depth_scale,
                              start_after=point.last_frame if point else None, format_name=format_name,
                              colour=config.output.colour == "rgb")

@@ -11,10 +11,13 @@ import typer
 
 from scfusion_ti.errors import UserError
 from sim_sensor.sensors import DEFAULT_SENSOR, SENSORS, SensorModel, sensor_model
+from sim_sensor.source import check_scan_path
 
 # What a recording consists of; --overwrite removes exactly these, nothing else in the folder.
 _RECORDING_PARTS = ("depth", "pose", "intrinsic", "label", "gt_voxels.npz", "gt_mesh.ply", "preview.png", "room.json")
 
+# --path's help, after "the scan path" (scfusion run shares it).
+PATH_CHOICES = "walk (hand-held, round the room; default) or spin (turning on the spot, 6 s a turn)."
 # --sensor's help, after "the depth sensor" (scfusion run shares it).
 SENSOR_CHOICES = (f"model, with its default resolution, intrinsics and noise: {', '.join(SENSORS)} "
                   f"(default {DEFAULT_SENSOR}; the models and their sources: sim_sensor/sensors.py).")
@@ -25,6 +28,14 @@ def check_camera_speed(speed: float) -> float:
     if not (math.isfinite(speed) and speed > 0):
         raise UserError(f"--camera-speed: expected a factor > 0, e.g. 1.5 (got {speed:g})")
     return float(speed)
+
+
+def check_path_option(name: str) -> str:
+    """--path NAME: a scan path of sim_sensor.source.SCAN_PATHS, or a one-line UserError naming them."""
+    try:
+        return check_scan_path(name)
+    except UserError as error:
+        raise UserError(f"--path: {error}") from None
 
 
 def check_sensor_option(name: str) -> SensorModel:
@@ -51,14 +62,15 @@ def sim(
     ),
     sensor: str = typer.Option(DEFAULT_SENSOR, "--sensor", help="The depth sensor " + SENSOR_CHOICES),
     camera_speed: float = typer.Option(
-        1.0, "--camera-speed", help="The camera this many times faster along the same walk, still at 30 Hz."
+        1.0, "--camera-speed", help="The camera this many times faster along the same path, still at 30 Hz."
     ),
+    path: str = typer.Option("walk", "--path", help="The scan path: " + PATH_CHOICES),
 ) -> None:
-    """Render room SEED along a hand-held trajectory into a ScanNet export, plus gt_voxels.npz,
-    gt_mesh.ply, preview.png, label/<i>.png and room.json.
+    """Render room SEED along a hand-held trajectory (or a standing spin) into a ScanNet export,
+    plus gt_voxels.npz, gt_mesh.ply, preview.png, label/<i>.png and room.json.
 
     Example: scfusion sim 0 --out /tmp/room0 --frames 300 (--generator v2 for a v2 room,
-    --sensor realsense_d435 for a RealSense D435 at 848x480)
+    --sensor realsense_d435 for a RealSense D435 at 848x480, --path spin to turn on the spot)
     """
     if seed < 0:
         raise UserError(f"sim: SEED must be >= 0 (got {seed})")
@@ -67,13 +79,14 @@ def sim(
     if frames < 1:
         raise UserError(f"--frames must be at least 1 (got {frames})")
     check_camera_speed(camera_speed)
+    check_path_option(path)
     if width < 16 or height < 16:
         raise UserError(f"--width and --height must be at least 16 (got {width}x{height})")
     _prepare(out, overwrite)
     from sim_sensor.record import record  # pyrender loads only for this command
 
     summary = record(seed, out, frames=frames, noise=noise, width=width, height=height, generator=generator,
-                     sensor=sensor, speed=camera_speed)
+                     sensor=sensor, speed=camera_speed, path=path)
     typer.echo(f"rendered and wrote {summary.frames} frames in {summary.render_seconds:.1f} s ({summary.fps:.1f} frames/s)")
     typer.echo(f"wrote {out} (look at {out / 'preview.png'})")
 

@@ -17,6 +17,7 @@ from scfusion_ti.errors import UserError
 from sim_sensor.record import SIMULATOR_VERSION, record
 from sim_sensor.scene import GENERATORS
 from sim_sensor.sensors import DEFAULT_SENSOR, sensor_model
+from sim_sensor.source import check_scan_path
 
 log = logging.getLogger("scfusion")
 
@@ -37,16 +38,18 @@ def recording_key(
     generator: str = "v1",
     sensor: str = DEFAULT_SENSOR,
     speed: float = 1.0,
+    path: str = "walk",
 ) -> str:
-    """The cache folder's name; v1 rooms seen by the default sensor keep the names they had before
-    v2 rooms and sensors existed, so that caches stay valid."""
+    """The cache folder's name; v1 rooms walked and seen by the default sensor keep the names they
+    had before v2 rooms, sensors, speeds and scan paths existed, so that caches stay valid."""
     length = "full" if frames is None else f"{frames}f"
     skip = "" if every == 1 else f"_every{every}"
     rooms = "" if generator == "v1" else f"_{generator}rooms"
     seen_by = "" if sensor == DEFAULT_SENSOR else f"_{sensor}"
     faster = "" if speed == 1.0 else f"_speed{speed:g}x"
-    return (f"v{SIMULATOR_VERSION}{rooms}{seen_by}_room{seed}_{length}{skip}{faster}_{'noisy' if noise else 'clean'}"
-            f"_{width}x{height}")
+    along = "" if path == "walk" else f"_{path}"
+    return (f"v{SIMULATOR_VERSION}{rooms}{seen_by}_room{seed}_{length}{skip}{faster}{along}"
+            f"_{'noisy' if noise else 'clean'}_{width}x{height}")
 
 
 def recording_for(
@@ -59,6 +62,7 @@ def recording_for(
     generator: str = "v1",
     sensor: str = DEFAULT_SENSOR,
     speed: float = 1.0,
+    path: str = "walk",
 ) -> Path:
     """The folder of room `seed`'s recording (a ScanNet export with ground truth), rendered on first use.
 
@@ -67,11 +71,13 @@ def recording_for(
     every: render only one frame in `every` (the skip-frame protocol renders 1 in 200, not all).
     generator: the room generator, v1 (the benchmark's rooms) or v2.
     sensor: the depth sensor model (sim_sensor.sensors.SENSORS; kinect_v1 by default).
-    speed: the camera that many times faster along the same walk (still 30 Hz; > 0).
+    speed: the camera that many times faster along the same path (still 30 Hz; > 0).
+    path: the scan path, walk (the hand-held walk) or spin (a standing spin); source.SCAN_PATHS.
     """
     if generator not in GENERATORS:
         raise UserError(f"sim:{seed}: unknown room generator {generator!r} (choose from {', '.join(GENERATORS)})")
     try:
+        check_scan_path(path)
         width, height = sensor_model(sensor).resolution(width, height)
     except UserError as error:
         raise UserError(f"sim:{seed}: {error}") from None
@@ -84,7 +90,7 @@ def recording_for(
     if frames is not None and frames < 1:
         raise UserError(f"sim:{seed}: a recording needs at least one frame (got {frames})")
     root = cache_root()
-    final = root / recording_key(seed, frames, noise, width, height, every, generator, sensor, speed)
+    final = root / recording_key(seed, frames, noise, width, height, every, generator, sensor, speed, path)
     if _complete(final):
         return final
     try:
@@ -93,9 +99,10 @@ def recording_for(
         raise UserError(f"{root}: cannot create the simulator cache ({error.strerror}); set SCFUSION_CACHE") from None
     log.info("rendering sim:%d (%s rooms, %s) once into %s", seed, generator, sensor, final)
     staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=root))
+    along = {} if path == "walk" else {"path": path}  # a walk is recorded exactly as before paths existed
     try:
         record(seed, staging, frames=frames, noise=noise, width=width, height=height, every=every, generator=generator,
-               sensor=sensor, speed=speed)
+               sensor=sensor, speed=speed, **along)
         _move_into_place(staging, final)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

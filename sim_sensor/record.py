@@ -52,22 +52,24 @@ def record(
     generator: str = "v1",
     sensor: str = DEFAULT_SENSOR,
     speed: float = 1.0,
+    path: str = "walk",
 ) -> RecordingSummary:
     """Render room `seed` of `generator` (v1, v2) along a trajectory of `frames` frames (None: a
     full scan) into `out_dir`, seen by `sensor` (sim_sensor.sensors.SENSORS) at width x height
     (each not given: the sensor's default resolution), with its noise unless noise is False;
     with `every` > 1 only one frame in `every` is rendered (a skip-frame recording; files keep the
-    trajectory's frame numbers); speed: the camera that many times faster along the same walk."""
+    trajectory's frame numbers); speed: the camera that many times faster along the same path;
+    path: the hand-held walk or a standing spin (sim_sensor.source.SCAN_PATHS)."""
     out_dir = Path(out_dir)
     voxel_size = voxel_size or MapConfig().voxel_size
     sequence = simulated_sequence(seed, frames, every=every, noise=noise, width=width, height=height,
-                                  generator=generator, sensor=sensor, speed=speed)
+                                  generator=generator, sensor=sensor, speed=speed, path=path)
     try:
         seconds = _write_frames(sequence, out_dir, progress)
     finally:
         sequence.camera.close()
     write_ground_truth(sequence.scene, out_dir, voxel_size, sequence)
-    _write_room_json(sequence, out_dir, noise, voxel_size, sensor, speed)
+    _write_room_json(sequence, out_dir, noise, voxel_size, sensor, speed, path)
     return RecordingSummary(out_dir=out_dir, frames=len(sequence), render_seconds=seconds)
 
 
@@ -97,7 +99,7 @@ def write_ground_truth(scene: Scene, out_dir: Path, voxel_size: float, sequence:
 
 
 def _write_room_json(sequence: SimulatedSequence, out_dir: Path, noise: bool, voxel_size: float, sensor: str,
-                     speed: float = 1.0) -> None:
+                     speed: float = 1.0, path: str = "walk") -> None:
     trajectory = sequence.trajectory
     steps = np.linalg.norm(np.diff(trajectory.positions, axis=0), axis=1)
     info = {
@@ -108,6 +110,7 @@ def _write_room_json(sequence: SimulatedSequence, out_dir: Path, noise: bool, vo
         "noise": noise,
         "sensor": sensor,
         "camera_speed": speed,
+        "scan_path": path,
         "width": sequence.camera.width,
         "height": sequence.camera.height,
         "intrinsics": sequence.intrinsics.tolist(),

@@ -10,7 +10,9 @@ from scfusion_ti.sensor.frame import Frame
 from sim_sensor.camera import DepthCamera
 from sim_sensor.scene import NOISE_STREAM, Scene, build_scene
 from sim_sensor.sensors import DEFAULT_SENSOR, sensor_model
+from sim_sensor.source import SCAN_PATHS
 from sim_sensor.trajectory import Trajectory, plan_trajectory
+from sim_sensor.trajectory_spin import plan_spin
 
 
 class DepthNoise(Protocol):
@@ -87,15 +89,26 @@ def simulated_sequence(
     generator: str = "v1",
     sensor: str = DEFAULT_SENSOR,
     speed: float = 1.0,
+    path: str = "walk",
 ) -> SimulatedSequence:
     """Room `seed` of `generator`, a trajectory of `trajectory_frames` (None: a full scan, two
-    rounds of the room), seen by `sensor` (sim_sensor.sensors) at width x height (each not given:
-    the sensor's default) with its intrinsics, or by `camera` (reused across rooms); the sensor's
-    noise if asked; the camera `speed` times faster along the same walk (trajectory.sped_up);
-    renders nothing yet."""
+    rounds of the room or two turns of a spin), seen by `sensor` (sim_sensor.sensors) at width x
+    height (each not given: the sensor's default) with its intrinsics, or by `camera` (reused
+    across rooms); the sensor's noise if asked; the camera `speed` times faster along the same path
+    (trajectory.sped_up, trajectory_spin.plan_spin); `path` the hand-held walk (trajectory.py) or a standing spin
+    (trajectory_spin.py); renders nothing yet."""
     model = sensor_model(sensor)
     width, height = model.resolution(width, height)
     scene = build_scene(seed, generator)
-    trajectory = plan_trajectory(scene, trajectory_frames, speed)
+    trajectory = plan_path(scene, trajectory_frames, speed, path)
     camera = camera or DepthCamera(model.intrinsics(width, height), width, height)
     return SimulatedSequence(scene, trajectory, camera, every=every, noise=model if noise else None)
+
+
+def plan_path(scene: Scene, frames: int | None, speed: float = 1.0, path: str = "walk") -> Trajectory:
+    """The poses of scan path `path` (sim_sensor.source.SCAN_PATHS) through the room."""
+    if path == "walk":
+        return plan_trajectory(scene, frames, speed)
+    if path == "spin":
+        return plan_spin(scene, frames, speed)
+    raise ValueError(f"unknown scan path {path!r} (choose from {', '.join(SCAN_PATHS)})")
