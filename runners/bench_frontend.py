@@ -1,12 +1,18 @@
 """`scfusion bench frontend SOURCE`: our input processing + mapping per frame against Open3D's
-VoxelBlockGrid TSDF integration, interleaved frame by frame (the benchmark itself:
+VoxelBlockGrid TSDF integration and OctoMap's OcTree, interleaved frame by frame (the benchmark itself:
 scfusion_ti/bench/frontend.py). Taichi's thread count is fixed per process, so `--threads 1` is a
-separate invocation.
+separate invocation; `scfusion bench frontend-suite` runs one such process per scan kind and thread
+count (scfusion_ti/bench/frontend_suite.py) and prints one table.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
+import tempfile
+import time
 from pathlib import Path
 from typing import Optional
 
@@ -16,6 +22,7 @@ from rich.console import Console
 from rich.table import Table
 
 from runners.options import ConfigFile, Every, SetOverrides, UpAxis
+from runners.run_cmd import CameraSpeed, ScanPath, parse_camera_speed, parse_scan_path
 from scfusion_ti.bench.frontend import (
     AIM_RATIO,
     EXPECTED_SIZE,
@@ -26,24 +33,68 @@ from scfusion_ti.bench.frontend import (
     OPEN3D_VOXEL,
     TARGET_BYTES_PER_VOXEL,
     TARGET_HZ,
+    TARGET_OCTOMAP_SPEEDUP,
     TARGET_RATIO,
     FrontendResult,
     compare,
+    cycled,
+    default_octomap_every,
     import_systems,
     median,
     p95,
     preload_frames,
+    result_document,
+)
+from scfusion_ti.bench.frontend_suite import (
+    SUITE_FRAMES,
+    SUITE_THREADS,
+    NotRun,
+    RunRow,
+    ScanKind,
+    SuiteOptions,
+    SuiteRow,
+    default_redwood,
+    octomap_met,
+    ratio_met,
+    row_from_document,
+    run_arguments,
+    scan_kinds,
+    unavailable,
+    verdicts,
+)
+from scfusion_ti.bench.octomap_reference import (
+    DISCRETISED,
+    OCTOMAP_HINT,
+    OCTOMAP_MODES,
+    OCTOMAP_RESOLUTION,
+    OctoMapIntegrator,
+    check_mode,
+    import_octomap,
 )
 from scfusion_ti.cli_support import resolve_config
+from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.frame import Frame
+from scfusion_ti.text import printable
+
+NO_OCTOMAP, OCTOMAP_NOT_INSTALLED = "--no-octomap", "not installed"
 
 
-def _verdict(ok: bool) -> str:
+def _verdict(ok: Optional[bool]) -> str:
+    if ok is None:
+        return "[yellow]not measured[/yellow]"
     return "[green]met[/green]" if ok else "[red]missed[/red]"
 
 
+def _one_in(every: int) -> str:
+    return "every frame" if every == 1 else f"1 frame in {every}"
+
+
+def _load_average() -> str:
+    return ", ".join(f"{value:.2f}" for value in os.getloadavg())
+
+
 def report(console: Console, result: FrontendResult) -> None:
-    """The per-frame table, then the ratio, rate and memory against their targets."""
+    """The per-frame table, then the ratios, rate and memory against their targets."""
     samples = result.samples
     ours, theirs = median(samples.ours), median(samples.open3d)
     table = Table(title="Per frame, ms (ti.sync included)", title_justify="left")
@@ -57,16 +108,49 @@ def report(console: Console, result: FrontendResult) -> None:
     table.add_row("Open3D TSDF", f"{theirs:.2f}", f"{np.mean(samples.open3d):.2f}",
                   f"{p95(samples.open3d):.2f}", f"{1000 / theirs:.1f}",
                   f"{median(samples.open3d_blocks_per_frame):.0f}", str(result.open3d_blocks))
+    _octomap_row(table, result)
     console.print(table)
     console.print("blocks/frame: blocks updated per frame (ours: the surface band and the free space the rays "
                   "cross; Open3D: the truncation band only); blocks: allocated at the end")
     ratio, bytes_per_voxel = result.ratio, result.bytes_per_voxel
     console.print(f"ratio ours / Open3D (medians): {ratio:.2f}  target <= {TARGET_RATIO:g} {_verdict(ratio <= TARGET_RATIO)}, "
                   f"aim <= {AIM_RATIO:g} {_verdict(ratio <= AIM_RATIO)}")
+    _octomap_lines(console, result)
     console.print(f"ours at {result.ours_hz:.1f} Hz: target >= {TARGET_HZ:g} Hz {_verdict(result.ours_hz >= TARGET_HZ)}")
     console.print(f"map memory: {bytes_per_voxel:.2f} bytes per allocated voxel (measured, Taichi's pool included), "
                   f"{result.map_mib:.1f} MiB for {result.ours_blocks} blocks; target <= {TARGET_BYTES_PER_VOXEL:g} "
                   f"{_verdict(bytes_per_voxel <= TARGET_BYTES_PER_VOXEL)}")
+
+
+def _octomap_row(table: Table, result: FrontendResult) -> None:
+    samples = result.samples
+    if result.octomap is None:
+        table.add_row("OctoMap", result.octomap_missing or "", "", "", "", "", "")
+        return
+    octomap = median(samples.octomap)
+    table.add_row("OctoMap", f"{octomap:.2f}", f"{np.mean(samples.octomap):.2f}",
+                  f"{p95(samples.octomap):.2f}", f"{1000 / octomap:.1f}", "", f"{result.octomap.leaf_nodes} leaves")
+
+
+def _octomap_lines(console: Console, result: FrontendResult) -> None:
+    speedup = result.octomap_speedup
+    if result.octomap is None or speedup is None:
+        return
+    samples, tree_mib = result.samples, result.octomap.memory_bytes / 2**20
+    console.print(f"OctoMap / ours (medians on the {len(samples.octomap)} frames OctoMap integrated, "
+                  f"{_one_in(result.octomap.every)}; ours there {median(samples.ours_on_octomap_frames):.2f} ms): "
+                  f"{speedup:.1f}x  target >= {TARGET_OCTOMAP_SPEEDUP:g}x {_verdict(octomap_met(speedup))}; "
+                  f"{median(samples.octomap_rays):.0f} rays per insert, tree {tree_mib:.1f} MiB")
+
+
+def _octomap(enabled: bool, mode: str) -> tuple[Optional[OctoMapIntegrator], Optional[str]]:
+    """The OctoMap integrator, or None and why (pyoctomap loads here, after Open3D: no OpenMP of its own)."""
+    if not enabled:
+        return None, NO_OCTOMAP
+    try:
+        return OctoMapIntegrator(import_octomap(), mode), None
+    except UserError:  # the benchmark runs on without it; _describe_octomap prints the hint
+        return None, OCTOMAP_NOT_INSTALLED
 
 
 def frontend(
@@ -74,6 +158,10 @@ def frontend(
     frames: int = typer.Option(150, "--frames", min=2, help="Frames to preload and integrate."),
     every: int = Every,
     up: Optional[str] = UpAxis,
+    camera_speed: Optional[float] = CameraSpeed,
+    path: Optional[str] = ScanPath,
+    cycle: bool = typer.Option(False, "--cycle", help="Feed a recording shorter than --frames cyclically, in "
+                               "order, until --frames are integrated (e.g. a 5-frame sample)."),
     threads: int = typer.Option(0, "--threads", min=0, help="Taichi CPU threads (0: all cores)."),
     open3d_threads: Optional[int] = typer.Option(
         None, "--open3d-threads", min=0, help="Open3D's OpenMP threads (default: as --threads; 0: all cores)."
@@ -81,41 +169,259 @@ def frontend(
     trunc_voxels: float = typer.Option(
         OPEN3D_TRUNC_VOXELS, "--open3d-trunc-voxels", min=0.5, help="Open3D's truncation in voxels (its default 8)."
     ),
+    no_octomap: bool = typer.Option(False, "--no-octomap", help="Leave OctoMap out (it is slow)."),
+    octomap_every: Optional[int] = typer.Option(
+        None, "--octomap-every", min=1, help="OctoMap integrates every K-th preloaded frame (default: about 30 "
+        "frames; with --cycle, K coprime with the recording's length)."
+    ),
+    octomap_mode: str = typer.Option(
+        DISCRETISED, "--octomap-mode", help="OctoMap's inserts: discretised (one ray per end-point voxel) or rays "
+        "(one per pixel)."
+    ),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the results as JSON here."),
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
 ) -> None:
-    """Time our front-end against Open3D's TSDF integration, interleaved per frame.
+    """Time our front-end against Open3D's TSDF integration and OctoMap, interleaved per frame.
 
-    Prints both medians, their ratio, frames per second, active blocks and our measured map memory.
+    Prints the medians, the ratios, frames per second, active blocks and our measured map memory.
 
     Examples:
 
       scfusion bench frontend sim:0 --frames 150
 
-      scfusion bench frontend sim:0 --frames 150 --threads 1
+      scfusion bench frontend sim:0 --frames 150 --threads 1 --camera-speed 3
+
+      scfusion bench frontend ../shared/data/redwood_livingroom_5frames --cycle --octomap-mode rays
     """
+    check_mode(octomap_mode)
+    _check_json_path(json_path)
+    scheme_options = {**parse_camera_speed(camera_speed, source), **parse_scan_path(path, source)}
     config = resolve_config(config_file, overrides, "pipeline.completion=false", f"pipeline.taichi_threads={threads}")
     o3d = import_systems(threads if open3d_threads is None else open3d_threads)
+    octomap, octomap_missing = _octomap(not no_octomap, octomap_mode)
     console = Console(highlight=False, soft_wrap=True)
-    loaded, reader = preload_frames(source, frames, every, up)
-    _describe(console, source, loaded, threads, open3d_threads, trunc_voxels, o3d.__version__)
-    report(console, compare(config, loaded, reader, threads, o3d, trunc_voxels))
+    loaded, reader = preload_frames(source, frames, every, up, scheme_options)
+    recorded = len(loaded)
+    if cycle:
+        loaded = cycled(loaded, frames)
+    every_kth = octomap_every or default_octomap_every(len(loaded), recorded if recorded < len(loaded) else None)
+    _describe(console, source, loaded, recorded, threads, open3d_threads, trunc_voxels, o3d.__version__)
+    _describe_octomap(console, octomap, octomap_missing, every_kth, len(loaded))
+    result = compare(config, loaded, reader, threads, o3d, trunc_voxels, octomap, every_kth, octomap_missing)
+    report(console, result)
+    if json_path is not None:
+        facts = {"source": printable(source), "frames_recorded": recorded, "threads": threads,
+                 "open3d_threads": threads if open3d_threads is None else open3d_threads,
+                 "cpus": os.cpu_count(), "load_average": list(os.getloadavg())}
+        json_path.write_text(json.dumps({**facts, **result_document(result)}, indent=2) + "\n")
 
 
-def _describe(console: Console, source: str, loaded: list[Frame], threads: int, open3d_threads: Optional[int],
-              trunc_voxels: float, open3d_version: str) -> None:
+def _check_json_path(json_path: Optional[Path]) -> None:
+    if json_path is not None and not json_path.parent.is_dir():
+        raise UserError(f"{json_path}: --json folder {json_path.parent} not found")
+
+
+def _describe(console: Console, source: str, loaded: list[Frame], recorded: int, threads: int,
+              open3d_threads: Optional[int], trunc_voxels: float, open3d_version: str) -> None:
     size = (loaded[0].width, loaded[0].height)
-    load = ", ".join(f"{value:.2f}" for value in os.getloadavg())
-    console.print(f"bench frontend {source}: {len(loaded)} frames of {size[0]}x{size[1]} preloaded; "
-                  f"{os.cpu_count()} CPUs, load average {load}")
+    fed = f"{len(loaded)} frames" if recorded == len(loaded) else \
+        f"{recorded} frames fed cyclically to {len(loaded)}"
+    console.print(f"bench frontend {printable(source)}: {fed} of {size[0]}x{size[1]} preloaded; "
+                  f"{os.cpu_count()} CPUs, load average {_load_average()}")
     o3d_threads = threads if open3d_threads is None else open3d_threads
     console.print(f"ours: Taichi cpu, {threads or 'all'} threads, carving free space; Open3D {open3d_version} "
                   f"VoxelBlockGrid: {OPEN3D_VOXEL} m voxels, blocks of {OPEN3D_BLOCK_RESOLUTION}^3, depth max "
                   f"{OPEN3D_DEPTH_MAX:g} m, truncation {trunc_voxels:g} voxels, CPU, {o3d_threads or 'all'} threads")
-    if size != EXPECTED_SIZE or len(loaded) < MIN_FRAMES:
-        console.print(f"[yellow]note: the targets are for at least {MIN_FRAMES} frames of "
+    if size != EXPECTED_SIZE or recorded < MIN_FRAMES:
+        console.print(f"[yellow]note: the targets are for at least {MIN_FRAMES} recorded frames of "
                       f"{EXPECTED_SIZE[0]}x{EXPECTED_SIZE[1]}[/yellow]")
+
+
+def _describe_octomap(console: Console, octomap: Optional[OctoMapIntegrator], missing: Optional[str],
+                      every_kth: int, frames: int) -> None:
+    if octomap is None:
+        if missing == OCTOMAP_NOT_INSTALLED:
+            console.print(f"[yellow]OctoMap left out: {OCTOMAP_HINT}[/yellow]")
+        return
+    timed = len(range(0, frames, every_kth))
+    console.print(f"OctoMap (pyoctomap {octomap.octomap.__version__}) OcTree: {OCTOMAP_RESOLUTION} m, "
+                  f"inserts {octomap.mode} ({OCTOMAP_MODES[octomap.mode]}), free space along every ray, depth max "
+                  f"{octomap.depth_max:g} m, 1 thread (its liboctomap has no OpenMP); {_one_in(every_kth)} "
+                  f"({timed} of {frames}), compared with ours on those frames")
+
+
+# --- the suite: one process per scan kind and thread count ---------------------------------------
+
+
+def _run_once(kind: ScanKind, threads: int, options: SuiteOptions, folder: Path) -> SuiteRow:
+    """One `bench frontend` process; its row from the JSON it wrote, or why it failed (its last line)."""
+    json_path = folder / f"{kind.name}_{threads}.json"
+    command = [sys.executable, "-m", "runners.cli", "bench", "frontend",
+               *run_arguments(kind, threads, options, json_path)]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode != 0 or not json_path.is_file():
+        lines = (done.stderr.strip() or done.stdout.strip() or f"exit status {done.returncode}").splitlines()
+        return NotRun(kind.name, threads, f"failed: {lines[-1]}", failed=True)
+    return row_from_document(kind.name, threads, json.loads(json_path.read_text()))
+
+
+def _progress(console: Console, row: SuiteRow, seconds: float) -> None:
+    if isinstance(row, NotRun):
+        console.print(f"  [red]{row.reason}[/red] ({seconds:.0f} s)")
+        return
+    octomap = "" if row.octomap_ms is None else f", OctoMap {row.octomap_ms:.1f} ms"
+    console.print(f"  ours {row.ours_ms:.2f} ms, Open3D {row.open3d_ms:.2f} ms{octomap} ({seconds:.0f} s)")
+
+
+def run_suite(console: Console, kinds: list[ScanKind], threads: list[int], options: SuiteOptions) -> list[SuiteRow]:
+    """Each available kind at each thread count, one process each, in order."""
+    rows: list[SuiteRow] = []
+    with tempfile.TemporaryDirectory(prefix="scfusion-frontend-suite-") as folder:
+        for kind in kinds:
+            problem = unavailable(kind)
+            if problem is not None:
+                console.print(f"{kind.name}: [yellow]unavailable: {problem}[/yellow]")
+                rows.append(NotRun(kind.name, None, f"unavailable: {problem}"))
+                continue
+            for count in threads:
+                console.print(f"{kind.name}, {count} thread{'s' if count != 1 else ''}: {kind.description}")
+                start = time.perf_counter()
+                rows.append(_run_once(kind, count, options, Path(folder)))
+                _progress(console, rows[-1], time.perf_counter() - start)
+    return rows
+
+
+def _ratio_cell(value: Optional[float], met: bool, suffix: str = "") -> str:
+    if value is None:
+        return ""
+    colour = "green" if met else "red"
+    return f"[{colour}]{value:.2f}{suffix}[/{colour}]"
+
+
+def suite_table(rows: list[SuiteRow]) -> Table:
+    """Scan kind x threads x {ours, Open3D, OctoMap}, with the ratios, blocks per frame and memory."""
+    table = Table(title="bench frontend-suite: per frame, medians (ti.sync included)", title_justify="left")
+    for name in ("scan", "threads", "ours ms", "Open3D ms", "OctoMap ms", "ours/Open3D", "OctoMap/ours",
+                 "blocks/frame ours", "blocks/frame Open3D", "bytes/voxel", "note"):
+        table.add_column(name, justify="left" if name in ("scan", "note") else "right")
+    for row in rows:
+        if isinstance(row, NotRun):
+            threads = "" if row.threads is None else str(row.threads)
+            table.add_row(row.kind, threads, "", "", "", "", "", "", "", "", row.reason)
+            continue
+        octomap = f"{row.octomap_ms:.1f}" if row.octomap_ms is not None else (row.octomap_missing or "")
+        speedup = row.octomap_speedup
+        table.add_row(
+            row.kind, str(row.threads), f"{row.ours_ms:.2f}", f"{row.open3d_ms:.2f}", octomap,
+            _ratio_cell(row.ratio, ratio_met(row.ratio)),
+            _ratio_cell(speedup, speedup is not None and octomap_met(speedup), "x"),
+            f"{row.ours_blocks_per_frame:.0f}", f"{row.open3d_blocks_per_frame:.0f}", f"{row.bytes_per_voxel:.2f}",
+            f"{row.frames_recorded} recorded frames, cyclic" if row.cyclic else "",
+        )
+    return table
+
+
+def _notes(rows: list[SuiteRow], options: SuiteOptions) -> list[str]:
+    measured = [row for row in rows if isinstance(row, RunRow) and row.octomap_ms is not None]
+    notes = [f"each run: its own process (`scfusion bench frontend`), {options.frames} preloaded frames, all three "
+             "interleaved frame by frame; Open3D on as many threads as ours"]
+    if measured:
+        feeds: dict[tuple[int, int], list[str]] = {}
+        for row in measured:
+            feeds.setdefault((row.octomap_every, row.octomap_frames), []).append(row.kind)
+        which = "; ".join(f"{_one_in(every)} ({count} of {options.frames}) for {', '.join(dict.fromkeys(kinds))}"
+                          for (every, count), kinds in feeds.items())
+        notes.append(f"OctoMap: inserts {measured[0].octomap_mode}, 1 thread, only some frames: {which}; "
+                     "OctoMap/ours: the medians on those same frames")
+    for kind in dict.fromkeys(row.kind for row in rows if isinstance(row, RunRow) and row.cyclic):
+        recorded = next(row.frames_recorded for row in rows if isinstance(row, RunRow) and row.kind == kind)
+        notes.append(f"{kind}: its {recorded} recorded frames fed cyclically, in order, to the same maps until "
+                     f"{options.frames} were integrated")
+    notes.append("blocks/frame: blocks updated per frame (ours: the surface band and the free space the rays "
+                 "cross; Open3D: the truncation band only); bytes/voxel: ours, measured, Taichi's pool included")
+    return notes
+
+
+def print_suite(console: Console, rows: list[SuiteRow], options: SuiteOptions) -> None:
+    """The table, its notes, then each target met or missed."""
+    console.print(suite_table(rows))
+    for note in _notes(rows, options):
+        console.print(note)
+    for verdict in verdicts(rows):
+        console.print(f"{verdict.target}: {_verdict(verdict.met)} ({verdict.detail})")
+
+
+def _parse_threads(text: str) -> list[int]:
+    try:
+        counts = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        counts = []
+    if not counts or any(count < 1 for count in counts):
+        raise UserError(f"--threads: expected comma-separated thread counts >= 1, e.g. 1,2 (got '{text}')")
+    return counts
+
+
+def _parse_kinds(text: Optional[str], known: dict[str, ScanKind]) -> list[ScanKind]:
+    if text is None:
+        return list(known.values())
+    names = [part.strip() for part in text.split(",") if part.strip()]
+    unknown = [name for name in names if name not in known]
+    if unknown or not names:
+        raise UserError(f"--kinds: unknown scan kind '{', '.join(unknown) or text}' (choose from {', '.join(known)})")
+    return [known[name] for name in names]
+
+
+def frontend_suite(
+    kinds_text: Optional[str] = typer.Option(
+        None, "--kinds", help="Comma-separated scan kinds (default all): walk (sim:0), spin (sim:0 turning on the "
+        "spot), fast (sim:0, camera 3x faster), redwood (the shared 5-frame sample, cyclically)."
+    ),
+    threads_text: str = typer.Option(",".join(map(str, SUITE_THREADS)), "--threads",
+                                     help="Comma-separated thread counts (ours and Open3D)."),
+    frames: int = typer.Option(SUITE_FRAMES, "--frames", min=2, help="Frames per run."),
+    redwood: Optional[Path] = typer.Option(
+        None, "--redwood", help="The Redwood sample folder (default: ../shared/data/redwood_livingroom_5frames)."
+    ),
+    no_octomap: bool = typer.Option(False, "--no-octomap", help="Leave OctoMap out (it is slow)."),
+    octomap_every: Optional[int] = typer.Option(None, "--octomap-every", min=1,
+                                                help="OctoMap integrates every K-th frame (default: about 30)."),
+    octomap_mode: str = typer.Option(DISCRETISED, "--octomap-mode", help="discretised or rays (see bench frontend)."),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the rows and verdicts as JSON here."),
+    config_file: Optional[Path] = ConfigFile,
+    overrides: Optional[list[str]] = SetOverrides,
+) -> None:
+    """Run bench frontend on each scan kind at each thread count (one process each) and print one table.
+
+    Prints scan kind x threads x {ours, Open3D, OctoMap}, the ratios, blocks per frame and bytes per voxel.
+
+    Then the targets: ours / Open3D <= 1 everywhere, ours >= 20x faster than OctoMap, 2 threads >= 1.5x 1.
+
+    Examples:
+
+      scfusion bench frontend-suite
+
+      scfusion bench frontend-suite --kinds walk,redwood --frames 60 --no-octomap
+    """
+    check_mode(octomap_mode)
+    _check_json_path(json_path)
+    kinds = _parse_kinds(kinds_text, scan_kinds(redwood or default_redwood()))
+    threads = _parse_threads(threads_text)
+    options = SuiteOptions(frames, not no_octomap, octomap_every, octomap_mode, config_file, tuple(overrides or ()))
+    console = Console(highlight=False, soft_wrap=True)
+    console.print(f"bench frontend-suite: {len(kinds)} scan kinds x threads {', '.join(map(str, threads))}; "
+                  f"{os.cpu_count()} CPUs, load average {_load_average()}")
+    rows = run_suite(console, kinds, threads, options)
+    print_suite(console, rows, options)
+    console.print(f"load average at the end: {_load_average()}")
+    if json_path is not None:
+        document = {"rows": [{"type": type(row).__name__, **row.__dict__} for row in rows],
+                    "verdicts": [verdict.__dict__ for verdict in verdicts(rows)], "load_average": list(os.getloadavg())}
+        json_path.write_text(json.dumps(document, indent=2) + "\n")
+    if any(isinstance(row, NotRun) and row.failed for row in rows):
+        raise typer.Exit(1)
 
 
 def register(bench_app: typer.Typer) -> None:
     bench_app.command("frontend")(frontend)
+    bench_app.command("frontend-suite")(frontend_suite)

@@ -1,13 +1,17 @@
-"""`scfusion bench frontend`: the install hint when Open3D is missing, and a smoke run on a tiny
-sequence (the speed targets are the benchmark's business, not a test's)."""
+"""`scfusion bench frontend`: the install hints when Open3D or pyoctomap is missing, its one-line
+errors, and a smoke run on a tiny sequence (the speed targets are the benchmark's business, not a
+test's)."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
 import pytest
+from runners.bench_frontend import NO_OCTOMAP, OCTOMAP_NOT_INSTALLED, _octomap
 from scfusion_ti.bench.frontend import import_open3d
+from scfusion_ti.bench.octomap_reference import import_octomap
 from scfusion_ti.errors import UserError
 from test_run_command import scfusion_process, write_room_sequence
 
@@ -20,10 +24,37 @@ def test_missing_open3d_is_a_one_line_hint(monkeypatch: pytest.MonkeyPatch) -> N
     assert "\n" not in message and "pip install" in message and "[bench]" in message and "libusb" in message
 
 
+def test_missing_pyoctomap_is_a_one_line_hint_and_leaves_the_column_out(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "pyoctomap", None)
+    with pytest.raises(UserError) as raised:
+        import_octomap()
+    message = str(raised.value)
+    assert "\n" not in message and "pip install" in message and "[bench]" in message
+    assert _octomap(True, "discretised") == (None, OCTOMAP_NOT_INSTALLED)
+    assert _octomap(False, "discretised") == (None, NO_OCTOMAP)
+
+
+def test_user_mistakes_are_one_line_errors(tmp_path: Path) -> None:
+    for arguments, expected in (
+        (["bench", "frontend", str(tmp_path), "--octomap-mode", "all"], "--octomap-mode: expected discretised or rays"),
+        (["bench", "frontend", str(tmp_path), "--path", "spin"], "--path applies to sim: sources only"),
+        (["bench", "frontend-suite", "--kinds", "walk,orbit"], "--kinds: unknown scan kind 'orbit'"),
+    ):
+        done = scfusion_process(*arguments)
+        assert done.returncode != 0 and expected in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
 def test_frontend_benchmark_smoke_run(tmp_path: Path) -> None:
     pytest.importorskip("open3d")
     sequence = write_room_sequence(tmp_path / "scan", frames=4)
-    done = scfusion_process("bench", "frontend", str(sequence), "--frames", "4")
+    out = tmp_path / "frontend.json"
+    done = scfusion_process("bench", "frontend", str(sequence), "--frames", "4", "--json", str(out))
     assert done.returncode == 0, done.stderr
-    for text in ("ours: input + mapping", "Open3D TSDF", "ratio ours / Open3D", "bytes per allocated voxel"):
+    for text in ("ours: input + mapping", "Open3D TSDF", "OctoMap", "ratio ours / Open3D", "bytes per allocated voxel"):
         assert text in done.stdout
+    document = json.loads(out.read_text())
+    assert document["frames"] == 4 and document["ours_ms"]["median"] > 0 and document["open3d_ms"]["median"] > 0
+    if document["octomap"] is None:
+        assert document["octomap_missing"] == OCTOMAP_NOT_INSTALLED
+    else:
+        assert "OctoMap / ours" in done.stdout and document["octomap"]["frames"] == 4

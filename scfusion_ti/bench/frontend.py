@@ -1,18 +1,21 @@
-"""Our input processing + mapping per frame against Open3D's VoxelBlockGrid TSDF integration, on the
-same frames, in the same process, interleaved frame by frame (frames preloaded, so reading files does
-not count), behind `scfusion bench frontend`. The ratio is what to compare across machines and loads;
-the absolute rates are for this machine only.
+"""Our input processing + mapping per frame against Open3D's VoxelBlockGrid TSDF integration and
+OctoMap's log-odds OcTree (scfusion_ti/bench/octomap_reference.py), on the same frames, in the same
+process, interleaved frame by frame (frames preloaded, so reading files does not count), behind
+`scfusion bench frontend`. The ratios are what to compare across machines and loads; the absolute
+rates are for this machine only. OctoMap is slow, so it integrates only every k-th frame and its
+median is compared with ours on those same frames.
 
-Open3D is the optional `bench` extra; nothing else imports it. Taichi's thread count is fixed per
-process, so one thread count per process.
+Open3D and pyoctomap are the optional `bench` extra; nothing else imports them. Taichi's thread count
+is fixed per process, so one thread count per process (the suite, frontend_suite.py, runs several).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import statistics
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import ModuleType
 from typing import TYPE_CHECKING, Callable, Optional
 
@@ -26,6 +29,7 @@ from scfusion_ti.sensor.frame import Frame
 
 # Taichi loads only when the benchmark runs: the CLI imports this module at start-up.
 if TYPE_CHECKING:
+    from scfusion_ti.bench.octomap_reference import OctoMapIntegrator
     from scfusion_ti.pipeline import SCFusion
 
 OPEN3D_HINT = (
@@ -41,7 +45,9 @@ OPEN3D_TRUNC_VOXELS = 8.0
 OPEN3D_INITIAL_BLOCKS = 40_000  # its hash map grows beyond this when needed
 # Targets of the front-end issue.
 TARGET_RATIO, AIM_RATIO, TARGET_HZ, TARGET_BYTES_PER_VOXEL = 1.5, 1.0, 30.0, 16.0
+TARGET_OCTOMAP_SPEEDUP = 20.0  # OctoMap's median over ours, on the frames both integrated
 EXPECTED_SIZE, MIN_FRAMES = (640, 480), 100
+OCTOMAP_TIMED_FRAMES = 30  # about this many OctoMap inserts by default (each takes 0.1 to 0.5 s)
 
 
 def import_open3d(threads: int) -> ModuleType:
@@ -109,13 +115,31 @@ class Open3DIntegrator:
         self.grid = scratch
 
 
-def preload_frames(source: str, frames: int, every: int, up: Optional[str]) -> tuple[list[Frame], SequenceReader]:
-    """Every usable frame of the source in memory (at most `frames`, every `every`-th), and its reader."""
+def preload_frames(source: str, frames: int, every: int, up: Optional[str],
+                   scheme_options: Optional[dict[str, object]] = None) -> tuple[list[Frame], SequenceReader]:
+    """Every usable frame of the source in memory (at most `frames`, every `every`-th), and its reader.
+    scheme_options: open_source's, for sim: (speed, path)."""
     from scfusion_ti.sensor.registry import open_source
 
-    reader = open_source(source, reader_options(up, every, frames, None, None))
+    reader = open_source(source, reader_options(up, every, frames, None, None), **(scheme_options or {}))
     loaded = list(reader)  # a UserError if none is usable
     return loaded, reader
+
+
+def cycled(loaded: list[Frame], frames: int) -> list[Frame]:
+    """The frames repeated in order until there are `frames` (the same Frame objects: each map sees
+    each recorded frame again, as a camera going round the same views); as many as given if more."""
+    return [loaded[number % len(loaded)] for number in range(max(frames, len(loaded)))]
+
+
+def default_octomap_every(frames: int, cycle_length: Optional[int] = None) -> int:
+    """One frame in k for about OCTOMAP_TIMED_FRAMES OctoMap inserts. With frames fed cyclically, k
+    is made coprime with the cycle's length so that OctoMap sees every recorded frame, not always
+    the same one."""
+    every = max(1, round(frames / OCTOMAP_TIMED_FRAMES))
+    while cycle_length is not None and cycle_length > 1 and math.gcd(every, cycle_length) != 1:
+        every += 1
+    return every
 
 
 def timed_ms(call: Callable[[], object], results: list) -> float:
@@ -133,19 +157,37 @@ class Samples:
     open3d: list[float]
     ours_blocks_per_frame: list[int]  # blocks updated, free-space blocks included
     open3d_blocks_per_frame: list[int]
+    octomap: list[float] = field(default_factory=list)  # one per frame in octomap_frames
+    octomap_frames: list[int] = field(default_factory=list)  # indices into the preloaded frames
+    octomap_rays: list[int] = field(default_factory=list)  # rays cast per insert
+
+    @property
+    def ours_on_octomap_frames(self) -> list[float]:
+        """Our per-frame times on the frames OctoMap integrated too."""
+        return [self.ours[number] for number in self.octomap_frames]
 
 
-def interleaved(frames: list[Frame], system: SCFusion, open3d: Open3DIntegrator) -> Samples:
-    """Each frame into both, alternating which goes first so neither always finds warm caches."""
+def interleaved(frames: list[Frame], system: SCFusion, open3d: Open3DIntegrator,
+                octomap: Optional[OctoMapIntegrator] = None, octomap_every: int = 1) -> Samples:
+    """Each frame into ours and Open3D, every `octomap_every`-th into OctoMap too; which goes first
+    rotates so that none always finds warm caches. On OctoMap's frames the rotation counts OctoMap's
+    inserts: with k a multiple of 3, the frame number would give the same order every time."""
     ours, theirs, reports, open3d_blocks = [], [], [], []
+    octomap_ms, octomap_frames, octomap_rays = [], [], []
     for number, frame in enumerate(frames):
         steps = [lambda: ours.append(timed_ms(lambda: system.integrate(frame), reports)),
                  lambda: theirs.append(timed_ms(lambda: open3d.integrate(frame), open3d_blocks))]
-        for step in steps if number % 2 == 0 else steps[::-1]:
+        turn = number % 2
+        if octomap is not None and number % octomap_every == 0:
+            steps.append(lambda: octomap_ms.append(timed_ms(lambda: octomap.integrate(frame), octomap_rays)))
+            turn = len(octomap_frames) % 3
+            octomap_frames.append(number)
+        for step in steps[turn:] + steps[:turn]:
             step()
     samples = system.timer.samples
     ours_blocks = [report.stats.touched_blocks for report in reports]
-    return Samples(ours, list(samples["input_processing"]), list(samples["mapping"]), theirs, ours_blocks, open3d_blocks)
+    return Samples(ours, list(samples["input_processing"]), list(samples["mapping"]), theirs, ours_blocks,
+                   open3d_blocks, octomap_ms, octomap_frames, octomap_rays)
 
 
 def median(values: list[float]) -> float:
@@ -159,20 +201,41 @@ def p95(values: list[float]) -> float:
 
 
 @dataclass(frozen=True)
+class OctoMapRun:
+    """How OctoMap was fed, and its tree at the end."""
+
+    mode: str
+    every: int
+    leaf_nodes: int
+    memory_bytes: int
+
+
+@dataclass(frozen=True)
 class FrontendResult:
-    """Per-frame samples of both, blocks allocated at the end by each, and our measured map memory."""
+    """Per-frame samples of all, blocks allocated at the end by ours and Open3D, our measured map
+    memory, and OctoMap's run (None: not run; octomap_missing says why)."""
 
     samples: Samples
     ours_blocks: int
     open3d_blocks: int
     bytes_per_voxel: float
     block_voxels: int
+    octomap: Optional[OctoMapRun] = None
+    octomap_missing: Optional[str] = None
 
     @property
     def ratio(self) -> float:
         """Our median per frame over Open3D's."""
         theirs = median(self.samples.open3d)
         return median(self.samples.ours) / theirs if theirs > 0 else float("inf")
+
+    @property
+    def octomap_speedup(self) -> Optional[float]:
+        """OctoMap's median per frame over ours on the same frames (None without OctoMap)."""
+        if self.octomap is None or not self.samples.octomap:
+            return None
+        ours = median(self.samples.ours_on_octomap_frames)
+        return median(self.samples.octomap) / ours if ours > 0 else float("inf")
 
     @property
     def ours_hz(self) -> float:
@@ -184,8 +247,10 @@ class FrontendResult:
 
 
 def compare(config: Config, loaded: list[Frame], reader: SequenceReader, threads: int, o3d: ModuleType,
-            trunc_voxels: float) -> FrontendResult:
-    """Both systems, warmed up on the first frame, fed every preloaded frame interleaved."""
+            trunc_voxels: float, octomap: Optional[OctoMapIntegrator] = None, octomap_every: int = 1,
+            octomap_missing: Optional[str] = None) -> FrontendResult:
+    """All systems, warmed up on the first frame, fed the preloaded frames interleaved (OctoMap, when
+    given, every `octomap_every`-th; octomap_missing: why it is not, for the report)."""
     from scfusion_ti import runtime
     from scfusion_ti.mapping.memory import measured_bytes_per_voxel
     from scfusion_ti.pipeline import SCFusion
@@ -195,8 +260,46 @@ def compare(config: Config, loaded: list[Frame], reader: SequenceReader, threads
     system.warm_up(loaded[0].width, loaded[0].height, loaded[0].intrinsics, loaded[0].pose)
     theirs = Open3DIntegrator(o3d, trunc_voxels)
     theirs.warm_up(loaded[0])
-    samples = interleaved(loaded, system, theirs)
+    if octomap is not None:
+        octomap.warm_up(loaded[0])
+    samples = interleaved(loaded, system, theirs, octomap, octomap_every)
+    octomap_run = None if octomap is None else OctoMapRun(octomap.mode, octomap_every, octomap.leaf_nodes(),
+                                                          octomap.memory_bytes())
     result = FrontendResult(samples, system.map.num_active_blocks(), theirs.active_blocks(),
-                            measured_bytes_per_voxel(config.map.block_size), config.map.block_size**3)
+                            measured_bytes_per_voxel(config.map.block_size), config.map.block_size**3,
+                            octomap_run, octomap_missing)
     system.close()
     return result
+
+
+def _summary(values: list[float]) -> dict[str, float]:
+    return {"median": median(values), "mean": float(np.mean(values)) if values else 0.0, "p95": p95(values)}
+
+
+def result_document(result: FrontendResult) -> dict[str, object]:
+    """The result as plain JSON values (times in ms, per-frame counts as medians): what
+    `bench frontend --json` writes and the suite reads back."""
+    samples = result.samples
+    octomap = None
+    if result.octomap is not None:
+        octomap = {
+            "mode": result.octomap.mode, "every": result.octomap.every, "frames": len(samples.octomap),
+            "ms": _summary(samples.octomap), "ours_ms_same_frames": median(samples.ours_on_octomap_frames),
+            "speedup": result.octomap_speedup, "rays_per_frame": median(samples.octomap_rays),
+            "leaf_nodes": result.octomap.leaf_nodes, "memory_bytes": result.octomap.memory_bytes,
+        }
+    return {
+        "frames": len(samples.ours),
+        "ours_ms": _summary(samples.ours),
+        "input_processing_ms": median(samples.input_processing),
+        "mapping_ms": median(samples.mapping),
+        "open3d_ms": _summary(samples.open3d),
+        "ratio": result.ratio,
+        "ours_blocks_per_frame": median(samples.ours_blocks_per_frame),
+        "open3d_blocks_per_frame": median(samples.open3d_blocks_per_frame),
+        "ours_blocks": result.ours_blocks,
+        "open3d_blocks": result.open3d_blocks,
+        "bytes_per_voxel": result.bytes_per_voxel,
+        "octomap": octomap,
+        "octomap_missing": result.octomap_missing,
+    }
