@@ -6,6 +6,8 @@ Map frame: gravity aligned, y up; ``world_to_map`` is a pure rotation taking the
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
@@ -45,18 +47,36 @@ def auto_up_axis(first_pose: np.ndarray) -> str:
 
 
 def is_rigid(pose: np.ndarray, tolerance: float = 1e-3) -> bool:
-    """A finite 4x4 with an orthonormal, right-handed rotation and a last row of (0, 0, 0, 1)."""
+    """A finite 4x4 with an orthonormal, right-handed rotation and a last row of (0, 0, 0, 1)
+    (within `tolerance`, as np.allclose with its rtol of 1e-5)."""
     pose = np.asarray(pose)
-    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+    if pose.shape != (4, 4):
         return False
-    rotation = pose[:3, :3]
-    if np.abs(rotation).max() > 1.0 + tolerance:  # no entry of a rotation exceeds 1 (and no overflow below)
+    # In plain Python floats: this runs for every frame, and sixteen numbers through numpy's calls
+    # took about 0.2 ms on the 2-core VM, this about a tenth of it.
+    rows = pose.tolist()
+    if not all(math.isfinite(value) for row in rows for value in row):
         return False
-    if not np.allclose(rotation.T @ rotation, np.eye(3), atol=tolerance):
+    rotation = [row[:3] for row in rows[:3]]
+    if max(abs(value) for row in rotation for value in row) > 1.0 + tolerance:  # no overflow below
         return False
-    if abs(np.linalg.det(rotation) - 1.0) > tolerance:
+    for i in range(3):
+        for j in range(3):
+            dot = sum(rotation[k][i] * rotation[k][j] for k in range(3))  # (R^T R)[i][j]
+            identity = 1.0 if i == j else 0.0
+            if not abs(dot - identity) <= tolerance + _RTOL * identity:
+                return False
+    if abs(_det3(rotation) - 1.0) > tolerance:
         return False
-    return bool(np.allclose(pose[3], (0, 0, 0, 1), atol=tolerance))
+    return all(abs(value - wanted) <= tolerance + _RTOL * wanted for value, wanted in zip(rows[3], (0.0, 0.0, 0.0, 1.0)))
+
+
+_RTOL = 1e-5  # np.allclose's
+
+
+def _det3(m: list[list[float]]) -> float:
+    return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
 
 
 def pose_problem(pose: np.ndarray) -> str | None:
@@ -64,9 +84,10 @@ def pose_problem(pose: np.ndarray) -> str | None:
     pose = np.asarray(pose)
     if pose.shape != (4, 4):
         return f"pose has shape {pose.shape}, expected (4, 4)"
-    if np.isneginf(pose).any() or np.isposinf(pose).any():
+    values = [float(value) for value in pose.ravel().tolist()]
+    if any(math.isinf(value) for value in values):
         return "pose is infinite (invalid tracking)"
-    if np.isnan(pose).any():
+    if any(math.isnan(value) for value in values):
         return "pose contains NaN"
     if not is_rigid(pose):
         return "pose is not a rigid transform"

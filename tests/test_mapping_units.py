@@ -11,11 +11,13 @@ import pytest
 
 from scfusion_ti.config import Config, load_config
 from scfusion_ti.geometry import intrinsics_matrix, look_at, world_to_map_for_up
+from scfusion_ti.kernels import mapping
 from scfusion_ti.mapping import DepthIntegrator, OccupancyMap, OutOfExtentWarning
 from scfusion_ti.mapping.memory import measured_bytes_per_voxel
 from scfusion_ti.mapping.block_data import FIELD_DTYPES
 from scfusion_ti.mapping.placement import origin_around_camera
 from scfusion_ti.testing.analytic_room import WORLD_UP, box_room
+from walk_reference import band_blocks_by_the_general_walk
 
 WIDTH, HEIGHT = 160, 120
 K = intrinsics_matrix(577.87 / 4, 577.87 / 4, (WIDTH - 1) / 2, (HEIGHT - 1) / 2)
@@ -252,6 +254,38 @@ def test_blocks_are_allocated_along_every_sampled_ray(fresh_map, integrator, con
     # Not much more than the rays pass: every allocated block is next to one they pass.
     near = {tuple(np.add(b, o)) for b in wanted for o in np.ndindex(3, 3, 3) for o in [np.subtract(o, 1)]}
     assert active <= near
+
+
+@pytest.mark.parametrize("sparse", [False, True], ids=["dense", "sparse"])
+def test_the_short_segment_walk_touches_the_blocks_of_the_general_walk(fresh_map, integrator, config, sparse) -> None:
+    """The surface band's segments take a shortcut past traverse_blocks (at most one face crossed per
+    axis); on a room frame it must give exactly the general walk's blocks, many rays crossing 2-3 faces.
+    Sparse: one measurement per 7 x 7 pixels, so that no neighbouring ray hides a wrong block."""
+    depth, pose = room_frame()
+    if sparse:
+        keep = np.zeros_like(depth, bool)
+        keep[::7, ::7] = True
+        depth = np.where(keep, depth, 0).astype(np.float32)
+    integrator.integrate(fresh_map, depth, K, pose)
+    listed = fresh_map.touched_list.to_numpy()
+    band = {tuple(row[:3]) for row in listed[: fresh_map.counters[mapping.SURFACE_BLOCKS]]}
+    model = config.sensor_model
+    camera_to_map = WORLD_TO_MAP @ pose
+    block = fresh_map.voxel_size * fresh_map.block_size
+    pixel_to_grid = camera_to_map[:3, :3] @ np.linalg.inv(K) / block
+    camera = (camera_to_map[:3, 3] - fresh_map.origin) / block
+    frame = mapping.frame_parameters(pixel_to_grid, camera, np.eye(3), np.zeros(3), model.ray_start, model.mu)
+    band_blocks_by_the_general_walk(fresh_map, integrator.processed_depth(), frame, model.allocation_stride,
+                                     fresh_map.next_touch_stamp())
+    walked = fresh_map.touched_list.to_numpy()[: fresh_map.counters[mapping.TOUCHED_BLOCKS]]
+    assert band == {tuple(row[:3]) for row in walked} and len(band) > 20
+    # The shortcut is exercised: segments whose ends lie 2 or 3 faces apart.
+    pixels = sampled_pixels(model.allocation_stride)
+    d = depth[pixels[:, 1], pixels[:, 0]].astype(np.float64)
+    pixels, d = pixels[d > 0], d[d > 0]
+    rays = np.c_[pixels, np.ones(len(pixels))] @ pixel_to_grid.T
+    ends = [np.floor(camera + z[:, None] * rays) for z in (np.maximum(model.ray_start, d - model.mu), d + model.mu)]
+    assert np.count_nonzero(np.abs(ends[1] - ends[0]).sum(axis=1) >= 2) > (20 if sparse else 100)
 
 
 def test_a_frame_integrated_twice_doubles_every_unclamped_change(fresh_map, integrator) -> None:

@@ -22,7 +22,7 @@ import taichi as ti
 
 from scfusion_ti.config import InputConfig, SensorModelConfig
 from scfusion_ti.geometry import intrinsics_problem, pose_problem
-from scfusion_ti.kernels import as_mat3, as_vec3, input_processing, mapping
+from scfusion_ti.kernels import input_processing, mapping
 from scfusion_ti.mapping.occupancy_map import OccupancyMap
 
 log = logging.getLogger("scfusion")
@@ -77,6 +77,8 @@ class DepthIntegrator:
         self.input_settings = input_settings
         self.sensor_model = sensor_model
         self._depth: ti.Ndarray | None = None
+        # The kernel writes the map's counters here (read in place on the CPU, copied back on CUDA).
+        self._counters = np.zeros(mapping.NUM_COUNTERS, np.int32)
         self._compiled: dict[float, _CompiledSensorModel] = {}  # by the map's voxel size
 
     def integrate(
@@ -121,10 +123,13 @@ class DepthIntegrator:
         )
 
     def _update_map(self, occupancy_map: OccupancyMap, intrinsics: np.ndarray, pose: np.ndarray) -> IntegrationStats:
-        camera_to_map = occupancy_map.world_to_map @ pose
-        self._allocate_blocks(occupancy_map, intrinsics, camera_to_map, occupancy_map.next_touch_stamp())
-        self._update_touched_blocks(occupancy_map, intrinsics, pose)
-        counters = occupancy_map.counters.to_numpy()
+        model = self.sensor_model
+        mapping.integrate_depth(
+            occupancy_map, self._sensor_for(occupancy_map.voxel_size), self._depth,
+            self._frame_parameters(occupancy_map, intrinsics, pose), model.allocation_stride,
+            max(model.allocation_stride, model.free_space_stride), occupancy_map.next_touch_stamp(), self._counters,
+        )
+        counters = self._counters
         stats = IntegrationStats(
             frame_index=occupancy_map.frame_count,
             valid_pixels=int(counters[mapping.VALID_PIXELS]),
@@ -137,24 +142,14 @@ class DepthIntegrator:
             occupancy_map.warn_out_of_extent(stats.frame_index)
         return stats
 
-    def _allocate_blocks(
-        self, occupancy_map: OccupancyMap, intrinsics: np.ndarray, camera_to_map: np.ndarray, stamp: int
-    ) -> None:
+    def _frame_parameters(self, occupancy_map: OccupancyMap, intrinsics: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        camera_to_map = occupancy_map.world_to_map @ pose
         block_metres = occupancy_map.voxel_size * occupancy_map.block_size
         pixel_to_grid = camera_to_map[:3, :3] @ np.linalg.inv(intrinsics) / block_metres
         camera_in_grid = (camera_to_map[:3, 3] - occupancy_map.origin) / block_metres
-        model = self.sensor_model
-        free_stride = max(model.allocation_stride, model.free_space_stride)
-        mapping.allocate_blocks_along_rays(
-            occupancy_map, self._depth, as_mat3(pixel_to_grid), as_vec3(camera_in_grid),
-            model.allocation_stride, free_stride, model.ray_start, model.mu, stamp,
-        )
-
-    def _update_touched_blocks(self, occupancy_map: OccupancyMap, intrinsics: np.ndarray, pose: np.ndarray) -> None:
         voxel_to_pixel, offset = occupancy_map.voxel_projection(intrinsics, pose)
-        mapping.update_touched_blocks(
-            occupancy_map, self._sensor_for(occupancy_map.voxel_size), self._depth, as_mat3(voxel_to_pixel),
-            as_vec3(offset),
+        return mapping.frame_parameters(
+            pixel_to_grid, camera_in_grid, voxel_to_pixel, offset, self.sensor_model.ray_start, self.sensor_model.mu
         )
 
     def _sensor_for(self, voxel_size: float) -> _CompiledSensorModel:
