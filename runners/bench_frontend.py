@@ -1,6 +1,6 @@
 """`scfusion bench frontend SOURCE`: our input processing + mapping per frame against Open3D's
-VoxelBlockGrid TSDF integration and OctoMap's OcTree, interleaved frame by frame (the benchmark itself:
-scfusion_ti/bench/frontend.py). Taichi's thread count is fixed per process, so `--threads 1` is a
+VoxelBlockGrid TSDF integration (interleaved frame by frame) and OctoMap's OcTree (on every k-th of the
+same frames, after them; the benchmark itself: scfusion_ti/bench/frontend.py). Taichi's thread count is fixed per process, so `--threads 1` is a
 separate invocation; `scfusion bench frontend-suite` runs one such process per scan kind and thread
 count (scfusion_ti/bench/frontend_suite.py) and prints one table.
 """
@@ -71,6 +71,7 @@ from scfusion_ti.bench.octomap_reference import (
     check_mode,
     import_octomap,
 )
+from scfusion_ti.bench.steal import cpu_times, steal_percent
 from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.frame import Frame
@@ -182,7 +183,7 @@ def frontend(
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
 ) -> None:
-    """Time our front-end against Open3D's TSDF integration and OctoMap, interleaved per frame.
+    """Time our front-end against Open3D's TSDF integration (interleaved per frame) and OctoMap.
 
     Prints the medians, the ratios, frames per second, active blocks and our measured map memory.
 
@@ -208,13 +209,23 @@ def frontend(
     every_kth = octomap_every or default_octomap_every(len(loaded), recorded if recorded < len(loaded) else None)
     _describe(console, source, loaded, recorded, threads, open3d_threads, trunc_voxels, o3d.__version__)
     _describe_octomap(console, octomap, octomap_missing, every_kth, len(loaded))
+    before = cpu_times()
     result = compare(config, loaded, reader, threads, o3d, trunc_voxels, octomap, every_kth, octomap_missing)
+    stolen = steal_percent(before, cpu_times())
     report(console, result)
+    console.print(_steal_line(stolen))
     if json_path is not None:
         facts = {"source": printable(source), "frames_recorded": recorded, "threads": threads,
                  "open3d_threads": threads if open3d_threads is None else open3d_threads,
-                 "cpus": os.cpu_count(), "load_average": list(os.getloadavg())}
+                 "cpus": os.cpu_count(), "load_average": list(os.getloadavg()), "steal_percent": stolen}
         json_path.write_text(json.dumps({**facts, **result_document(result)}, indent=2) + "\n")
+
+
+def _steal_line(stolen: Optional[float]) -> str:
+    if stolen is None:
+        return "CPU steal: not reported by this system"
+    return (f"CPU steal during the run: {stolen:.1f} % of this machine's CPU time (taken by the hypervisor; the "
+            "ratios compare systems on the same frames, absolute times and thread speed-ups suffer)")
 
 
 def _check_json_path(json_path: Optional[Path]) -> None:
@@ -303,12 +314,12 @@ def suite_table(rows: list[SuiteRow]) -> Table:
     """Scan kind x threads x {ours, Open3D, OctoMap}, with the ratios, blocks per frame and memory."""
     table = Table(title="bench frontend-suite: per frame, medians (ti.sync included)", title_justify="left")
     for name in ("scan", "threads", "ours ms", "Open3D ms", "OctoMap ms", "ours/Open3D", "OctoMap/ours",
-                 "blocks/frame ours", "blocks/frame Open3D", "bytes/voxel", "note"):
+                 "blocks/frame ours", "blocks/frame Open3D", "bytes/voxel", "steal %", "note"):
         table.add_column(name, justify="left" if name in ("scan", "note") else "right")
     for row in rows:
         if isinstance(row, NotRun):
             threads = "" if row.threads is None else str(row.threads)
-            table.add_row(row.kind, threads, "", "", "", "", "", "", "", "", row.reason)
+            table.add_row(row.kind, threads, "", "", "", "", "", "", "", "", "", row.reason)
             continue
         octomap = f"{row.octomap_ms:.1f}" if row.octomap_ms is not None else (row.octomap_missing or "")
         speedup = row.octomap_speedup
@@ -317,6 +328,7 @@ def suite_table(rows: list[SuiteRow]) -> Table:
             _ratio_cell(row.ratio, ratio_met(row.ratio)),
             _ratio_cell(speedup, speedup is not None and octomap_met(speedup), "x"),
             f"{row.ours_blocks_per_frame:.0f}", f"{row.open3d_blocks_per_frame:.0f}", f"{row.bytes_per_voxel:.2f}",
+            "" if row.steal_percent is None else f"{row.steal_percent:.1f}",
             f"{row.frames_recorded} recorded frames, cyclic" if row.cyclic else "",
         )
     return table
@@ -324,8 +336,9 @@ def suite_table(rows: list[SuiteRow]) -> Table:
 
 def _notes(rows: list[SuiteRow], options: SuiteOptions) -> list[str]:
     measured = [row for row in rows if isinstance(row, RunRow) and row.octomap_ms is not None]
-    notes = [f"each run: its own process (`scfusion bench frontend`), {options.frames} preloaded frames, all three "
-             "interleaved frame by frame; Open3D on as many threads as ours"]
+    notes = [f"each run: its own process (`scfusion bench frontend`), {options.frames} preloaded frames, ours and "
+             "Open3D interleaved frame by frame, OctoMap after them on some of the same frames; Open3D on as many "
+             "threads as ours; steal %: the CPU time the hypervisor took during the run"]
     if measured:
         feeds: dict[tuple[int, int], list[str]] = {}
         for row in measured:

@@ -174,3 +174,18 @@ def test_frontend_suite_smoke_run(tmp_path: Path) -> None:
     assert [(row["kind"], row["threads"]) for row in document["rows"]] == [("redwood", 1), ("redwood", 2)]
     assert all(row["ours_ms"] > 0 and row["open3d_ms"] > 0 for row in document["rows"])
     assert len(document["verdicts"]) == 3
+
+
+def test_steal_is_the_stolen_share_of_the_cpu_time_between_two_readings(tmp_path: Path) -> None:
+    from scfusion_ti.bench.steal import cpu_times, steal_percent
+
+    stat = tmp_path / "stat"
+    # user nice system idle iowait irq softirq steal guest guest_nice: guest time is already in user.
+    stat.write_text("cpu  100 0 50 800 10 0 0 40 7 0\ncpu0 50 0 25 400 5 0 0 20 0 0\n")
+    before = cpu_times(stat)
+    assert before == (1000, 40)
+    stat.write_text("cpu  160 0 70 900 10 0 0 100 9 0\n")
+    assert steal_percent(before, cpu_times(stat)) == pytest.approx(100 * 60 / 240)
+    stat.write_text("cpu  1 2 3 4\n")  # a kernel without the steal field
+    assert cpu_times(stat) is None and steal_percent(before, None) is None
+    assert cpu_times(tmp_path / "missing") is None

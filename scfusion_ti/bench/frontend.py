@@ -1,9 +1,9 @@
 """Our input processing + mapping per frame against Open3D's VoxelBlockGrid TSDF integration and
 OctoMap's log-odds OcTree (scfusion_ti/bench/octomap_reference.py), on the same frames, in the same
-process, interleaved frame by frame (frames preloaded, so reading files does not count), behind
-`scfusion bench frontend`. The ratios are what to compare across machines and loads; the absolute
-rates are for this machine only. OctoMap is slow, so it integrates only every k-th frame and its
-median is compared with ours on those same frames.
+process (frames preloaded, so reading files does not count), behind `scfusion bench frontend`: ours
+and Open3D interleaved frame by frame, then OctoMap in a pass of its own. The ratios are what to
+compare across machines and loads; the absolute rates are for this machine only. OctoMap is slow, so
+it integrates only every k-th frame and its median is compared with ours on those same frames.
 
 Open3D and pyoctomap are the optional `bench` extra; nothing else imports them. Taichi's thread count
 is fixed per process, so one thread count per process (the suite, frontend_suite.py, runs several).
@@ -169,21 +169,21 @@ class Samples:
 
 def interleaved(frames: list[Frame], system: SCFusion, open3d: Open3DIntegrator,
                 octomap: Optional[OctoMapIntegrator] = None, octomap_every: int = 1) -> Samples:
-    """Each frame into ours and Open3D, every `octomap_every`-th into OctoMap too; which goes first
-    rotates so that none always finds warm caches. On OctoMap's frames the rotation counts OctoMap's
-    inserts: with k a multiple of 3, the frame number would give the same order every time."""
+    """Each frame into ours and Open3D, which goes first alternating so that neither always finds
+    warm caches; then every `octomap_every`-th frame into OctoMap, in a pass of its own: interleaved,
+    the frame after one of its 0.1-0.5 s inserts ran about 30 % slower for whichever system came
+    next (caches and memory it had taken), which is OctoMap's cost, not the next system's."""
     ours, theirs, reports, open3d_blocks = [], [], [], []
-    octomap_ms, octomap_frames, octomap_rays = [], [], []
     for number, frame in enumerate(frames):
         steps = [lambda: ours.append(timed_ms(lambda: system.integrate(frame), reports)),
                  lambda: theirs.append(timed_ms(lambda: open3d.integrate(frame), open3d_blocks))]
-        turn = number % 2
-        if octomap is not None and number % octomap_every == 0:
-            steps.append(lambda: octomap_ms.append(timed_ms(lambda: octomap.integrate(frame), octomap_rays)))
-            turn = len(octomap_frames) % 3
-            octomap_frames.append(number)
-        for step in steps[turn:] + steps[:turn]:
+        for step in steps if number % 2 == 0 else steps[::-1]:
             step()
+    octomap_ms, octomap_frames, octomap_rays = [], [], []
+    if octomap is not None:
+        for number in range(0, len(frames), octomap_every):
+            octomap_ms.append(timed_ms(lambda: octomap.integrate(frames[number]), octomap_rays))
+            octomap_frames.append(number)
     samples = system.timer.samples
     ours_blocks = [report.stats.touched_blocks for report in reports]
     return Samples(ours, list(samples["input_processing"]), list(samples["mapping"]), theirs, ours_blocks,
@@ -249,8 +249,9 @@ class FrontendResult:
 def compare(config: Config, loaded: list[Frame], reader: SequenceReader, threads: int, o3d: ModuleType,
             trunc_voxels: float, octomap: Optional[OctoMapIntegrator] = None, octomap_every: int = 1,
             octomap_missing: Optional[str] = None) -> FrontendResult:
-    """All systems, warmed up on the first frame, fed the preloaded frames interleaved (OctoMap, when
-    given, every `octomap_every`-th; octomap_missing: why it is not, for the report)."""
+    """All systems, warmed up on the first frame, fed the preloaded frames (ours and Open3D
+    interleaved, then OctoMap, when given, every `octomap_every`-th; octomap_missing: why it is not,
+    for the report)."""
     from scfusion_ti import runtime
     from scfusion_ti.mapping.memory import measured_bytes_per_voxel
     from scfusion_ti.pipeline import SCFusion

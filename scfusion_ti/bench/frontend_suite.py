@@ -123,6 +123,7 @@ class RunRow:
     octomap_missing: Optional[str] = None  # why there is no OctoMap time
     frames: int = 0  # integrated
     frames_recorded: int = 0  # distinct: fewer than `frames` where a short recording was fed cyclically
+    steal_percent: Optional[float] = None  # the CPU time the hypervisor took during the run (steal.py)
 
     @property
     def cyclic(self) -> bool:
@@ -166,6 +167,7 @@ def row_from_document(kind: str, threads: int, document: dict) -> RunRow:
         octomap_frames=octomap["frames"] if octomap else 0, octomap_every=octomap["every"] if octomap else 0,
         octomap_mode=octomap["mode"] if octomap else "", octomap_missing=document.get("octomap_missing"),
         frames=document["frames"], frames_recorded=document.get("frames_recorded", document["frames"]),
+        steal_percent=document.get("steal_percent"),
     )
 
 
