@@ -1,5 +1,5 @@
 """`scfusion bench frontend SOURCE`: our input processing + mapping per frame against Open3D's
-VoxelBlockGrid TSDF integration (interleaved frame by frame) and OctoMap's OcTree (on every k-th of the
+VoxelBlockGrid TSDF integration (taking turns in runs of 10 frames) and OctoMap's OcTree (on every k-th of the
 same frames, after them; the benchmark itself: scfusion_ti/bench/frontend.py). Taichi's thread count is fixed per process, so `--threads 1` is a
 separate invocation; `scfusion bench frontend-suite` runs one such process per scan kind and thread
 count (scfusion_ti/bench/frontend_suite.py) and prints one table.
@@ -183,7 +183,7 @@ def frontend(
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
 ) -> None:
-    """Time our front-end against Open3D's TSDF integration (interleaved per frame) and OctoMap.
+    """Time our front-end against Open3D's TSDF integration (in turns of 10 frames) and OctoMap.
 
     Prints the medians, the ratios, frames per second, active blocks and our measured map memory.
 
@@ -337,7 +337,7 @@ def suite_table(rows: list[SuiteRow]) -> Table:
 def _notes(rows: list[SuiteRow], options: SuiteOptions) -> list[str]:
     measured = [row for row in rows if isinstance(row, RunRow) and row.octomap_ms is not None]
     notes = [f"each run: its own process (`scfusion bench frontend`), {options.frames} preloaded frames, ours and "
-             "Open3D interleaved frame by frame, OctoMap after them on some of the same frames; Open3D on as many "
+             "Open3D taking turns in runs of 10 frames, OctoMap after them on some of the same frames; Open3D on as many "
              "threads as ours; steal %: the CPU time the hypervisor took during the run"]
     if measured:
         feeds: dict[tuple[int, int], list[str]] = {}

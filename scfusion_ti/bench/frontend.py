@@ -1,7 +1,7 @@
 """Our input processing + mapping per frame against Open3D's VoxelBlockGrid TSDF integration and
 OctoMap's log-odds OcTree (scfusion_ti/bench/octomap_reference.py), on the same frames, in the same
 process (frames preloaded, so reading files does not count), behind `scfusion bench frontend`: ours
-and Open3D interleaved frame by frame, then OctoMap in a pass of its own. The ratios are what to
+and Open3D taking turns in runs of TURN_FRAMES frames, then OctoMap in a pass of its own. The ratios are what to
 compare across machines and loads; the absolute rates are for this machine only. OctoMap is slow, so
 it integrates only every k-th frame and its median is compared with ours on those same frames.
 
@@ -167,17 +167,26 @@ class Samples:
         return [self.ours[number] for number in self.octomap_frames]
 
 
+# Ours and Open3D take turns in runs of this many consecutive frames. Frame by frame, Open3D's idle
+# OpenMP threads (spinning after each parallel region, libgomp's default wait policy) held the cores
+# while our 2 threads ran: ours took 20.6 ms per frame against 15.3 ms with OMP_WAIT_POLICY=PASSIVE
+# (sim:0, 2 threads, 2-core VM). In runs, only the first frame of each of our runs can meet them.
+TURN_FRAMES = 10
+
+
 def interleaved(frames: list[Frame], system: SCFusion, open3d: Open3DIntegrator,
                 octomap: Optional[OctoMapIntegrator] = None, octomap_every: int = 1) -> Samples:
-    """Each frame into ours and Open3D, which goes first alternating so that neither always finds
-    warm caches; then every `octomap_every`-th frame into OctoMap, in a pass of its own: interleaved,
-    the frame after one of its 0.1-0.5 s inserts ran about 30 % slower for whichever system came
-    next (caches and memory it had taken), which is OctoMap's cost, not the next system's."""
+    """Ours and Open3D take turns over the frames in runs of TURN_FRAMES (each system its own map,
+    every frame in order), which goes first alternating so that neither always finds warm caches;
+    then every `octomap_every`-th frame into OctoMap, in a pass of its own: interleaved, the frame
+    after one of its 0.1-0.5 s inserts ran about 30 % slower for whichever system came next (caches
+    and memory it had taken), which is OctoMap's cost, not the next system's."""
     ours, theirs, reports, open3d_blocks = [], [], [], []
-    for number, frame in enumerate(frames):
-        steps = [lambda: ours.append(timed_ms(lambda: system.integrate(frame), reports)),
-                 lambda: theirs.append(timed_ms(lambda: open3d.integrate(frame), open3d_blocks))]
-        for step in steps if number % 2 == 0 else steps[::-1]:
+    for turn, first in enumerate(range(0, len(frames), TURN_FRAMES)):
+        run = frames[first : first + TURN_FRAMES]
+        steps = [lambda: ours.extend(timed_ms(lambda: system.integrate(frame), reports) for frame in run),
+                 lambda: theirs.extend(timed_ms(lambda: open3d.integrate(frame), open3d_blocks) for frame in run)]
+        for step in steps if turn % 2 == 0 else steps[::-1]:
             step()
     octomap_ms, octomap_frames, octomap_rays = [], [], []
     if octomap is not None:
