@@ -303,6 +303,21 @@ def run_suite(console: Console, kinds: list[ScanKind], threads: list[int], optio
     return rows
 
 
+def thread_reference(threads: list[int]) -> Optional[float]:
+    """The compute-bound reference kernel's speed-up from 1 to the most threads asked for (one
+    process each), or None where the suite runs at one thread count only or a run failed."""
+    if 1 not in threads or max(threads) == 1:
+        return None
+    times = {}
+    for count in (1, max(threads)):
+        done = subprocess.run([sys.executable, "-m", "scfusion_ti.bench.thread_reference", str(count)],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            return None
+        times[count] = float(done.stdout.split()[-1])
+    return times[1] / times[max(threads)]
+
+
 def _ratio_cell(value: Optional[float], met: bool, suffix: str = "") -> str:
     if value is None:
         return ""
@@ -426,6 +441,10 @@ def frontend_suite(
                   f"{os.cpu_count()} CPUs, load average {_load_average()}")
     rows = run_suite(console, kinds, threads, options)
     print_suite(console, rows, options)
+    reference = thread_reference(threads)
+    if reference is not None:
+        console.print(f"reference: a compute-bound Taichi kernel (square-root chains, thread_reference.py) runs "
+                      f"{reference:.2f}x faster on {max(threads)} threads than on 1 on this machine, in this run")
     console.print(f"load average at the end: {_load_average()}")
     if json_path is not None:
         document = {"rows": [{"type": type(row).__name__, **row.__dict__} for row in rows],

@@ -189,3 +189,16 @@ def test_steal_is_the_stolen_share_of_the_cpu_time_between_two_readings(tmp_path
     stat.write_text("cpu  1 2 3 4\n")  # a kernel without the steal field
     assert cpu_times(stat) is None and steal_percent(before, None) is None
     assert cpu_times(tmp_path / "missing") is None
+
+
+def test_the_thread_reference_times_its_kernel_and_needs_two_thread_counts() -> None:
+    import subprocess
+    import sys
+
+    from runners.bench_frontend import thread_reference
+
+    done = subprocess.run([sys.executable, "-m", "scfusion_ti.bench.thread_reference", "1"], capture_output=True,
+                          text=True)
+    assert done.returncode == 0, done.stderr
+    assert float(done.stdout.split()[-1]) > 0
+    assert thread_reference([1]) is None and thread_reference([2]) is None
