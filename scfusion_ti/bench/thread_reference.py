@@ -6,7 +6,7 @@ per process, so the suite runs one process per count; on a VM whose vCPUs the ho
 this speed-up falls short of the thread count, and our front-end cannot do better than it.
 """
 
-from __future__ import annotations
+# No `from __future__ import annotations`: Taichi reads the kernel's annotations as types.
 
 import statistics
 import sys
