@@ -13,8 +13,8 @@ from rich.console import Console
 from rich.table import Table
 
 from runners.options import ConfigFile, Every, SetOverrides, UpAxis
-from runners.run_cmd import (BackendFlags, CameraSpeed, CheckpointOption, CRFSwitch, SimSensor, parse_camera_speed,
-                             parse_sim_sensor)
+from runners.run_cmd import (BackendFlags, CameraSpeed, CheckpointOption, CRFSwitch, ScanPath, SimSensor,
+                             parse_camera_speed, parse_scan_path, parse_sim_sensor)
 from sim_sensor.source import sim_seed
 from scfusion_ti.cli_support import reader_options, resolve_config
 from scfusion_ti.errors import UserError
@@ -65,6 +65,7 @@ def profile(
     ),
     sensor: Optional[str] = SimSensor,
     camera_speed: Optional[float] = CameraSpeed,
+    path: Optional[str] = ScanPath,
     sweep: Optional[list[str]] = typer.Option(
         None, "--sweep", help="--find-max-rate over one setting, the others at their defaults: AXIS=V1,V2,... with "
         "AXIS sensor (sim:), size, voxel, speed (the camera k times faster: sim: renders the walk k times faster, a "
@@ -115,7 +116,8 @@ def profile(
         if camera_speed is not None:
             raise UserError("--sweep speed=... and --camera-speed: give one of them")
         _check_speeds(axis.values, source)
-    seen_by = {**parse_sim_sensor(sensor, source), **parse_camera_speed(camera_speed, source)}
+    seen_by = {**parse_sim_sensor(sensor, source), **parse_camera_speed(camera_speed, source),
+               **parse_scan_path(path, source)}
     # A search plays at least --frames per run and more at high rates (_SearchOptions.frames_at).
     selected = None if find_max_rate else frames
     reader = open_source(source, reader_options(up, every, selected, None, None), **seen_by)
@@ -263,7 +265,7 @@ class _SweepBase:
     size_given: bool
     size: tuple[int, int]
     voxel: float
-    seen_by: dict  # the sim: recording's options (--sensor, --camera-speed)
+    seen_by: dict  # the sim: recording's options (--sensor, --camera-speed, --path)
     reader: object
     config: object
     completer: object

@@ -213,6 +213,8 @@ def test_run_on_the_redwood_sample(redwood_sample: Path, tmp_path: Path) -> None
         (("run", "{room}", "--sensor", "realsense_d435", "--out", "{out}"), "--sensor applies to sim: sources only"),
         (("profile", "{room}", "--verify"), "--verify checks --find-max-rate's answer"),
         (("profile", "{room}", "--sensor", "ideal"), "--sensor applies to sim: sources only"),
+        (("profile", "{room}", "--path", "spin"), "--path applies to sim: sources only"),
+        (("profile", "sim:0", "--path", "orbit", "--find-max-rate"), "unknown scan path 'orbit'"),
         (("profile", "sim:0", "--sensor", "kinect_v9", "--find-max-rate"), "kinect_v9"),
     ],
 )
