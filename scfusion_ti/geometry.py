@@ -84,7 +84,7 @@ def pose_problem(pose: np.ndarray) -> str | None:
     pose = np.asarray(pose)
     if pose.shape != (4, 4):
         return f"pose has shape {pose.shape}, expected (4, 4)"
-    values = [float(value) for value in pose.ravel().tolist()]
+    values = pose.ravel().tolist()
     if any(math.isinf(value) for value in values):
         return "pose is infinite (invalid tracking)"
     if any(math.isnan(value) for value in values):

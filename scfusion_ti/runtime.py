@@ -14,22 +14,23 @@ import taichi as ti
 from scfusion_ti.errors import UserError
 
 _ARCHES = {"cpu": ti.cpu, "cuda": ti.cuda}
-_current: tuple[str, int] | None = None
+_current: tuple[str, int, bool] | None = None
 
 
 def default_cache_dir() -> Path:
     return Path(os.environ.get("TI_OFFLINE_CACHE_FILE_PATH", Path.home() / ".cache" / "scfusion_ti" / "taichi"))
 
 
-def init_taichi(arch: str = "cpu", threads: int = 0) -> None:
+def init_taichi(arch: str = "cpu", threads: int = 0, kernel_profiler: bool = False) -> None:
     """Initialise Taichi once per process; a second call with the same settings does nothing.
 
-    threads: CPU threads for Taichi's parallel loops (0: all cores).
+    threads: CPU threads for Taichi's parallel loops (0: all cores). kernel_profiler: Taichi times
+    every kernel task (ti.profiler; docs/demos/frontend_kernel_profile.py), at some cost.
     """
     global _current
     if arch not in _ARCHES:
         raise UserError(f"pipeline.arch: unknown Taichi arch '{arch}' (expected cpu or cuda)")
-    wanted = (arch, threads)
+    wanted = (arch, threads, kernel_profiler)
     if _current == wanted:
         return
     if _current is not None:
@@ -40,6 +41,7 @@ def init_taichi(arch: str = "cpu", threads: int = 0) -> None:
         log_level=ti.WARN,
         default_fp=ti.f32,
         default_ip=ti.i32,
+        kernel_profiler=kernel_profiler,
     )
     if "TI_OFFLINE_CACHE_FILE_PATH" not in os.environ:  # Taichi reads the variable itself, and warns
         options["offline_cache_file_path"] = str(default_cache_dir())  # when an argument overrides it

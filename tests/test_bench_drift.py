@@ -169,18 +169,19 @@ def test_zero_drift_scores_a_plain_run_and_large_drift_lowers_surface_precision(
     assert large["mean"]["final_translation_error_m"] > 0.05
 
 
-def _one_line_error(result, *words: str) -> None:
+def _one_line_error(result) -> str:
+    """The one-line UserError message of a failed invocation (asserting that it is one)."""
     assert result.exit_code != 0
     assert isinstance(result.exception, UserError), result.output
     message = str(result.exception)
     assert "\n" not in message and "Traceback" not in result.output
-    for word in words:
-        assert word in message, message
+    return message
 
 
 def test_a_folder_without_ground_truth_is_a_one_line_error(tmp_path: Path) -> None:
     source = _write_sequence(tmp_path / "scan")
-    _one_line_error(_invoke("bench", "drift", source, "--frames", 2), "gt_voxels.npz", "no ground truth")
+    message = _one_line_error(_invoke("bench", "drift", source, "--frames", 2))
+    assert "gt_voxels.npz" in message and "no ground truth" in message, message
 
 
 @pytest.mark.parametrize(("args", "words"), [
@@ -192,4 +193,5 @@ def test_a_folder_without_ground_truth_is_a_one_line_error(tmp_path: Path) -> No
 ])
 def test_bad_drift_settings_are_one_line_errors(room_with_truth: Path, args: tuple[str, ...],
                                                 words: tuple[str, ...]) -> None:
-    _one_line_error(_invoke("bench", "drift", room_with_truth, "--frames", 2, *args), *words)
+    message = _one_line_error(_invoke("bench", "drift", room_with_truth, "--frames", 2, *args))
+    assert all(word in message for word in words), message

@@ -24,13 +24,10 @@ from scfusion_ti.bench.frontend_suite import (
     verdicts,
 )
 from scfusion_ti.bench.octomap_reference import DISCRETISED, OCTOMAP_RESOLUTION, RAYS, OctoMapIntegrator
-from scfusion_ti.geometry import intrinsics_matrix
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.testing.analytic_room import box_room, orbit_trajectory
-from test_run_command import scfusion_process, write_room_sequence
+from test_run_command import HEIGHT, WIDTH, K, scfusion_process, write_room_sequence
 
-WIDTH, HEIGHT = 160, 120
-K = intrinsics_matrix(577.87 / 4, 577.87 / 4, (WIDTH - 1) / 2, (HEIGHT - 1) / 2)
 PIXEL = (80, 60)  # column, row: a ray that meets a wall (x = 2.187) off the voxel grid
 
 

@@ -37,9 +37,7 @@ def main(source: str = "sim:0", threads: int = 1, frames: int = 60) -> None:
     loaded = (loaded * (-(-frames // len(loaded))))[:frames]  # a short recording, cyclically
     import taichi as ti
 
-    ti.init(arch=ti.cpu, cpu_max_num_threads=threads, kernel_profiler=True, default_fp=ti.f32, default_ip=ti.i32,
-            log_level=ti.WARN)
-    runtime._current = ("cpu", threads)  # tell the map that Taichi is initialised (with the profiler on)
+    runtime.init_taichi("cpu", threads, kernel_profiler=True)
     from scfusion_ti.mapping import DepthIntegrator, OccupancyMap
 
     occupancy_map = OccupancyMap.around_camera(config.map, loaded[0].pose, reader.world_to_map)

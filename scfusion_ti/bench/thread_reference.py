@@ -21,7 +21,9 @@ def median_ms(threads: int) -> float:
     """The kernel's median wall time over REPEATS runs, in ms, on `threads` Taichi CPU threads."""
     import taichi as ti
 
-    ti.init(arch=ti.cpu, cpu_max_num_threads=threads, log_level=ti.WARN, offline_cache=False)
+    from scfusion_ti import runtime
+
+    runtime.init_taichi("cpu", threads)
     out = ti.field(ti.f32, shape=CHAINS)
 
     @ti.kernel
