@@ -264,6 +264,11 @@ class PipelineConfig(_Section):
         "cpu", description="the completion worker's torch device, for the network and the CRF (cuda: a CUDA build of "
         "torch and a GPU; the network's engine must be torch)",
     )
+    worker: Literal["auto", "process", "thread"] = Field(
+        "auto", description="where the completion worker runs: process (its own interpreter, so that the "
+        "owner's Taichi launches, which hold Python's lock, do not stall it), thread, or auto: a process when "
+        "the network comes from the config, a thread for a completer handed in by code",
+    )
     input_queue_size: int = Field(4, ge=1, description="frames buffered by sensor playback")
     worker_niceness: int = Field(
         19, ge=0, le=19, description="the completion worker thread's nice increment (Linux): under CPU "

@@ -69,6 +69,21 @@ class FrameReport:
         return self.stats.fused_nothing
 
 
+def _worker_class(kind: str, completer: Completes) -> type:
+    """pipeline.worker resolved: auto is a process for a completer that can be rebuilt from the
+    config (load_completer's), a thread for one handed in by code; process asks for one."""
+    from scfusion_ti.backend.worker import CompletionWorker
+    from scfusion_ti.backend.worker_process import ProcessCompletionWorker, can_pickle
+
+    if kind == "thread" or (kind == "auto" and getattr(completer, "recipe", None) is None):
+        return CompletionWorker
+    problem = can_pickle(completer)
+    if problem is not None:
+        raise ValueError(f"pipeline.worker=process needs a completer that can be sent to another process ({problem}); "
+                         "use pipeline.worker=thread")
+    return ProcessCompletionWorker
+
+
 class SCFusion:
     """Incremental mapping and semantic completion of a stream of depth frames.
 
@@ -98,6 +113,7 @@ class SCFusion:
         self.backend_stats = BackendStats()
         self.poses: list[np.ndarray] = []  # camera-to-world of each integrated frame, for pictures
         self._scheduler: CompletionScheduler | None = None
+        self.worker_kind = ""  # "process" or "thread" once the back-end runs (pipeline.worker resolved)
         if config.pipeline.completion:
             if completer is None:
                 raise ValueError("completion is on (pipeline.completion) but no completer was given")
@@ -106,14 +122,15 @@ class SCFusion:
     def _start_backend(self, completer: Completes, floor_height: float | None) -> CompletionScheduler:
         from scfusion_ti.backend.floor import FloorTracker
         from scfusion_ti.backend.scheduler import CompletionScheduler
-        from scfusion_ti.backend.worker import CompletionWorker
 
         # One source of truth: the worker and every stage the scheduler runs read this object's config.
         settings = self.config
-        worker = CompletionWorker(completer, settings.crf, settings.fusion.label_weight_max, settings.submap.size,
-                                  settings.pipeline.torch_threads, settings.pipeline.worker_niceness,
-                                  settings.pipeline.device)
+        worker_class = _worker_class(settings.pipeline.worker, completer)
+        worker = worker_class(completer, settings.crf, settings.fusion.label_weight_max, settings.submap.size,
+                              settings.pipeline.torch_threads, settings.pipeline.worker_niceness,
+                              settings.pipeline.device)
         worker.start()
+        self.worker_kind = "process" if worker_class.__name__.startswith("Process") else "thread"
         floor = FloorTracker(settings.map.floor_height, floor_height, settings.sensor_model.observed_weight)
         return CompletionScheduler(settings, self.map, worker, self.timer, floor, self.backend_stats)
 

@@ -39,7 +39,6 @@ def test_a_bad_device_value_is_a_config_error() -> None:
 
 
 def test_the_worker_hands_its_device_to_the_crf(monkeypatch: pytest.MonkeyPatch) -> None:
-    from scfusion_ti.backend.worker import _WarmUp
     from scfusion_ti.completion.predictor import Completion
 
     seen = []
@@ -52,9 +51,8 @@ def test_the_worker_hands_its_device_to_the_crf(monkeypatch: pytest.MonkeyPatch)
 
     config = Config()
     worker = CompletionWorker(Constant(), config.crf, config.fusion.label_weight_max, 16, device="cpu:0")
-    job = _WarmUp(16)
-    worker._warm_up(job)  # on this thread: the network once, then the CRF once
-    assert job.done.is_set() and seen == ["cpu:0"]
+    worker.warm_up_here()  # on this thread: the network once, then the CRF once
+    assert seen == ["cpu:0"]
 
 
 @pytest.mark.skipif(not CUDA, reason="no CUDA device (pipeline.device=cuda is exercised only where a GPU is lent)")

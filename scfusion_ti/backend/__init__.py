@@ -1,8 +1,10 @@
 """The back-end of the real-time system: incremental semantic completion (DESIGN.md section 5).
 
-Two threads share the work. The map owner (the one thread that calls Taichi, the caller of
-`SCFusion.integrate`) runs `scheduler.CompletionScheduler`; the completion worker
-(`worker.CompletionWorker`, its own thread) runs torch only, on numpy arrays. Per due box:
+Two parties share the work. The map owner (the one thread that calls Taichi, the caller of
+`SCFusion.integrate`) runs `scheduler.CompletionScheduler`; the completion worker runs torch only,
+on numpy arrays: in a process of its own (`worker_process.ProcessCompletionWorker`, the default for
+the config's network: Taichi's launches hold Python's lock, which stalls a worker thread) or as a
+thread (`worker.CompletionWorker`; pipeline.worker). Per due box:
 
     owner:  cover_frustum + measure_staleness -> DueQueue (most stale first)
     owner:  pop_still_due -> extract_submap ------------- NetworkJob ---->  worker: Completer.complete
@@ -10,7 +12,8 @@ Two threads share the work. The map owner (the one thread that calls Taichi, the
     owner:  read_crf_snapshot --------------------------- CRFJob -------->  worker: crf.regularize
     owner:  write_back_crf (skips voxels changed since) <- CRFDone -------
 
-Modules: `messages` (what crosses the queues), `worker` (the torch thread), `floor` (the floor
+Modules: `messages` (what crosses the queues), `worker` (the torch thread, and the job code both
+kinds run), `worker_process` (the same in a child process), `floor` (the floor
 height for sub-map bottoms, cached), `scheduler` (the owner's side), `stats` (counts, lag and the
 latency trace).
 

@@ -37,6 +37,7 @@ from scfusion_ti.backend.floor import FloorTracker
 from scfusion_ti.backend.messages import CRFDone, CRFJob, JobFailed, NetworkDone, NetworkJob, Outcome, Ticket
 from scfusion_ti.backend.stats import BackendStats
 from scfusion_ti.backend.worker import CompletionWorker
+from scfusion_ti.backend.worker_process import ProcessCompletionWorker
 from scfusion_ti.config import Config
 from scfusion_ti.crf import CRFResult
 from scfusion_ti.fusion import fuse_submap, read_crf_snapshot, write_back_crf
@@ -66,7 +67,7 @@ log = logging.getLogger("scfusion")
 class CompletionScheduler:
     """floor: the floor tracker, made with this config's map.floor_height and the reader's."""
 
-    def __init__(self, config: Config, occupancy_map: OccupancyMap, worker: CompletionWorker, timer: StageTimer,
+    def __init__(self, config: Config, occupancy_map: OccupancyMap, worker: CompletionWorker | ProcessCompletionWorker, timer: StageTimer,
                  floor: FloorTracker, stats: BackendStats) -> None:
         self.config = config
         self.observer: RunObserver | None = None  # SCFusion.set_observer

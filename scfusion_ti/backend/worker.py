@@ -113,23 +113,28 @@ class CompletionWorker:
             torch.set_num_threads(self.torch_threads)
         while (job := self._jobs.get()) is not _STOP:
             if isinstance(job, _WarmUp):
-                self._warm_up(job)
+                try:
+                    self.warm_up_here()
+                finally:
+                    job.done.set()
             else:
-                self._outcomes.put(self._run(job))
+                self._outcomes.put(self.run_job(job))
 
-    def _warm_up(self, job: _WarmUp) -> None:
+    def warm_up_here(self) -> None:
+        """Run the network and the CRF once on dummy input, in the calling thread (the worker's own,
+        or a worker process's); a failure is ignored: a broken completer fails, and is counted, on
+        its first real box."""
         try:
-            self._predict(job.network_input)
+            self._predict(_WarmUp(self.submap_size).network_input)
             labels = np.zeros((8, 8, 8), np.uint8)
             labels[:4], labels[4:] = 3, 5
             crf.regularize(labels, np.full(labels.shape, 2.0, np.float32), np.ones(labels.shape, bool),
                            self.crf_config, self.label_weight_max, device=self.device)
-        except Exception:  # noqa: BLE001 - a broken completer fails (and is counted) on its first real box
+        except Exception:  # noqa: BLE001 - see the docstring
             pass
-        finally:
-            job.done.set()
 
-    def _run(self, job: Job) -> Outcome:
+    def run_job(self, job: Job) -> Outcome:
+        """One job's outcome, computed in the calling thread; never raises."""
         stage = "completion" if isinstance(job, NetworkJob) else "crf"
         start = time.perf_counter()
         try:

@@ -9,6 +9,8 @@ thread pools take `threads`, or the calling thread's torch thread count when Non
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -53,6 +55,9 @@ class Completer:
         self.network = network.eval()
         self.info = info
         self.engine = engines.build(engine, self.network, threads=threads) if isinstance(engine, str) else engine
+        # How to build this completer again elsewhere (a worker process: backend/worker_process.py);
+        # load_completer sets it, None: this object itself must be sent.
+        self.recipe: Callable[[], Completer] | None = None
 
     @classmethod
     def from_checkpoint(cls, path: Path | str, variant: str | None = None, width: float | None = None,
@@ -120,4 +125,5 @@ def load_completer(network: NetworkConfig, threads: int | None = None, device: s
             raise UserError(f"config: pipeline.device={device} needs network.engine=torch "
                             f"({completer.engine_name} runs on the CPU only)")
         completer.network.to(device)
+    completer.recipe = functools.partial(load_completer, network, threads, device)
     return completer

@@ -307,8 +307,8 @@ class RunPipeline:
         }
         pipeline = self.config.pipeline
         thread_text = f"Taichi {threads or 'all cores'}" + (
-            "" if system.mapping_only else f", torch (completion worker) {pipeline.torch_threads or 'default'} "
-            f"at nice +{pipeline.worker_niceness}"
+            "" if system.mapping_only else f", torch (completion worker, in a {system.worker_kind or 'thread'}) "
+            f"{pipeline.torch_threads or 'default'} at nice +{pipeline.worker_niceness}"
         )
         return RunFacts(
             source=self.source, folder=printable(self.folder), started=started, wall_s=loop.wall_s,

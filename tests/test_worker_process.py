@@ -1,0 +1,188 @@
+"""The completion worker in its own process (backend/worker_process.py): it computes exactly what
+the thread worker computes (the shipped network on held-out sub-maps, bit for bit), a synchronous
+reconstruction with it equals one with the thread, its death fails the jobs out instead of
+hanging the owner, a network that cannot load fails each job in one line, and pipeline.worker
+picks the kind as documented."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scfusion_ti.backend.messages import JobFailed, NetworkDone, NetworkJob, Ticket
+from scfusion_ti.backend.worker import CompletionWorker
+from scfusion_ti.backend.worker_process import ProcessCompletionWorker, can_pickle
+from scfusion_ti.completion.predictor import load_completer
+from scfusion_ti.config import NetworkConfig, load_config
+from scfusion_ti.labels import FURNITURE
+from scfusion_ti.pipeline import _worker_class
+
+HELDOUT = Path(__file__).parent / "data" / "heldout_submaps.npz"
+CONFIG = load_config()
+SIZE = 64
+
+
+@dataclass
+class Prediction:
+    labels: np.ndarray
+    confidence: np.ndarray
+
+
+class SlowFake:
+    """Picklable (module level): FURNITURE where unknown, after `seconds`."""
+
+    def __init__(self, seconds: float = 0.0) -> None:
+        self.seconds = seconds
+
+    def complete(self, submap: np.ndarray) -> Prediction:
+        time.sleep(self.seconds)
+        labels = np.where(submap[1] == 1.0, FURNITURE, 0).astype(np.uint8)
+        return Prediction(labels, np.full(labels.shape, 0.5, np.float32))
+
+
+def _broken_recipe():
+    raise FileNotFoundError("weights.pt: no such file")
+
+
+def _job(number: int, submap: np.ndarray) -> NetworkJob:
+    return NetworkJob(Ticket(number, (0, 0, 0), 0, 0), submap)
+
+
+def _worker(kind: type, completer, size: int = SIZE):
+    worker = kind(completer, CONFIG.crf, CONFIG.fusion.label_weight_max, size, torch_threads=1)
+    worker.start()
+    return worker
+
+
+def _heldout_inputs(count: int) -> list[np.ndarray]:
+    with np.load(HELDOUT) as data:
+        return [np.stack([data["occupancy"][i], data["unknown"][i]]).astype(np.float32) for i in range(count)]
+
+
+def test_the_process_computes_exactly_what_the_thread_computes() -> None:
+    completer = load_completer(NetworkConfig(engine="torch"))
+    inputs = _heldout_inputs(2)
+    results = {}
+    for kind in (CompletionWorker, ProcessCompletionWorker):
+        worker = _worker(kind, completer)
+        try:
+            assert worker.start_warm_up().wait(120)
+            for number, submap in enumerate(inputs):
+                worker.submit(_job(number, submap))
+            results[kind] = [worker.wait(120) for _ in inputs]
+        finally:
+            worker.close()
+    for thread_outcome, process_outcome, number in zip(results[CompletionWorker], results[ProcessCompletionWorker],
+                                                      range(len(inputs))):
+        assert isinstance(thread_outcome, NetworkDone) and isinstance(process_outcome, NetworkDone)
+        assert process_outcome.ticket.number == number  # in order
+        np.testing.assert_array_equal(process_outcome.labels, thread_outcome.labels)
+        np.testing.assert_array_equal(process_outcome.confidence, thread_outcome.confidence)
+        assert len(np.unique(process_outcome.labels)) >= 3  # a real prediction, not a constant
+
+
+def test_a_killed_worker_process_fails_the_jobs_out_and_later_ones() -> None:
+    worker = _worker(ProcessCompletionWorker, SlowFake(seconds=30.0), size=16)
+    try:
+        assert worker.start_warm_up().wait(120)
+        submap = np.zeros((2, 16, 16, 16), np.float32)
+        for number in range(3):
+            worker.submit(_job(number, submap))
+        os.kill(worker.pid, signal.SIGKILL)
+        start = time.monotonic()
+        outcomes = [worker.wait(30) for _ in range(3)]
+        assert time.monotonic() - start < 20  # no wait for the 30 s jobs: they are failed
+        assert [o.ticket.number for o in outcomes] == [0, 1, 2]
+        assert all(isinstance(o, JobFailed) and "exited (code -9)" in o.message for o in outcomes)
+        worker.submit(_job(3, submap))
+        later = worker.poll()
+        assert isinstance(later, JobFailed) and later.ticket.number == 3
+        assert worker.poll() is None and worker.wait(0.3) is None
+    finally:
+        worker.close()
+
+
+def test_a_network_that_cannot_load_in_the_process_fails_each_job_in_one_line() -> None:
+    class Broken:
+        recipe = staticmethod(_broken_recipe)
+
+    worker = _worker(ProcessCompletionWorker, Broken(), size=16)
+    try:
+        assert worker.start_warm_up().wait(120)
+        worker.submit(_job(0, np.zeros((2, 16, 16, 16), np.float32)))
+        outcome = worker.wait(60)
+        assert isinstance(outcome, JobFailed)
+        assert "could not load its network: FileNotFoundError: weights.pt: no such file" in outcome.message
+        assert "\n" not in outcome.message
+    finally:
+        worker.close()
+
+
+def test_outcomes_come_back_in_order_and_close_waits_for_the_last_job() -> None:
+    worker = _worker(ProcessCompletionWorker, SlowFake(seconds=0.2), size=16)
+    submap = np.zeros((2, 16, 16, 16), np.float32)
+    submap[1, :8] = 1.0
+    try:
+        for number in range(4):
+            worker.submit(_job(number, submap))
+        outcomes = [worker.wait(60) for _ in range(4)]
+        assert [o.ticket.number for o in outcomes] == [0, 1, 2, 3]
+        assert all(isinstance(o, NetworkDone) for o in outcomes)
+        assert (outcomes[0].labels[:8] == FURNITURE).all() and (outcomes[0].labels[8:] == 0).all()
+        assert worker.poll() is None
+    finally:
+        worker.close()
+    assert worker.poll() is None  # closed: nothing left, no error
+
+
+def test_pipeline_worker_auto_is_a_process_for_the_configs_network_and_a_thread_for_code_given_ones() -> None:
+    from_config = load_completer(NetworkConfig(engine="torch"))
+    assert from_config.recipe is not None and can_pickle(from_config) is None
+    assert _worker_class("auto", from_config) is ProcessCompletionWorker
+    assert _worker_class("thread", from_config) is CompletionWorker
+    assert _worker_class("auto", SlowFake()) is CompletionWorker
+    assert _worker_class("process", SlowFake()) is ProcessCompletionWorker  # it pickles
+
+    class Local(SlowFake):  # defined in a function: pickle cannot find it by name
+        pass
+
+    with pytest.raises(ValueError, match="pipeline.worker=process needs a completer that can be sent"):
+        _worker_class("process", Local())
+
+
+def test_a_synchronous_reconstruction_with_the_process_equals_one_with_the_thread(taichi_cpu) -> None:
+    from scfusion_ti.config import replace
+    from scfusion_ti.geometry import world_to_map_for_up
+    from scfusion_ti.mapping import OccupancyMap
+    from scfusion_ti.pipeline import SCFusion
+    from scfusion_ti.sensor.frame import Frame
+    from scfusion_ti.testing.analytic_room import box_room, orbit_trajectory
+    from test_run_command import HEIGHT, WIDTH, K
+
+    room = box_room()
+    frames = [Frame(i, i / 30.0, room.render_depth(pose, K, WIDTH, HEIGHT), K, pose)
+              for i, pose in enumerate(orbit_trajectory(6))]
+    base = load_config(overrides=["map.extent=[12.8, 6.4, 12.8]", "pipeline.sync_completion=true"])
+    completer = load_completer(base.network)
+    exports, kinds, counts = [], [], []
+    for kind in ("thread", "process"):
+        config = replace(base, pipeline={"worker": kind})
+        occupancy_map = OccupancyMap.around_camera(config.map, frames[0].pose, world_to_map_for_up("z"))
+        with SCFusion(config, occupancy_map, floor_height=0.0, completer=completer) as system:
+            for frame in frames:
+                system.integrate(frame)
+            system.finish()
+            exports.append(system.export())
+            kinds.append(system.worker_kind)
+            counts.append((system.backend_stats.submaps, system.backend_stats.worker_errors))
+    assert kinds == ["thread", "process"]
+    assert counts[0] == counts[1] and counts[0][0] >= 2 and counts[0][1] == 0
+    assert exports[0].keys() == exports[1].keys()
+    for key in exports[0]:
+        np.testing.assert_array_equal(exports[0][key], exports[1][key], err_msg=key)
