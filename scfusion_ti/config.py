@@ -269,10 +269,20 @@ class PipelineConfig(_Section):
         "owner's Taichi launches, which hold Python's lock, do not stall it), thread, or auto: a process when "
         "the network comes from the config, a thread for a completer handed in by code",
     )
+    worker_processes: int = Field(
+        2, ge=1, le=16, description="worker processes side by side, each with pipeline.torch_threads threads: "
+        "live, up to this many due boxes (not overlapping by more than half) are completed at once; synchronous "
+        "runs use one at a time; a thread worker is one",
+    )
     input_queue_size: int = Field(4, ge=1, description="frames buffered by sensor playback")
     worker_niceness: int = Field(
-        19, ge=0, le=19, description="the completion worker thread's nice increment (Linux): under CPU "
+        19, ge=0, le=19, description="the completion worker's nice increment (Linux): under CPU "
         "contention the front-end wins; 0: same priority",
+    )
+    worker_sched_idle: bool = Field(
+        True, description="worker processes in Linux's SCHED_IDLE class as well as niced: they run only on CPU "
+        "time the front-end leaves idle, so they do not delay its frames (not a thread worker: a starved thread "
+        "could hold Python's lock)",
     )
     cover_every: int = Field(
         3, ge=1,

@@ -113,7 +113,8 @@ class SCFusion:
         self.backend_stats = BackendStats()
         self.poses: list[np.ndarray] = []  # camera-to-world of each integrated frame, for pictures
         self._scheduler: CompletionScheduler | None = None
-        self.worker_kind = ""  # "process" or "thread" once the back-end runs (pipeline.worker resolved)
+        # "thread", "process" or "N processes" once the back-end runs (pipeline.worker resolved)
+        self.worker_kind = ""
         if config.pipeline.completion:
             if completer is None:
                 raise ValueError("completion is on (pipeline.completion) but no completer was given")
@@ -126,11 +127,22 @@ class SCFusion:
         # One source of truth: the worker and every stage the scheduler runs read this object's config.
         settings = self.config
         worker_class = _worker_class(settings.pipeline.worker, completer)
-        worker = worker_class(completer, settings.crf, settings.fusion.label_weight_max, settings.submap.size,
-                              settings.pipeline.torch_threads, settings.pipeline.worker_niceness,
-                              settings.pipeline.device)
+        pipeline = settings.pipeline
+        arguments = (completer, settings.crf, settings.fusion.label_weight_max, settings.submap.size,
+                     pipeline.torch_threads, pipeline.worker_niceness, pipeline.device)
+        if worker_class.__name__ == "CompletionWorker":  # one thread; worker_processes and sched_idle do not apply
+            worker = worker_class(*arguments)
+            self.worker_kind = "thread"
+        elif pipeline.worker_processes == 1:
+            worker = worker_class(*arguments, sched_idle=pipeline.worker_sched_idle)
+            self.worker_kind = "process"
+        else:
+            from scfusion_ti.backend.worker_process import ProcessWorkerPool
+
+            worker = ProcessWorkerPool([worker_class(*arguments, sched_idle=pipeline.worker_sched_idle)
+                                        for _ in range(pipeline.worker_processes)])
+            self.worker_kind = f"{pipeline.worker_processes} processes"
         worker.start()
-        self.worker_kind = "process" if worker_class.__name__.startswith("Process") else "thread"
         floor = FloorTracker(settings.map.floor_height, floor_height, settings.sensor_model.observed_weight)
         return CompletionScheduler(settings, self.map, worker, self.timer, floor, self.backend_stats)
 

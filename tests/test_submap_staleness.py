@@ -166,3 +166,14 @@ def test_pop_still_due_skips_boxes_completed_meanwhile(occupancy_map, config):
     assert len(queue) == 1 and queue.dropped == 0
     assert pop_still_due(queue, occupancy_map, config.submap).anchor == (0, 0, 64)
     assert pop_still_due(queue, occupancy_map, config.submap) is None
+
+
+def test_pop_takes_the_most_stale_box_it_is_allowed_and_leaves_the_rest():
+    queue = DueQueue(capacity=4)
+    for n, fraction in enumerate([0.9, 0.8, 0.7]):
+        queue.offer((64 * n, 0, 0), fraction, frame=n)
+    box = queue.pop(accept=lambda anchor: anchor[0] != 0)  # the most stale one is refused
+    assert box.anchor == (64, 0, 0)
+    assert [b.anchor for b in queue.waiting()] == [(0, 0, 0), (128, 0, 0)] and queue.dropped == 0
+    assert queue.pop(accept=lambda anchor: False) is None and len(queue) == 2
+    assert queue.pop().anchor == (0, 0, 0)

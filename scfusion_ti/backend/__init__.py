@@ -2,8 +2,9 @@
 
 Two parties share the work. The map owner (the one thread that calls Taichi, the caller of
 `SCFusion.integrate`) runs `scheduler.CompletionScheduler`; the completion worker runs torch only,
-on numpy arrays: in a process of its own (`worker_process.ProcessCompletionWorker`, the default for
-the config's network: Taichi's launches hold Python's lock, which stalls a worker thread) or as a
+on numpy arrays: in processes of their own (`worker_process.ProcessCompletionWorker`, several behind
+one interface as `worker_process.ProcessWorkerPool`, pipeline.worker_processes; the default for the
+config's network: Taichi's launches hold Python's lock, which stalls a worker thread) or as a
 thread (`worker.CompletionWorker`; pipeline.worker). Per due box:
 
     owner:  cover_frustum + measure_staleness -> DueQueue (most stale first)
@@ -21,5 +22,7 @@ Sharing the cores: the worker runs config.pipeline.torch_threads torch threads (
 +config.pipeline.worker_niceness (default 19), and Taichi uses all cores (pipeline.taichi_threads
 0): whenever the front-end has work, the scheduler gives it the cores and the worker waits. On the
 loaded 2-core machine this beat Taichi on one thread, and a worker at normal priority dropped
-frames (docs/RESULTS.md, "Real-time system").
+frames (docs/RESULTS.md, "Real-time system"). Worker processes are also in SCHED_IDLE
+(pipeline.worker_sched_idle): two of them niced only pushed the front-end's p95 to the frame
+budget (docs/RESULTS.md, "Completion throughput: worker processes").
 """

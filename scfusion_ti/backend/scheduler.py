@@ -8,10 +8,12 @@ Per frame, after mapping (`after_frame`):
 2. the frame's frustum is covered (floor from `FloorTracker`), each box's staleness measured, and
    the due boxes offered to the bounded `DueQueue`, most stale first (asynchronous: on every
    `config.pipeline.cover_every`-th frame only);
-3. if no outcome was handled in this frame and no network job is out, the most stale box still
-   due is extracted and handed over. One network job at a time keeps the network's input fresh;
-   one heavy step (an outcome or an extraction) per frame keeps the frame's time flat, and costs
-   the worker nothing while the CRF of the box just fused runs in front of the next network job.
+3. if no outcome was handled in this frame and fewer network jobs are out than the worker can
+   run at once (its `capacity`: 1, or `pipeline.worker_processes` for a pool of processes), the
+   most stale box still due that does not overlap a box out by more than half is extracted and
+   handed over. No more jobs than the worker runs keeps the network's input fresh; one heavy step
+   (an outcome or an extraction) per frame keeps the frame's time flat, and costs the worker
+   nothing while the CRF of the box just fused runs in front of the next network job.
 
 Asynchronous (the default), the owner never waits for the worker. With
 `config.pipeline.sync_completion` it completes every due box before returning, so the same frames
@@ -37,7 +39,7 @@ from scfusion_ti.backend.floor import FloorTracker
 from scfusion_ti.backend.messages import CRFDone, CRFJob, JobFailed, NetworkDone, NetworkJob, Outcome, Ticket
 from scfusion_ti.backend.stats import BackendStats
 from scfusion_ti.backend.worker import CompletionWorker
-from scfusion_ti.backend.worker_process import ProcessCompletionWorker
+from scfusion_ti.backend.worker_process import ProcessCompletionWorker, ProcessWorkerPool
 from scfusion_ti.config import Config
 from scfusion_ti.crf import CRFResult
 from scfusion_ti.fusion import fuse_submap, read_crf_snapshot, write_back_crf
@@ -64,10 +66,19 @@ if TYPE_CHECKING:
 log = logging.getLogger("scfusion")
 
 
+def box_overlap(a: tuple[int, int, int], b: tuple[int, int, int], size: int) -> float:
+    """The fraction of a size^3 box at anchor `a` that the one at `b` covers too."""
+    shared = 1
+    for i, j in zip(a, b):
+        shared *= max(0, size - abs(int(i) - int(j)))
+    return shared / float(size) ** 3
+
+
 class CompletionScheduler:
     """floor: the floor tracker, made with this config's map.floor_height and the reader's."""
 
-    def __init__(self, config: Config, occupancy_map: OccupancyMap, worker: CompletionWorker | ProcessCompletionWorker, timer: StageTimer,
+    def __init__(self, config: Config, occupancy_map: OccupancyMap, worker: CompletionWorker | ProcessCompletionWorker | ProcessWorkerPool,
+                 timer: StageTimer,
                  floor: FloorTracker, stats: BackendStats) -> None:
         self.config = config
         self.observer: RunObserver | None = None  # SCFusion.set_observer
@@ -80,11 +91,16 @@ class CompletionScheduler:
         self.sync = config.pipeline.sync_completion
         # The CRF regularises the fused labels; naive fusion writes a separate label map it never reads.
         self.use_crf = config.crf.enabled and config.fusion.mode == "gated"
-        self._network_ticket: Ticket | None = None  # the box whose network job is out
+        # The boxes whose network jobs are out, by ticket number, each with its own input buffer;
+        # synchronous runs keep one out, so that the map does not depend on which child is faster.
+        self._slots = 1 if self.sync else max(1, int(getattr(worker, "capacity", 1)))
+        self._network_out: dict[int, Ticket] = {}
         self._outstanding = 0  # jobs submitted whose outcome has not been handled
         self._tickets = 0
         size = config.submap.size
-        self._input = np.empty((2, size, size, size), np.float32)  # reused: one network job at a time
+        # Reused: a buffer is refilled only after its job's outcome is back.
+        self._free_inputs = [np.empty((2, size, size, size), np.float32) for _ in range(self._slots)]
+        self._input_of: dict[int, np.ndarray] = {}
 
     def warm_up(self) -> None:
         """Compile (or load from Taichi's cache) the owner's back-end kernels on a box entirely
@@ -95,7 +111,7 @@ class CompletionScheduler:
         size = submap.size
         outside = np.array([-2 * size] * 3, np.int32)
         measure_staleness(self.map, outside[None], size, submap.tau_t)
-        extract_submap(self.map, outside, size, self.config.sensor_model.observed_weight, out=self._input)
+        extract_submap(self.map, outside, size, self.config.sensor_model.observed_weight, out=self._free_inputs[0])
         empty = np.zeros((size,) * 3, np.uint8)
         fuse_submap(self.map, outside, empty, np.zeros(empty.shape, np.float32), 0, self.config.fusion,
                     self.config.sensor_model)
@@ -150,21 +166,34 @@ class CompletionScheduler:
 
     # --- handing boxes to the worker ----------------------------------------------------------
     def _dispatch(self) -> bool:
-        """Extract the most stale box still due for the worker if it has no network job; True if
+        """Extract the most stale box still due for the worker if it can take another network job
+        (one not overlapping a box out by more than half: that space is being completed); True if
         one was handed over."""
-        if self._network_ticket is not None:
+        if len(self._network_out) >= self._slots:
             return False
+        out = [ticket.anchor for ticket in self._network_out.values()]
+        size = self.config.submap.size
+        accept = None if not out else (lambda anchor: all(box_overlap(anchor, other, size) <= 0.5 for other in out))
         with self.timer.stage(POP_DUE):  # re-measuring the waiting boxes is scheduling, not extraction
-            box = pop_still_due(self.queue, self.map, self.config.submap)
+            box = pop_still_due(self.queue, self.map, self.config.submap, accept)
         if box is None:
             return False
+        buffer = self._free_inputs.pop()
         with self.timer.stage(SUBMAP_EXTRACTION):
-            extracted = extract_submap(self.map, np.asarray(box.anchor), self.config.submap.size,
-                                       self.config.sensor_model.observed_weight, out=self._input)
+            extracted = extract_submap(self.map, np.asarray(box.anchor), size,
+                                       self.config.sensor_model.observed_weight, out=buffer)
         ticket = self._ticket(box, extracted.frame)
-        self._network_ticket = ticket
+        self._network_out[ticket.number] = ticket
+        self._input_of[ticket.number] = buffer
         self._submit(NetworkJob(ticket, extracted.network_input))
         return True
+
+    def _network_back(self, ticket: Ticket) -> None:
+        """A network job's outcome is in: its buffer may be refilled."""
+        self._network_out.pop(ticket.number, None)
+        buffer = self._input_of.pop(ticket.number, None)
+        if buffer is not None:
+            self._free_inputs.append(buffer)
 
     def _ticket(self, box: DueBox, extracted_frame: int) -> Ticket:
         self._tickets += 1
@@ -204,7 +233,7 @@ class CompletionScheduler:
 
     def _fuse(self, done: NetworkDone) -> None:
         ticket = done.ticket
-        self._network_ticket = None
+        self._network_back(ticket)
         self.timer.add(COMPLETION, done.milliseconds)
         with self.timer.stage(SUBMAP_FUSION):
             counts = fuse_submap(self.map, np.asarray(ticket.anchor), done.labels, done.confidence,
@@ -233,7 +262,7 @@ class CompletionScheduler:
     def _drop(self, failed: JobFailed) -> None:
         ticket = failed.ticket
         if failed.stage == COMPLETION:
-            self._network_ticket = None
+            self._network_back(ticket)
         self.stats.worker_errors += 1
         self.stats.record_event("failed", ticket.anchor, self.map.frame_count - ticket.queued_frame)
         log.warning("completion worker: %s of the box at %s failed, box dropped (%s)",

@@ -56,6 +56,8 @@ class CompletionWorker:
     `close()`. torch_threads > 0 is set inside the thread: torch's OpenMP thread count belongs to
     the thread that calls it, and the owner's thread never runs torch."""
 
+    capacity = 1  # network jobs that may be out at once (the scheduler reads it)
+
     def __init__(self, completer: Completes, crf_config: CRFConfig, label_weight_max: float, submap_size: int,
                  torch_threads: int = 1, niceness: int = 0, device: str = "cpu") -> None:
         self.completer = completer
@@ -181,18 +183,25 @@ class CompletionWorker:
         )
 
 
-def lower_this_threads_priority(niceness: int) -> bool:
+def lower_this_threads_priority(niceness: int, sched_idle: bool = False) -> bool:
     """Raise the calling thread's nice value by `niceness` (Linux: a thread is a schedulable task
-    with its own nice value). torch's OpenMP threads, created by this thread afterwards, inherit it.
-    False where the platform does not allow it."""
-    if niceness <= 0:
-        return False
+    with its own nice value), and with `sched_idle` put it in Linux's SCHED_IDLE class (it runs only
+    when no other task wants the core). torch's OpenMP threads, created by this thread afterwards,
+    inherit both. False where the platform does not allow it. SCHED_IDLE is for worker processes
+    only: a thread of the owner's process in it could hold Python's lock while it waits for a core,
+    and the owner would wait with it."""
+    lowered = False
     try:
         thread = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, thread, min(19, os.getpriority(os.PRIO_PROCESS, thread) + niceness))
-        return True
+        if niceness > 0:
+            os.setpriority(os.PRIO_PROCESS, thread, min(19, os.getpriority(os.PRIO_PROCESS, thread) + niceness))
+            lowered = True
+        if sched_idle:
+            os.sched_setscheduler(thread, os.SCHED_IDLE, os.sched_param(0))
+            lowered = True
     except (AttributeError, OSError):
-        return False
+        pass
+    return lowered
 
 
 def _takes_softmax(completer: Completes) -> bool:

@@ -83,25 +83,33 @@ class ProcessCompletionWorker:
     """The completion worker as a child process; the same interface as `CompletionWorker`.
 
     completer: a `Completer` with a `recipe` (rebuilt in the child), or any completer that pickles
-    (tests' fakes at module level). torch_threads and niceness apply to the whole child."""
+    (tests' fakes at module level). torch_threads, niceness and sched_idle apply to the whole child."""
 
     def __init__(self, completer: object, crf_config: CRFConfig, label_weight_max: float, submap_size: int,
-                 torch_threads: int = 1, niceness: int = 0, device: str = "cpu") -> None:
+                 torch_threads: int = 1, niceness: int = 0, device: str = "cpu", sched_idle: bool = False) -> None:
         self._jobs = _CONTEXT.Queue()
         self._outcomes = _CONTEXT.Queue()
         self._warmed = _CONTEXT.Event()
         self._process = _CONTEXT.Process(
             target=_serve_in_child, name="completion-worker", daemon=True,
             args=(_factory_of(completer), crf_config, float(label_weight_max), int(submap_size),
-                  int(torch_threads), int(niceness), device, self._jobs, self._outcomes, self._warmed),
+                  int(torch_threads), int(niceness), device, bool(sched_idle), self._jobs, self._outcomes,
+                  self._warmed),
         )
         self._pending: deque[Job] = deque()  # handed over, no outcome yet, in order
         self._failed: deque[JobFailed] = deque()  # outcomes made here because the child is gone
         self._closed = False
+        self._stop_sent = False
+
+    capacity = 1  # network jobs that may be out at once (the scheduler reads it)
 
     @property
     def pid(self) -> int | None:
         return self._process.pid
+
+    @property
+    def alive(self) -> bool:
+        return not self._closed and (self._process.exitcode is None)
 
     def start(self) -> None:
         self._process.start()
@@ -156,9 +164,9 @@ class ProcessCompletionWorker:
         are discarded."""
         if self._closed:
             return
+        self.stop_soon()
         self._closed = True
         if self._process.is_alive():
-            self._jobs.put(_STOP)
             self._process.join(CLOSE_TIMEOUT_S)
             if self._process.is_alive():
                 log.warning("the completion worker process did not stop within %.0f s; killed", CLOSE_TIMEOUT_S)
@@ -168,6 +176,13 @@ class ProcessCompletionWorker:
         for channel in (self._jobs, self._outcomes):
             channel.cancel_join_thread()
             channel.close()
+
+    def stop_soon(self) -> None:
+        """Ask the child to stop after the jobs already submitted, without waiting (close waits);
+        a pool asks all its children first, so that they finish side by side."""
+        if not self._stop_sent and self._process.is_alive():
+            self._stop_sent = True
+            self._jobs.put(_STOP)
 
     # --- the owner's bookkeeping --------------------------------------------------------------
     def _received(self, outcome: Outcome) -> Outcome:
@@ -194,7 +209,7 @@ class ProcessCompletionWorker:
 
 
 def _serve_in_child(factory: Callable[[], Any] | object, crf_config: CRFConfig, label_weight_max: float,
-                    submap_size: int, torch_threads: int, niceness: int, device: str,
+                    submap_size: int, torch_threads: int, niceness: int, device: str, sched_idle: bool,
                     jobs: Any, outcomes: Any, warmed: Any) -> None:
     """The child's main: build the completer, then answer jobs until told to stop."""
     for signum in (signal.SIGINT, getattr(signal, "SIGHUP", None)):
@@ -204,7 +219,7 @@ def _serve_in_child(factory: Callable[[], Any] | object, crf_config: CRFConfig, 
 
     from scfusion_ti.backend.worker import CompletionWorker, lower_this_threads_priority
 
-    lower_this_threads_priority(niceness)
+    lower_this_threads_priority(niceness, sched_idle)
     if torch_threads > 0:
         torch.set_num_threads(torch_threads)
     worker: CompletionWorker | None = None
@@ -236,3 +251,84 @@ def _serve_in_child(factory: Callable[[], Any] | object, crf_config: CRFConfig, 
             outcomes.put(JobFailed(job.ticket, stage, problem))
         else:
             outcomes.put(worker.run_job(job))
+
+
+class _AllReady:
+    """The pool's start_warm_up answer: wait() returns when every child has warmed up (or died)."""
+
+    def __init__(self, parts: list[_Ready]) -> None:
+        self._parts = parts
+
+    def wait(self, timeout: float | None = None) -> bool:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        return all([part.wait(None if deadline is None else max(0.0, deadline - time.monotonic()))
+                    for part in self._parts])
+
+    def is_set(self) -> bool:
+        return all(part.is_set() for part in self._parts)
+
+
+class ProcessWorkerPool:
+    """Several worker processes behind one worker's interface (`pipeline.worker_processes`): up to
+    `capacity` network jobs run at once, one per child, and outcomes still come back in the order
+    the jobs were submitted (a fast job waits behind a slow one handed over before it).
+
+    Why several single-threaded children rather than one child with several torch threads: beside
+    the front-end, the threads of one oneDNN op wait for each other at every barrier while the
+    scheduler preempts one of them (docs/RESULTS.md, "Two worker threads live"); independent
+    children do not wait for each other. A dead child fails its own jobs (ProcessCompletionWorker);
+    later jobs go to the children still alive."""
+
+    def __init__(self, workers: list[ProcessCompletionWorker]) -> None:
+        assert workers, "a pool needs at least one worker"
+        self._workers = workers
+        self._order: deque[ProcessCompletionWorker] = deque()  # who has each job out, in submit order
+        self._load = {id(worker): 0 for worker in workers}
+
+    @property
+    def capacity(self) -> int:
+        return len(self._workers)
+
+    @property
+    def pids(self) -> list[int | None]:
+        return [worker.pid for worker in self._workers]
+
+    def start(self) -> None:
+        for worker in self._workers:
+            worker.start()
+
+    def submit(self, job: Job) -> None:
+        """Hand a job to the least loaded child still alive (the first one if none is)."""
+        alive = [worker for worker in self._workers if worker.alive] or self._workers[:1]
+        worker = min(alive, key=lambda w: self._load[id(w)])
+        self._load[id(worker)] += 1
+        self._order.append(worker)
+        worker.submit(job)
+
+    def poll(self) -> Outcome | None:
+        """The oldest job's outcome if it is ready; never blocks."""
+        if not self._order:
+            return None
+        return self._taken(self._order[0].poll())
+
+    def wait(self, timeout: float | None = None) -> Outcome | None:
+        """The oldest job's outcome, blocking up to `timeout` seconds (None: until it is there)."""
+        if not self._order:
+            return None
+        return self._taken(self._order[0].wait(timeout))
+
+    def start_warm_up(self) -> _AllReady:
+        return _AllReady([worker.start_warm_up() for worker in self._workers])
+
+    def close(self) -> None:
+        """Stop every child after the jobs already submitted (ProcessCompletionWorker.close)."""
+        for worker in self._workers:
+            worker.stop_soon()
+        for worker in self._workers:
+            worker.close()
+
+    def _taken(self, outcome: Outcome | None) -> Outcome | None:
+        if outcome is not None:
+            worker = self._order.popleft()
+            self._load[id(worker)] -= 1
+        return outcome

@@ -39,6 +39,11 @@ if TYPE_CHECKING:
 log = logging.getLogger("scfusion")
 
 
+def _worker_text(kind: str) -> str:
+    """SCFusion.worker_kind as the summary names it: "a thread", "a process", "2 processes"."""
+    return f"a {kind}" if kind in ("thread", "process") else (kind or "a thread")
+
+
 @dataclass(frozen=True)
 class ViewerSettings:
     """--viewer rerun (spawn the rerun viewer) and --rerun-save FILE.rrd."""
@@ -307,8 +312,9 @@ class RunPipeline:
         }
         pipeline = self.config.pipeline
         thread_text = f"Taichi {threads or 'all cores'}" + (
-            "" if system.mapping_only else f", torch (completion worker, in a {system.worker_kind or 'thread'}) "
+            "" if system.mapping_only else f", torch (completion worker, in {_worker_text(system.worker_kind)}) "
             f"{pipeline.torch_threads or 'default'} at nice +{pipeline.worker_niceness}"
+            + (", SCHED_IDLE" if pipeline.worker_sched_idle and system.worker_kind != "thread" else "")
         )
         return RunFacts(
             source=self.source, folder=printable(self.folder), started=started, wall_s=loop.wall_s,

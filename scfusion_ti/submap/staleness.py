@@ -17,6 +17,7 @@ extraction.extract_submap(map, box.anchor, size).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -120,11 +121,13 @@ class DueQueue:
             return least != key
         return True
 
-    def pop(self) -> DueBox | None:
-        """The most stale waiting box, removed from the queue; None if empty."""
-        if not self._waiting:
+    def pop(self, accept: Callable[[Anchor], bool] | None = None) -> DueBox | None:
+        """The most stale waiting box (of those `accept` takes, if given), removed from the queue;
+        None if there is none. Boxes not accepted stay where they are."""
+        candidates = self._waiting if accept is None else [key for key in self._waiting if accept(key)]
+        if not candidates:
             return None
-        best = max(self._waiting, key=self._priority)
+        best = max(candidates, key=self._priority)
         box = self._waiting[best]
         self.remove(best)
         return box
@@ -163,14 +166,15 @@ def _due(staleness: BoxStaleness, settings: SubmapConfig) -> np.ndarray:
     return staleness.due(settings.tau_s, settings.min_allocated, settings.size)
 
 
-def pop_still_due(queue: DueQueue, occupancy_map: OccupancyMap, settings: SubmapConfig) -> DueBox | None:
+def pop_still_due(queue: DueQueue, occupancy_map: OccupancyMap, settings: SubmapConfig,
+                  accept: Callable[[Anchor], bool] | None = None) -> DueBox | None:
     """The most stale waiting box that a fresh measurement (`measure_staleness` with settings.size
     and settings.tau_t, the submap section) still finds due (settings.tau_s), with that measurement;
     boxes no longer due (an overlapping box's fusion stamped them meanwhile) are taken out on the
     way, uncounted. None when no waiting box is due. For the moment the completion worker can take
     a box: with the `frustum` rule, consecutive frames queue boxes shifted by a few voxels that are
-    never measured again under the same anchor."""
-    while (box := queue.pop()) is not None:
+    never measured again under the same anchor. `accept`: only boxes it takes (DueQueue.pop)."""
+    while (box := queue.pop(accept)) is not None:
         fresh = measure_staleness(occupancy_map, np.array([box.anchor]), settings.size, settings.tau_t)
         if _due(fresh, settings)[0]:
             return replace(box, stale_fraction=float(fresh.priority(settings.priority, settings.size)[0]),
