@@ -97,10 +97,10 @@ def test_the_process_computes_exactly_what_the_thread_computes() -> None:
 
 
 def test_a_killed_worker_process_fails_the_jobs_out_and_later_ones() -> None:
-    worker = _worker(ProcessCompletionWorker, SlowFake(seconds=30.0), size=16)
+    worker = _worker(ProcessCompletionWorker, PidFake(), size=16)  # its warm-up input asks for no sleep
     try:
         assert worker.start_warm_up().wait(120)
-        submap = np.zeros((2, 16, 16, 16), np.float32)
+        submap = _timed_submap(30.0)
         for number in range(3):
             worker.submit(_job(number, submap))
         os.kill(worker.pid, signal.SIGKILL)
