@@ -123,22 +123,22 @@ class SCFusion:
     def _start_backend(self, completer: Completes, floor_height: float | None) -> CompletionScheduler:
         from scfusion_ti.backend.floor import FloorTracker
         from scfusion_ti.backend.scheduler import CompletionScheduler
+        from scfusion_ti.backend.worker import CompletionWorker
+        from scfusion_ti.backend.worker_process import ProcessWorkerPool
 
         # One source of truth: the worker and every stage the scheduler runs read this object's config.
         settings = self.config
-        worker_class = _worker_class(settings.pipeline.worker, completer)
         pipeline = settings.pipeline
+        worker_class = _worker_class(pipeline.worker, completer)
         arguments = (completer, settings.crf, settings.fusion.label_weight_max, settings.submap.size,
                      pipeline.torch_threads, pipeline.worker_niceness, pipeline.device)
-        if worker_class.__name__ == "CompletionWorker":  # one thread; worker_processes and sched_idle do not apply
+        if worker_class is CompletionWorker:  # one thread; worker_processes and sched_idle do not apply
             worker = worker_class(*arguments)
             self.worker_kind = "thread"
         elif pipeline.worker_processes == 1:
             worker = worker_class(*arguments, sched_idle=pipeline.worker_sched_idle)
             self.worker_kind = "process"
         else:
-            from scfusion_ti.backend.worker_process import ProcessWorkerPool
-
             worker = ProcessWorkerPool([worker_class(*arguments, sched_idle=pipeline.worker_sched_idle)
                                         for _ in range(pipeline.worker_processes)])
             self.worker_kind = f"{pipeline.worker_processes} processes"

@@ -285,7 +285,7 @@ def test_live_with_two_worker_processes_keeps_two_boxes_out_that_do_not_overlap(
     with SCFusion(config, occupancy_map, floor_height=0.0, completer=SlowFake(seconds=1.0)) as system:
         for frame in frames:
             system.integrate(frame)
-            out = [ticket.anchor for ticket in system._scheduler._network_out.values()]
+            out = [ticket.anchor for ticket, _ in system._scheduler._network_out.values()]
             most_out = max(most_out, len(out))
             assert len(out) <= 2
             assert all(box_overlap(a, b, config.submap.size) <= 0.5 for i, a in enumerate(out) for b in out[i + 1:])

@@ -9,6 +9,7 @@ import numpy as np
 
 from scfusion_ti.crf import CRFResult
 from scfusion_ti.fusion import CRFSnapshot
+from scfusion_ti.stages import COMPLETION, CRF
 
 
 @dataclass(frozen=True)
@@ -58,3 +59,8 @@ class JobFailed:
 
 Job = NetworkJob | CRFJob
 Outcome = NetworkDone | CRFDone | JobFailed
+
+
+def job_stage(job: Job) -> str:
+    """The stage a job's failure is counted under (JobFailed.stage)."""
+    return COMPLETION if isinstance(job, NetworkJob) else CRF

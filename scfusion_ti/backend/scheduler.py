@@ -77,8 +77,8 @@ def box_overlap(a: tuple[int, int, int], b: tuple[int, int, int], size: int) -> 
 class CompletionScheduler:
     """floor: the floor tracker, made with this config's map.floor_height and the reader's."""
 
-    def __init__(self, config: Config, occupancy_map: OccupancyMap, worker: CompletionWorker | ProcessCompletionWorker | ProcessWorkerPool,
-                 timer: StageTimer,
+    def __init__(self, config: Config, occupancy_map: OccupancyMap,
+                 worker: CompletionWorker | ProcessCompletionWorker | ProcessWorkerPool, timer: StageTimer,
                  floor: FloorTracker, stats: BackendStats) -> None:
         self.config = config
         self.observer: RunObserver | None = None  # SCFusion.set_observer
@@ -91,16 +91,16 @@ class CompletionScheduler:
         self.sync = config.pipeline.sync_completion
         # The CRF regularises the fused labels; naive fusion writes a separate label map it never reads.
         self.use_crf = config.crf.enabled and config.fusion.mode == "gated"
-        # The boxes whose network jobs are out, by ticket number, each with its own input buffer;
-        # synchronous runs keep one out, so that the map does not depend on which child is faster.
-        self._slots = 1 if self.sync else max(1, int(getattr(worker, "capacity", 1)))
-        self._network_out: dict[int, Ticket] = {}
+        # The boxes whose network jobs are out, by ticket number, each with the input buffer it was
+        # extracted into; synchronous runs keep one out, so that the map does not depend on which
+        # child is faster.
+        self._slots = 1 if self.sync else worker.capacity
+        self._network_out: dict[int, tuple[Ticket, np.ndarray]] = {}
         self._outstanding = 0  # jobs submitted whose outcome has not been handled
         self._tickets = 0
         size = config.submap.size
         # Reused: a buffer is refilled only after its job's outcome is back.
         self._free_inputs = [np.empty((2, size, size, size), np.float32) for _ in range(self._slots)]
-        self._input_of: dict[int, np.ndarray] = {}
 
     def warm_up(self) -> None:
         """Compile (or load from Taichi's cache) the owner's back-end kernels on a box entirely
@@ -171,7 +171,7 @@ class CompletionScheduler:
         one was handed over."""
         if len(self._network_out) >= self._slots:
             return False
-        out = [ticket.anchor for ticket in self._network_out.values()]
+        out = [ticket.anchor for ticket, _ in self._network_out.values()]
         size = self.config.submap.size
         accept = None if not out else (lambda anchor: all(box_overlap(anchor, other, size) <= 0.5 for other in out))
         with self.timer.stage(POP_DUE):  # re-measuring the waiting boxes is scheduling, not extraction
@@ -183,17 +183,14 @@ class CompletionScheduler:
             extracted = extract_submap(self.map, np.asarray(box.anchor), size,
                                        self.config.sensor_model.observed_weight, out=buffer)
         ticket = self._ticket(box, extracted.frame)
-        self._network_out[ticket.number] = ticket
-        self._input_of[ticket.number] = buffer
+        self._network_out[ticket.number] = (ticket, buffer)
         self._submit(NetworkJob(ticket, extracted.network_input))
         return True
 
     def _network_back(self, ticket: Ticket) -> None:
         """A network job's outcome is in: its buffer may be refilled."""
-        self._network_out.pop(ticket.number, None)
-        buffer = self._input_of.pop(ticket.number, None)
-        if buffer is not None:
-            self._free_inputs.append(buffer)
+        _, buffer = self._network_out.pop(ticket.number)
+        self._free_inputs.append(buffer)
 
     def _ticket(self, box: DueBox, extracted_frame: int) -> Ticket:
         self._tickets += 1

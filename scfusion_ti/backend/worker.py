@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from scfusion_ti import crf
-from scfusion_ti.backend.messages import CRFDone, CRFJob, Job, JobFailed, NetworkDone, NetworkJob, Outcome
+from scfusion_ti.backend.messages import CRFDone, CRFJob, Job, JobFailed, NetworkDone, NetworkJob, Outcome, job_stage
 from scfusion_ti.config import CRFConfig
 from scfusion_ti.labels import NUM_CLASSES
 
@@ -137,7 +137,7 @@ class CompletionWorker:
 
     def run_job(self, job: Job) -> Outcome:
         """One job's outcome, computed in the calling thread; never raises."""
-        stage = "completion" if isinstance(job, NetworkJob) else "crf"
+        stage = job_stage(job)
         start = time.perf_counter()
         try:
             if isinstance(job, NetworkJob):

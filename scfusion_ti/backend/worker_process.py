@@ -31,7 +31,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
-from scfusion_ti.backend.messages import Job, JobFailed, NetworkJob, Outcome
+from scfusion_ti.backend.messages import Job, JobFailed, Outcome, job_stage
 from scfusion_ti.config import CRFConfig
 
 log = logging.getLogger("scfusion")
@@ -117,7 +117,7 @@ class ProcessCompletionWorker:
     def submit(self, job: Job) -> None:
         """Hand a job over. The arrays are pickled by the queue's feeder thread after this returns:
         as with the thread worker, the owner must not refill a NetworkJob's input before its outcome."""
-        if self._closed or (not self._process.is_alive() and self._process.exitcode is not None):
+        if not self.alive:
             self._failed.append(self._died(job))
             return
         self._pending.append(job)
@@ -203,9 +203,8 @@ class ProcessCompletionWorker:
         return self._failed.popleft() if self._failed else None
 
     def _died(self, job: Job) -> JobFailed:
-        stage = "completion" if isinstance(job, NetworkJob) else "crf"
         why = "was closed" if self._closed and self._process.exitcode == 0 else f"exited (code {self._process.exitcode})"
-        return JobFailed(job.ticket, stage, f"the completion worker process {why}")
+        return JobFailed(job.ticket, job_stage(job), f"the completion worker process {why}")
 
 
 def _serve_in_child(factory: Callable[[], Any] | object, crf_config: CRFConfig, label_weight_max: float,
@@ -247,8 +246,7 @@ def _serve_in_child(factory: Callable[[], Any] | object, crf_config: CRFConfig, 
             warmed.set()
             continue
         if worker is None:
-            stage = "completion" if isinstance(job, NetworkJob) else "crf"
-            outcomes.put(JobFailed(job.ticket, stage, problem))
+            outcomes.put(JobFailed(job.ticket, job_stage(job), problem))
         else:
             outcomes.put(worker.run_job(job))
 
@@ -283,7 +281,6 @@ class ProcessWorkerPool:
         assert workers, "a pool needs at least one worker"
         self._workers = workers
         self._order: deque[ProcessCompletionWorker] = deque()  # who has each job out, in submit order
-        self._load = {id(worker): 0 for worker in workers}
 
     @property
     def capacity(self) -> int:
@@ -300,8 +297,7 @@ class ProcessWorkerPool:
     def submit(self, job: Job) -> None:
         """Hand a job to the least loaded child still alive (the first one if none is)."""
         alive = [worker for worker in self._workers if worker.alive] or self._workers[:1]
-        worker = min(alive, key=lambda w: self._load[id(w)])
-        self._load[id(worker)] += 1
+        worker = min(alive, key=lambda w: sum(held is w for held in self._order))
         self._order.append(worker)
         worker.submit(job)
 
@@ -329,6 +325,5 @@ class ProcessWorkerPool:
 
     def _taken(self, outcome: Outcome | None) -> Outcome | None:
         if outcome is not None:
-            worker = self._order.popleft()
-            self._load[id(worker)] -= 1
+            self._order.popleft()
         return outcome
