@@ -14,8 +14,13 @@ from scfusion_ti.cli_support import resolve_config
 def train(
     data: Path = typer.Argument(..., help="Training data folder (manifest.json + shards)."),
     out: Path = typer.Option(..., "--out", help="Run folder: last.pt, best.pt, train_log.csv, training_curve.png."),
+    arch: Optional[str] = typer.Option(
+        None, "--arch", help="scfusion (the paper's encoder) | unet3d | plan2d (default: network.arch, else scfusion)."
+    ),
     variant: Optional[str] = typer.Option(None, "--variant", help="base | gated | full (default: network.variant, else gated)."),
-    width: Optional[float] = typer.Option(None, "--width", help="Channel multiplier (default: network.width, else 0.375)."),
+    width: Optional[float] = typer.Option(
+        None, "--width", help="Channel multiplier (default: network.width, else 0.375 for scfusion, 1 for the others)."
+    ),
     steps: Optional[int] = typer.Option(None, "--steps", help="Total optimiser steps of the run (across sittings)."),
     minutes: Optional[float] = typer.Option(None, "--minutes", help="Wall-clock budget of this sitting."),
     crop: Optional[int] = typer.Option(None, "--crop", help="Training crop side in x and z, voxels (default: 32)."),
@@ -27,6 +32,9 @@ def train(
         None, "--optimiser", help="Adam preset: paper (lr 1e-3) or authors (lr 1e-4, betas 0.5/0.9) (default: paper)."
     ),
     lr: Optional[float] = typer.Option(None, "--lr", help="Learning rate (default: the preset's)."),
+    cosine_steps: Optional[int] = typer.Option(
+        None, "--cosine-steps", help="Let the learning rate fall along a half cosine to 0 at this step (default: constant)."
+    ),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help="Sub-map crops per micro-batch (default: 4)."),
     accumulation: Optional[int] = typer.Option(None, "--accumulation", help="Micro-batches per step (default: 4)."),
     val_every: Optional[int] = typer.Option(None, "--val-every", help="Steps between validations (default: 50)."),
@@ -68,19 +76,22 @@ def train(
     if threads:
         torch.set_num_threads(threads)
     budget = Budget(steps=steps, minutes=minutes)
-    more = [f"network.variant={variant}"] if variant is not None else []
+    more = [f"network.arch={arch}"] if arch is not None else []
+    more += [f"network.variant={variant}"] if variant is not None else []
     more += [f"network.width={width}"] if width is not None else []
     config = resolve_config(config_file, overrides, *more)
     given: dict[str, Any] = {
         key: value
         for key, value in dict(
-            variant=variant, width=width, crop=crop, crop_height=crop_height, seed=seed, optimiser=optimiser, lr=lr,
+            arch=arch, variant=variant, width=width, crop=crop, crop_height=crop_height, seed=seed, optimiser=optimiser, lr=lr, cosine_steps=cosine_steps,
             batch_size=batch_size, accumulation=accumulation, val_every=val_every,
             val_limit=val_limit, augment=augment, balance=balance, init=None if init is None else str(init), device=device, precision=precision,
         ).items()
         if value is not None
     }
     if not resume:
+        if config.network.arch is not None:
+            given.setdefault("arch", config.network.arch)
         if config.network.variant is not None:
             given.setdefault("variant", config.network.variant)
         if config.network.width is not None:

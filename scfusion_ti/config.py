@@ -236,12 +236,16 @@ EngineName = Literal[
 class NetworkConfig(_Section):
     """The completion network."""
 
+    arch: Literal["scfusion", "unet3d", "plan2d"] | None = Field(
+        None, description="null: a checkpoint's own architecture; scfusion (the paper's encoder), unet3d or plan2d "
+        "(CPU-sized, completion/light.py); a value must match the checkpoint's",
+    )
     variant: Literal["base", "gated", "full"] | None = Field(
         None, description="null: a checkpoint's own variant (training: gated); a value must match the checkpoint's"
     )
     width: float | None = Field(
         None, gt=0, le=4,
-        description="channel multiplier of the authors' network; null: a checkpoint's own (training: 0.375)",
+        description="channel multiplier; null: a checkpoint's own (training: 0.375 for scfusion, 1 for the others)",
     )
     checkpoint: str | None = Field(None, description="null: the shipped weights")
     engine: EngineName = Field(

@@ -1,6 +1,7 @@
 """Checkpoints: the generator's weights with what is needed to trust them.
 
-A checkpoint records its architecture (variant, width), the class list, the config it was trained
+A checkpoint records its architecture (arch, variant, width and the arch's options; checkpoints
+from before `arch` existed are the paper's `scfusion` arch), the class list, the config it was trained
 with, the SHA-256 of the training data's manifest and the training step. Weights may be stored as
 float16 (half the size; they are widened to float32 on load). `weights_sha256` is the SHA-256 of
 the generator's weights as stored (names, dtypes, shapes and bytes, in name order), checked on
@@ -23,7 +24,9 @@ from typing import Any
 
 import torch
 
-from scfusion_ti.completion.network import VARIANTS, CompletionNet
+from torch import nn
+
+from scfusion_ti.completion.network import ARCHS, PAPER_ARCH, VARIANTS, build_network, check_arch
 from scfusion_ti.errors import UserError
 from scfusion_ti.labels import NAMES
 
@@ -44,16 +47,18 @@ class CheckpointInfo:
     step: int
     dtype: str = "float32"
     train_options: dict[str, Any] = field(default_factory=dict)
+    arch: str = PAPER_ARCH
+    arch_options: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
 class LoadedCheckpoint:
-    network: CompletionNet
+    network: nn.Module  # network.build_network's: CompletionNet or a light arch
     info: CheckpointInfo
     training: dict[str, Any] | None = field(default=None, repr=False)
 
 
-def save_checkpoint(path: Path | str, network: CompletionNet, *, config: dict[str, Any], data_sha256: str,
+def save_checkpoint(path: Path | str, network: nn.Module, *, config: dict[str, Any], data_sha256: str,
                     step: int, half: bool = False, train_options: dict[str, Any] | None = None,
                     training: dict[str, Any] | None = None) -> None:
     """Write atomically (a temporary file, then rename), so an interrupted save never leaves a
@@ -64,6 +69,8 @@ def save_checkpoint(path: Path | str, network: CompletionNet, *, config: dict[st
     document: dict[str, Any] = {
         "format": FORMAT,
         "version": VERSION,
+        "arch": network.arch,
+        "arch_options": dict(network.arch_options),
         "variant": network.variant,
         "width": float(network.width),
         "classes": list(NAMES),
@@ -120,8 +127,9 @@ def _read(path: Path) -> dict[str, Any]:
     return document
 
 
-def load_checkpoint(path: Path | str, variant: str | None = None, width: float | None = None) -> LoadedCheckpoint:
-    """The network (float32, eval mode) and its record; `variant` / `width`, when given, must match."""
+def load_checkpoint(path: Path | str, variant: str | None = None, width: float | None = None,
+                    arch: str | None = None) -> LoadedCheckpoint:
+    """The network (float32, eval mode) and its record; `arch` / `variant` / `width`, when given, must match."""
     path = Path(path)
     document = _read(path)
     info = CheckpointInfo(
@@ -130,18 +138,28 @@ def load_checkpoint(path: Path | str, variant: str | None = None, width: float |
         data_sha256=str(document["data_sha256"]), step=int(document["step"]),
         dtype=str(document.get("dtype", "float32")),
         train_options=dict(document.get("train_options") or {}),
+        arch=str(document.get("arch", PAPER_ARCH)),
+        arch_options=dict(document.get("arch_options") or {}),
     )
     if info.classes != NAMES:
         raise UserError(f"{path}: trained for classes {list(info.classes)}, this code uses {list(NAMES)}")
     if info.variant not in VARIANTS:
         raise UserError(f"{path}: unknown variant '{info.variant}'")
+    if info.arch not in ARCHS:
+        raise UserError(f"{path}: unknown network arch '{info.arch}' (this code has {', '.join(ARCHS)})")
+    if arch is not None and info.arch != arch:
+        raise UserError(f"{path}: the checkpoint is arch '{info.arch}', '{arch}' was asked for")
     if variant is not None and info.variant != variant:
         raise UserError(f"{path}: the checkpoint is variant '{info.variant}', '{variant}' was asked for")
     if width is not None and abs(info.width - float(width)) > 1e-9:
         raise UserError(f"{path}: the checkpoint has width {info.width:g}, {float(width):g} was asked for")
     if not (0 < info.width <= 4):
         raise UserError(f"{path}: implausible width {info.width}")
-    network = CompletionNet(info.variant, info.width)
+    try:
+        check_arch(info.arch, info.variant)
+        network = build_network(info.arch, info.variant, info.width, **info.arch_options)
+    except (ValueError, TypeError) as error:
+        raise UserError(f"{path}: cannot build its network ({error})") from None
     weights = document["generator"]
     if not isinstance(weights, dict):
         raise UserError(f"{path}: the generator's weights are not a state dict")
@@ -152,7 +170,8 @@ def load_checkpoint(path: Path | str, variant: str | None = None, width: float |
     unexpected = sorted(set(weights) - set(expected))
     if missing or unexpected:
         detail = f"missing {missing[:3]}" if missing else f"unexpected {unexpected[:3]}"
-        raise UserError(f"{path}: weights do not fit a '{info.variant}' network of width {info.width:g} ({detail})")
+        raise UserError(f"{path}: weights do not fit a '{info.arch}' '{info.variant}' network of width "
+                        f"{info.width:g} ({detail})")
     for name, tensor in expected.items():
         if not isinstance(weights[name], torch.Tensor) or weights[name].shape != tensor.shape:
             got = getattr(weights[name], "shape", type(weights[name]).__name__)

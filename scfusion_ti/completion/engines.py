@@ -281,7 +281,7 @@ def _network_key(network: CompletionNet, shape: tuple[int, ...], staged_norm: bo
     for key, value in network.state_dict().items():
         digest.update(key.encode())
         digest.update(value.detach().cpu().float().contiguous().numpy().tobytes())
-    digest.update(repr((network.variant, network.width, shape, staged_norm, _EXPORT_FORMAT, _ONNX_OPSET,
+    digest.update(repr((network.arch, network.arch_options, network.variant, network.width, shape, staged_norm, _EXPORT_FORMAT, _ONNX_OPSET,
                         torch.__version__, NORM_EPS)).encode())
     return digest.hexdigest()[:20]
 

@@ -1,5 +1,9 @@
-"""The completion network (the generator): the authors' SCFusion encoder, with a width multiplier
-and the paper's ablation variants (DESIGN.md section 5).
+"""The completion network (the generator). Architectures (`network.arch`, `ARCHS`): `scfusion`, the
+authors' SCFusion encoder with a width multiplier and the paper's ablation variants (DESIGN.md
+section 5.4), and the CPU-sized `unet3d` and `plan2d` (completion/light.py); `build_network`
+makes any of them.
+
+Variants of the `scfusion` arch:
 
 - `base`: plain convolutions, occupancy input only (1 channel);
 - `gated`: gated convolutions, occupancy and unknown mask (2 channels);
@@ -18,9 +22,14 @@ from torch import nn
 
 from scfusion_ti.completion.chunked_head import chunked_head_softmax
 from scfusion_ti.completion.layers import CHANNELS_LAST, NormAct, Res3D, conv3d, conv_unit, inference_path
+from scfusion_ti.completion.light import LIGHT_ARCHS
 from scfusion_ti.labels import NUM_CLASSES
 
 VARIANTS: tuple[str, ...] = ("base", "gated", "full")
+PAPER_ARCH = "scfusion"
+ARCHS: tuple[str, ...] = (PAPER_ARCH, *LIGHT_ARCHS)
+# The width each arch trains at unless told: the paper's encoder at 0.375 (its shipped weights).
+DEFAULT_WIDTHS: dict[str, float] = {PAPER_ARCH: 0.375, **{arch: 1.0 for arch in LIGHT_ARCHS}}
 # The main path pads by replication, the Res3D blocks and the plain branch by zeros (authors' code).
 _MAIN_PADDING = "replicate"
 
@@ -42,7 +51,35 @@ def scaled(channels: int, width: float) -> int:
     return max(1, int(round(channels * width)))
 
 
+def check_arch(arch: str, variant: str) -> None:
+    """A ValueError unless `arch` is known and takes `variant` (the light archs: gated only, both
+    input channels; `full`'s discriminator trains the paper's generator)."""
+    if arch not in ARCHS:
+        raise ValueError(f"unknown network arch '{arch}' (expected one of {', '.join(ARCHS)})")
+    check_variant(variant)
+    if arch != PAPER_ARCH and variant != "gated":
+        raise ValueError(f"arch '{arch}' takes variant 'gated' (its 2 input channels), not '{variant}'")
+
+
+def build_network(arch: str = PAPER_ARCH, variant: str = "gated", width: float | None = None,
+                  **arch_options: int) -> nn.Module:
+    """A freshly initialised network of `arch` (width None: the arch's DEFAULT_WIDTHS); every
+    network has .arch, .variant, .width, .in_channels, .num_classes and .arch_options (what else
+    its shape needs, recorded in checkpoints: plan2d's `height`)."""
+    check_arch(arch, variant)
+    width = DEFAULT_WIDTHS[arch] if width is None else width
+    if arch == PAPER_ARCH:
+        return CompletionNet(variant, width)
+    return LIGHT_ARCHS[arch](width, **arch_options)
+
+
 class CompletionNet(nn.Module):
+    arch = PAPER_ARCH
+
+    @property
+    def arch_options(self) -> dict[str, int]:
+        return {}
+
     def __init__(self, variant: str = "gated", width: float = 1.0, num_classes: int = NUM_CLASSES) -> None:
         super().__init__()
         check_variant(variant)

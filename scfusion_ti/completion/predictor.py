@@ -61,14 +61,19 @@ class Completer:
 
     @classmethod
     def from_checkpoint(cls, path: Path | str, variant: str | None = None, width: float | None = None,
-                        engine: str = engines.REFERENCE, threads: int | None = None) -> "Completer":
-        loaded = load_checkpoint(path, variant=variant, width=width)
+                        engine: str = engines.REFERENCE, threads: int | None = None,
+                        arch: str | None = None) -> "Completer":
+        loaded = load_checkpoint(path, variant=variant, width=width, arch=arch)
         return cls(loaded.network, loaded.info, engine=engine, threads=threads)
 
     @property
     def engine_name(self) -> str:
         """The engine that runs the forward (what `auto` resolved to; torch after a fallback)."""
         return self.engine.name
+
+    @property
+    def arch(self) -> str:
+        return self.network.arch
 
     @property
     def variant(self) -> str:
@@ -110,8 +115,8 @@ def load_completer(network: NetworkConfig, threads: int | None = None, device: s
     """The Completer the config asks for: `network.checkpoint`, or the shipped weights, run by
     `network.engine` (auto: see engines.AUTO_PREFERENCE).
 
-    A checkpoint records its own architecture: `network.variant` and `network.width` left null
-    take the checkpoint's; a value (--set, --config) must match it, or it is a UserError naming
+    A checkpoint records its own architecture: `network.arch`, `network.variant` and `network.width`
+    left null take the checkpoint's; a value (--set, --config) must match it, or it is a UserError naming
     both. An engine that is not installed or cannot be built is a one-line UserError (auto falls
     back to torch instead). device (pipeline.device): where the network runs, checked first."""
     path = Path(network.checkpoint) if network.checkpoint else SHIPPED_CHECKPOINT
@@ -119,7 +124,7 @@ def load_completer(network: NetworkConfig, threads: int | None = None, device: s
         raise UserError(f"{path}: no shipped completion weights; set network.checkpoint=FILE")
     check_device(device)
     completer = Completer.from_checkpoint(path, variant=network.variant, width=network.width, engine=network.engine,
-                                          threads=threads)
+                                          threads=threads, arch=network.arch)
     if device != "cpu":
         if completer.engine_name != engines.REFERENCE:
             raise UserError(f"config: pipeline.device={device} needs network.engine=torch "

@@ -38,7 +38,7 @@ from scfusion_ti.completion.curve import plot_training_curve
 from scfusion_ti.completion.discriminator import MIN_SIDE
 from scfusion_ti.completion.evaluate import split_confusions
 from scfusion_ti.completion.losses import GAN_WEIGHT
-from scfusion_ti.completion.network import VARIANTS
+from scfusion_ti.completion.network import ARCHS, DEFAULT_WIDTHS, PAPER_ARCH, VARIANTS, check_arch
 from scfusion_ti.completion.predictor import Completer
 from scfusion_ti.completion.shards import SubmapBatch, load_split, read_manifest
 from scfusion_ti.completion.trainer import OPTIMISER_PRESETS, PRECISIONS, StepLosses, Trainer
@@ -53,14 +53,16 @@ LOG_COLUMNS = ("step", "wall_s", "loss", "nll", "gan_generator", "gan_discrimina
 
 @dataclass(frozen=True)
 class TrainOptions:
+    arch: str = PAPER_ARCH
     variant: str = "gated"  # the shipped weights' (docs/RESULTS.md: the GAN did not help here)
-    width: float = 0.375  # completes a 64^3 sub-map within 300 ms on 2 CPU cores
+    width: float | None = None  # None: the arch's default (network.DEFAULT_WIDTHS)
     crop: int = 32  # in x and z
     crop_height: int | None = None  # in y; None: the sub-maps' full height (they stand on the floor)
     batch_size: int = 4
     accumulation: int = 4
     optimiser: str = "paper"  # a preset of OPTIMISER_PRESETS
     lr: float | None = None  # None: the preset's
+    cosine_steps: int | None = None  # the lr falls along a half cosine to 0 at this step; None: constant
     gan_weight: float = GAN_WEIGHT
     seed: int = 0
     augment: bool = True
@@ -74,6 +76,14 @@ class TrainOptions:
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise UserError(f"--variant: unknown '{self.variant}' (expected one of {', '.join(VARIANTS)})")
+        if self.arch not in ARCHS:
+            raise UserError(f"--arch: unknown '{self.arch}' (expected one of {', '.join(ARCHS)})")
+        try:
+            check_arch(self.arch, self.variant)
+        except ValueError as error:
+            raise UserError(f"--arch {self.arch} --variant {self.variant}: {error}") from None
+        if self.width is None:
+            object.__setattr__(self, "width", DEFAULT_WIDTHS[self.arch])
         if not (0 < self.width <= 4):
             raise UserError(f"--width must be in (0, 4] (got {self.width})")
         if self.optimiser not in OPTIMISER_PRESETS:
@@ -90,6 +100,8 @@ class TrainOptions:
             raise UserError(f"--balance must be in [0, 1] (got {self.balance})")
         if self.lr is not None and self.lr <= 0:
             raise UserError(f"--lr must be > 0 (got {self.lr})")
+        if self.cosine_steps is not None and self.cosine_steps < 1:
+            raise UserError(f"--cosine-steps must be >= 1 (got {self.cosine_steps})")
         if self.val_every < 0 or self.val_limit < 0:
             raise UserError("--val-every and --val-limit must not be negative")
         if self.precision not in PRECISIONS:
@@ -103,6 +115,14 @@ class TrainOptions:
     def adam(self) -> tuple[float, tuple[float, float]]:
         lr, betas = OPTIMISER_PRESETS[self.optimiser]
         return (self.lr if self.lr is not None else lr), betas
+
+    def learning_rate(self, step: int) -> float:
+        """The lr of optimiser step `step` (0-based): the base lr, or its cosine decay to 0 at
+        cosine_steps (and 0 after): a function of the step alone, so a resumed run follows it too."""
+        base = self.adam[0]
+        if self.cosine_steps is None:
+            return base
+        return base * 0.5 * (1.0 + math.cos(math.pi * min(step, self.cosine_steps) / self.cosine_steps))
 
 
 @dataclass(frozen=True)
@@ -162,7 +182,8 @@ class _Run:
         lr, betas = self.options.adam
         self.trainer = Trainer(self.options.variant, self.options.width, lr, betas,
                                self.options.gan_weight, self.options.seed, self.options.device,
-                               self.options.precision, group)
+                               self.options.precision, group, arch=self.options.arch,
+                               arch_options=self._arch_options(self.train.target.shape[2]))
         self.sampler = CropSampler(self.train, self.options.crop, self.options.seed, self.options.augment,
                                    self.options.crop_height, self.options.balance)
         self.step, self.elapsed, self.best = 0, 0.0, -math.inf
@@ -172,13 +193,22 @@ class _Run:
             distributed.on_main(lambda: self._start_from(Path(self.options.init)), group)
         distributed.broadcast_modules(self.trainer.networks(), group)  # --init's weights, and a guarantee
 
+    def _arch_options(self, height: int) -> dict[str, int]:
+        """plan2d's channels depend on the boxes' height: the data's, which its crops keep whole."""
+        if self.options.arch != "plan2d":
+            return {}
+        if self.options.crop_height not in (None, height):
+            raise UserError(f"--arch plan2d sees the whole height: --crop-height {self.options.crop_height} "
+                            f"must be left out or equal the sub-maps' height {height}")
+        return {"height": height}
+
     def _start_from(self, path: Path) -> None:
         """The generator's weights from checkpoint `path` (same width; `full` trains a `gated`
         generator, so it may start from one); optimiser and discriminator start fresh."""
         if not path.is_file():
             raise UserError(f"{path}: --init checkpoint not found")
         generator_variant = "gated" if self.options.variant == "full" else self.options.variant
-        loaded = load_checkpoint(path, width=self.options.width)
+        loaded = load_checkpoint(path, width=self.options.width, arch=self.options.arch)
         if loaded.info.variant not in (self.options.variant, generator_variant):
             raise UserError(f"{path}: a '{loaded.info.variant}' network cannot start a '{self.options.variant}' run")
         self.trainer.generator.load_state_dict(loaded.network.state_dict())
@@ -240,6 +270,7 @@ class _Run:
     def one_step(self) -> StepLosses:
         # Every rank draws the whole step, so all samplers stay in the state rank 0 saves.
         batches = [self.sampler.sample(self.options.batch_size) for _ in range(self.options.accumulation)]
+        self.trainer.set_learning_rate(self.options.learning_rate(self.step))
         losses = self.trainer.step([batches[i] for i in self.mine])
         self.step += 1
         return losses
@@ -257,6 +288,7 @@ def _resumed_options(stored: dict[str, Any], given: Mapping[str, Any], out_dir: 
     known = {f.name for f in fields(TrainOptions)}
     kept = {k: v for k, v in saved.items() if k in known}
     kept.setdefault("balance", 0.0)  # runs from before balanced sampling sampled uniformly
+    kept.setdefault("arch", PAPER_ARCH)  # runs from before the light archs trained the paper's
     for name, value in given.items():
         if name not in known:
             raise ValueError(f"unknown training option '{name}'")
@@ -313,7 +345,7 @@ def train_model(data_dir: Path | str, out_dir: Path | str, options: Mapping[str,
     # The other ranks log into the null device: the loop stays one loop for all ranks.
     handle, writer = _open_log(out_dir / LOG if main else Path(os.devnull), run.step)
     start, start_elapsed = time.perf_counter(), run.elapsed
-    bar = tqdm(total=budget.steps, initial=run.step, desc=f"train {run.options.variant} w{run.options.width:g}",
+    bar = tqdm(total=budget.steps, initial=run.step, desc=f"train {run.options.arch} w{run.options.width:g}",
                unit="step", disable=not (progress and main), dynamic_ncols=True)
     last_val = math.nan
     dropped = 0
@@ -356,6 +388,6 @@ def train_model(data_dir: Path | str, out_dir: Path | str, options: Mapping[str,
     if main and (len(run.val) == 0 or not (out_dir / BEST).exists()):
         run.save(BEST)
     if main:
-        title = f"{run.options.variant}, width {run.options.width:g}, data {run.manifest.sha256[:12]}"
+        title = f"{run.options.arch} {run.options.variant}, width {run.options.width:g}, data {run.manifest.sha256[:12]}"
         plot_training_curve(out_dir / LOG, out_dir / CURVE, title=title)
     return TrainResult(run.step, run.best, last_val, out_dir, dropped)

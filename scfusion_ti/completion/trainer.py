@@ -44,7 +44,7 @@ from scfusion_ti.completion.losses import (
     generator_gan_loss,
     weighted_nll,
 )
-from scfusion_ti.completion.network import CompletionNet
+from scfusion_ti.completion.network import PAPER_ARCH, build_network
 
 # Adam settings: the paper's (lr 1e-3) or the authors' code's (lr 1e-4, betas 0.5 / 0.9).
 OPTIMISER_PRESETS: dict[str, tuple[float, tuple[float, float]]] = {
@@ -102,7 +102,8 @@ def _frozen(module: nn.Module) -> Iterator[None]:
 class Trainer:
     def __init__(self, variant: str, width: float, lr: float, betas: tuple[float, float],
                  gan_weight: float = GAN_WEIGHT, seed: int = 0, device: str = "cpu",
-                 precision: str = "fp32", group: distributed.Group = distributed.SINGLE) -> None:
+                 precision: str = "fp32", group: distributed.Group = distributed.SINGLE,
+                 arch: str = PAPER_ARCH, arch_options: dict[str, int] | None = None) -> None:
         torch.manual_seed(seed)
         self.group = group
         self.device = torch.device(device)
@@ -110,7 +111,7 @@ class Trainer:
         if self.precision == "bf16" and resolved_precision("auto", device) != "bf16":
             log.warning("bf16 on a device without native bfloat16: slower than fp32, and steps with "
                         "non-finite gradients will be dropped (--precision auto avoids it)")
-        self.generator = CompletionNet(variant, width).to(self.device)
+        self.generator = build_network(arch, variant, width, **(arch_options or {})).to(self.device)
         self.discriminator = PatchDiscriminator(width).to(self.device) if variant == "full" else None
         self.gan_weight = gan_weight
         self.generator_optimiser = torch.optim.Adam(self.generator.parameters(), lr=lr, betas=betas)
@@ -147,6 +148,12 @@ class Trainer:
         if self.discriminator is None:
             return StepLosses(loss, nll, applied=applied)
         return StepLosses(loss, nll, gan_g, gan_d, applied=applied)
+
+    def set_learning_rate(self, lr: float) -> None:
+        """Every optimiser's learning rate from now on (a schedule sets it before each step)."""
+        for optimiser in (self.generator_optimiser, self.discriminator_optimiser):
+            for group in optimiser.param_groups if optimiser is not None else ():
+                group["lr"] = lr
 
     def networks(self) -> list[nn.Module]:
         """The trained networks: the generator and, for `full`, the discriminator."""

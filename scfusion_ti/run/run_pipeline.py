@@ -79,10 +79,10 @@ def load_network(config: Config) -> tuple[Completes | None, Config, str]:
     from scfusion_ti.completion.predictor import SHIPPED_CHECKPOINT, load_completer  # torch loads only here
 
     completer = load_completer(config.network, device=config.pipeline.device)
-    config = replace(config, network={"variant": completer.variant, "width": completer.width})
+    config = replace(config, network={"arch": completer.arch, "variant": completer.variant, "width": completer.width})
     path = config.network.checkpoint or f"{SHIPPED_CHECKPOINT} (shipped)"
     step = completer.info.step if completer.info is not None else "?"
-    return completer, config, (f"{completer.variant}, width {completer.width:g}, step {step}, {path}, "
+    return completer, config, (f"{completer.arch} {completer.variant}, width {completer.width:g}, step {step}, {path}, "
                                f"engine {completer.engine_name}")
 
 
