@@ -10,8 +10,8 @@ bench_app = typer.Typer(help="Speed benchmarks, and mapping accuracy under pose 
 
 
 def register(app: typer.Typer) -> None:
-    from runners import bench_backend, bench_completion, bench_drift, bench_frontend
+    from runners import bench_backend, bench_blocks, bench_completion, bench_drift, bench_frontend
 
-    for module in (bench_backend, bench_frontend, bench_completion, bench_drift):
+    for module in (bench_backend, bench_frontend, bench_completion, bench_blocks, bench_drift):
         module.register(bench_app)
     app.add_typer(bench_app, name="bench")
