@@ -10,6 +10,8 @@ from typing import Optional
 import typer
 
 from scfusion_ti.bench.completion import (
+    arch_table,
+    archs_to_time,
     check_settings,
     engine_table,
     engines_to_time,
@@ -17,6 +19,7 @@ from scfusion_ti.bench.completion import (
     sample_submap,
     set_torch_threads,
     shipped_network,
+    time_archs,
     time_engines,
     time_plain,
     time_widths,
@@ -25,6 +28,7 @@ from scfusion_ti.bench.completion import (
 )
 
 TARGET_MS = 120.0  # the engine issue's target per 64^3 box on 2 threads
+TARGET_SPEEDUP = 4.0  # the CPU-sized network issue's: at least 4x faster per box than the paper's arch
 
 
 def completion(
@@ -36,6 +40,10 @@ def completion(
         None, "--width", help="Width to time besides the 1.0 reference (repeatable): the width table."
     ),
     sweep: bool = typer.Option(False, "--sweep", help="The width table over the default sweep of widths."),
+    arch: Optional[list[str]] = typer.Option(
+        None, "--arch", help="Architecture to time against the paper's (repeatable): the arch table."
+    ),
+    archs: bool = typer.Option(False, "--archs", help="The arch table over every CPU-sized architecture."),
     threads: int = typer.Option(2, "--threads", help="torch intra-op threads (and every engine's)."),
     variant: str = typer.Option("gated", "--variant",
                                 help="Width table: base | gated | full (full = gated at inference)."),
@@ -51,11 +59,14 @@ def completion(
 
     Examples: scfusion bench completion --threads 2;
     scfusion bench completion --engine onnxruntime --engine openvino;
-    scfusion bench completion --threads 2 --width 0.4 --width 0.375
+    scfusion bench completion --threads 2 --width 0.4 --width 0.375;
+    scfusion bench completion --threads 2 --archs
     """
     check_settings(threads, repeats, warmup, size)
     widths_wanted = bool(width) or sweep
-    engines_wanted = bool(engine) or not widths_wanted
+    archs_wanted = bool(arch) or archs
+    arch_names = archs_to_time(arch) if archs_wanted else []
+    engines_wanted = bool(engine) or not (widths_wanted or archs_wanted)
     names = engines_to_time(engine) if engines_wanted else []
     torch_version, threads_in_effect = set_torch_threads(threads)
     if engines_wanted:
@@ -63,6 +74,26 @@ def completion(
     if widths_wanted:
         _width_table(width, variant, size, threads, threads_in_effect, torch_version, repeats, warmup, budget_ms,
                      plain)
+    if archs_wanted:
+        _arch_table(arch_names, size, threads, threads_in_effect, torch_version, repeats, warmup)
+
+
+def _arch_table(names: list[str], size: int, threads: int, threads_in_effect: int, torch_version: str,
+                repeats: int, warmup: int) -> None:
+    typer.echo(f"completion architectures, gated, default widths, batch norms folded, {size}^3 sub-map, "
+               f"torch {torch_version}, {threads_in_effect} thread(s) of {os.cpu_count()} CPUs, "
+               f"median of {repeats} round-robin rounds after {warmup} warm-up")
+    rows = time_archs(names, sample_submap(size), repeats, warmup)
+    for line in arch_table(rows):
+        typer.echo(line)
+    judged = (size, threads) == (64, 2)
+    for row in rows[1:]:
+        speedup = rows[0].timing.median_ms / row.timing.median_ms
+        verdict = ("met" if speedup >= TARGET_SPEEDUP and row.timing.median_ms <= TARGET_MS else "missed") \
+            if judged else "not judged at this size / thread count"
+        typer.echo(f"{row.arch}: {speedup:.2f} x faster than {rows[0].arch} in this run, {row.timing.median_ms:.0f} ms "
+                   f"per box; target >= {TARGET_SPEEDUP:g} x and <= {TARGET_MS:g} ms per 64^3 box on 2 threads: "
+                   f"{verdict}")
 
 
 def _engine_table(names: list[str], size: int, threads: int, threads_in_effect: int, torch_version: str,

@@ -199,3 +199,44 @@ def test_light_network_memorises_two_submaps(arch: str, one_thread: None) -> Non
     confusion = sum(confusion_matrix(target[i], completer.complete(inputs[i]).labels) for i in range(2))
     assert last.nll < 0.2 * first.nll
     assert mean_iou(confusion) >= 0.9, f"{arch}: mean IoU {mean_iou(confusion):.3f}"
+
+
+def test_a_loaded_light_checkpoint_runs_folded_and_labels_as_the_trained_network(tmp_path: Path,
+                                                                                 one_thread: None) -> None:
+    net = small("unet3d").eval()
+    path = tmp_path / "net.pt"
+    save_checkpoint(path, net, config={}, data_sha256="", step=1)
+    completer = Completer.from_checkpoint(path)
+    norms = [m for m in completer.network.modules() if isinstance(m, torch.nn.BatchNorm3d)]
+    assert norms == []  # folded into the convolutions
+    x = blocky_submaps(1, 16, seed=4).network_input(0)
+    with torch.no_grad():
+        expected = net(torch.from_numpy(x)[None])[0].numpy()
+    assert np.abs(completer.complete(x, with_softmax=True).softmax - expected).max() < 1e-4
+
+
+def test_bench_completion_prints_the_arch_table_with_counted_flops() -> None:
+    from typer.testing import CliRunner
+
+    from runners.cli import app
+    from scfusion_ti.bench.completion import archs_to_time
+
+    result = CliRunner().invoke(app, ["bench", "completion", "--archs", "--size", "16", "--repeats", "1",
+                                      "--warmup", "0", "--threads", "1"])
+    assert result.exit_code == 0, f"{result.output}\n{result.exception!r}"
+    rows = [line.split("|")[1:-1] for line in result.output.splitlines() if line.startswith("| ")]
+    rows = [r for r in rows if r[0].strip() in ARCHS]
+    assert [r[0].strip() for r in rows] == list(ARCHS)  # the paper's arch first: the reference
+    assert rows[0][-1].strip() == "1.00 x"
+    counted = {}
+    for arch in ARCHS:
+        counter = FlopCounterMode(display=False)
+        net = build_network(arch, "gated", None, **({"height": 16} if arch == "plan2d" else {}))
+        with counter:
+            net(torch.zeros(1, 2, 16, 16, 16))
+        counted[arch] = counter.get_total_flops() / 1e9
+    for row in rows:
+        assert float(row[2]) == pytest.approx(counted[row[0].strip()], abs=0.006)
+    assert result.output.count("not judged at this size") == len(ARCHS) - 1
+    with pytest.raises(UserError, match="unknown arch 'bogus'"):
+        archs_to_time(["bogus"])

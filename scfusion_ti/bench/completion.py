@@ -5,6 +5,11 @@ round-robin (one forward of each engine per round) so that a change in the machi
 every engine alike, each against the reference, torch eager fp32, measured in the same run, with
 its agreement with torch on the fixed held-out sub-maps (engines.held_out_inputs) and the verdict.
 
+Architectures: the paper's network at its default width (what the shipped weights have been) as
+the reference, and each CPU-sized arch (completion/light.py) at its default width with its batch
+norms folded as the product runs it, freshly initialised (time does not depend on the weights),
+timed round-robin through Completer.complete, with the FLOPs of one forward.
+
 Widths: every width is timed in the same run as the reference, width 1.0, so the ratios compare
 like with like on a busy machine; the plain module forward (fast path off) can be timed as well.
 """
@@ -230,4 +235,88 @@ def engine_table(rows: list[EngineRow]) -> list[str]:
         lines.append(f"| {row.name} | {t.median_ms:.0f} | {t.min_ms:.0f} | {t.cpu_ms:.0f} | {ratio} | "
                      f"{row.first_call_s:.1f} | {a.max_abs_diff:.1e} | {100 * a.argmax_agreement:.4f} % | "
                      f"{a.verdict()} |")
+    return lines
+
+
+@dataclass(frozen=True)
+class ArchTiming:
+    arch: str
+    width: float
+    gflop: float  # one forward of a batch-1 box: convolutions and matmuls, 2 FLOPs per multiply-add
+    parameters: int
+    timing: ForwardTiming
+
+
+def archs_to_time(names: Optional[list[str]]) -> list[str]:
+    """The paper's arch (the reference) first, then the archs named (default: every CPU-sized one);
+    a UserError for a name that is not an arch."""
+    from scfusion_ti.completion.network import ARCHS, PAPER_ARCH
+
+    unknown = [n for n in names or [] if n not in ARCHS]
+    if unknown:
+        raise UserError(f"bench completion: unknown arch '{unknown[0]}' (one of {', '.join(ARCHS)})")
+    wanted = names or [a for a in ARCHS if a != PAPER_ARCH]
+    return [PAPER_ARCH] + [n for n in dict.fromkeys(wanted) if n != PAPER_ARCH]
+
+
+def inference_network(arch: str, size: int) -> "CompletionNet":
+    """A freshly initialised `arch` network at its default width for boxes of side `size`, in the
+    form the product runs it (batch norms folded)."""
+    import torch
+
+    from scfusion_ti.completion.light import fold_batch_norms
+    from scfusion_ti.completion.network import PAPER_ARCH, build_network
+
+    torch.manual_seed(0)
+    options = {"height": size} if arch == "plan2d" else {}
+    network = build_network(arch, "gated", None, **options).eval()
+    return network if arch == PAPER_ARCH else fold_batch_norms(network)
+
+
+def forward_gflop(network: "CompletionNet", submap: np.ndarray) -> float:
+    """GFLOP of one forward of `submap` (torch's FlopCounterMode; under autograd so that every
+    convolution takes the path the counter sees)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    x = torch.from_numpy(np.ascontiguousarray(submap[: network.in_channels])[None])
+    with torch.enable_grad(), counter:
+        network(x)
+    return counter.get_total_flops() / 1e9
+
+
+def time_archs(names: list[str], submap: np.ndarray, repeats: int, warmup: int) -> list[ArchTiming]:
+    """Each arch of `names` (the first is the reference) timed round-robin on `submap`."""
+    from scfusion_ti.completion.network import count_parameters
+    from scfusion_ti.completion.predictor import Completer
+
+    networks = [inference_network(name, submap.shape[2]) for name in names]
+    gflops = [forward_gflop(network, submap) for network in networks]
+    completers = [Completer(network) for network in networks]
+    for _ in range(warmup):
+        for completer in completers:
+            completer.complete(submap)
+    wall: list[list[float]] = [[] for _ in names]
+    cpu: list[list[float]] = [[] for _ in names]
+    for _ in range(repeats):
+        for index, completer in enumerate(completers):
+            start_wall, start_cpu = time.perf_counter(), time.process_time()
+            completer.complete(submap)
+            wall[index].append((time.perf_counter() - start_wall) * 1000)
+            cpu[index].append((time.process_time() - start_cpu) * 1000)
+    return [ArchTiming(name, network.width, gflop, count_parameters(network),
+                       ForwardTiming(statistics.median(w), min(w), statistics.median(c)))
+            for name, network, gflop, w, c in zip(names, networks, gflops, wall, cpu)]
+
+
+def arch_table(rows: list[ArchTiming]) -> list[str]:
+    """The markdown table of `time_archs`' rows; speed-ups against the first row (the paper's arch)."""
+    reference = rows[0].timing.median_ms
+    lines = ["| arch | width | GFLOP per box | parameters | median ms | min ms | CPU ms | speed-up vs "
+             f"{rows[0].arch} |", "|---|---|---|---|---|---|---|---|"]
+    for row in rows:
+        t = row.timing
+        lines.append(f"| {row.arch} | {row.width:g} | {row.gflop:.2f} | {row.parameters:,} | {t.median_ms:.0f} | "
+                     f"{t.min_ms:.0f} | {t.cpu_ms:.0f} | {reference / t.median_ms:.2f} x |")
     return lines

@@ -19,7 +19,8 @@ import torch
 
 from scfusion_ti.completion import engines
 from scfusion_ti.completion.checkpoint import CheckpointInfo, load_checkpoint
-from scfusion_ti.completion.network import CompletionNet
+from scfusion_ti.completion.light import fold_batch_norms
+from scfusion_ti.completion.network import PAPER_ARCH, CompletionNet
 from scfusion_ti.config import NetworkConfig
 from scfusion_ti.errors import UserError
 
@@ -64,7 +65,10 @@ class Completer:
                         engine: str = engines.REFERENCE, threads: int | None = None,
                         arch: str | None = None) -> "Completer":
         loaded = load_checkpoint(path, variant=variant, width=width, arch=arch)
-        return cls(loaded.network, loaded.info, engine=engine, threads=threads)
+        network = loaded.network
+        if network.arch != PAPER_ARCH:  # a loaded network only infers: one conv where conv + norm were
+            network = fold_batch_norms(network.eval())
+        return cls(network, loaded.info, engine=engine, threads=threads)
 
     @property
     def engine_name(self) -> str:
