@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
+import numpy as np
 import typer
 import yaml
 
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.folder import require_complete_run
+
+if TYPE_CHECKING:
+    from scfusion_ti.evaluation.scene import MapPrediction, VoxelGrid
 
 
 def eval_scene(
@@ -25,8 +29,16 @@ def eval_scene(
     out: Optional[Path] = typer.Option(
         None, "--out", help="Write JSON here (default RUN_DIR/scene_eval.json, plus scene_eval.md)."
     ),
+    room: Optional[str] = typer.Option(
+        None, "--room", help="The simulated room the run scanned, for the label-trust numbers: sim:SEED or a "
+        "recording folder with the simulator's room.json (default: the run's source, when it is one)."
+    ),
 ) -> None:
     """Per-class IoU, precision and recall (-s surfaces, -f filled) and geometric IoU of a run.
+
+    For a simulated room (the run's source, or --room) also label trust: per furniture object the
+    share of its occupied voxels that carry its majority label, and the share of occupied voxels
+    more than 15 cm beyond the room's walls, floor and ceiling (JSON key "trust").
 
     Examples:
 
@@ -46,10 +58,13 @@ def eval_scene(
 
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: run folder not found")
-    require_complete_run(run_dir)
+    marker = require_complete_run(run_dir)
     if scannet_gt is not None and ground_truth is not None:
         raise UserError("give either GROUND_TRUTH (gt_voxels.npz) or --scannet-gt, not both")
-    prediction = load_map_prediction(run_dir / "map.npz", fusion_mode=_fusion_mode(run_dir))
+    if scannet_gt is not None and room is not None:
+        raise UserError("--room needs the simulator's gt_voxels.npz, not --scannet-gt")
+    fusion_mode = _fusion_mode(run_dir)
+    prediction = load_map_prediction(run_dir / "map.npz", fusion_mode=fusion_mode)
     if scannet_gt is not None:
         from scfusion_ti.evaluation.scannet_mesh import scannet_ground_truth
 
@@ -58,11 +73,53 @@ def eval_scene(
         truth = load_ground_truth(ground_truth or run_dir / "gt_voxels.npz")
     scores = scene_scores(scene_confusions(truth, prediction))
     table = table2_markdown({run_dir.name: scores})
+    if scannet_gt is None:
+        trust = _label_trust(room, marker.get("source"), run_dir, truth, prediction, fusion_mode)
+        if trust is not None:
+            scores["trust"], trust_table = trust
+            table += "\n\n" + trust_table
     json_path = out or run_dir / "scene_eval.json"
     json_path.write_text(json.dumps(scores, indent=2))
     json_path.with_suffix(".md").write_text(table + "\n")
     typer.echo(table)
     typer.echo(f"wrote {json_path} and {json_path.with_suffix('.md')}", err=True)
+
+
+def _label_trust(room: Optional[str], source: object, run_dir: Path, truth: "VoxelGrid",
+                 prediction: "MapPrediction", fusion_mode: str) -> Optional[tuple[dict, str]]:
+    """(JSON, markdown) of the label-trust metrics when the run's room is a simulated one (--room, else
+    the run's source); None when it is not. The rebuilt room must voxelize exactly to the ground truth
+    (a UserError with --room, else a note and no trust numbers)."""
+    named = room if room is not None else source
+    if not isinstance(named, str) or not named:
+        return None
+    from scfusion_ti.evaluation.scene import load_map_prediction, sample_on_grid
+    from scfusion_ti.evaluation.trust import object_trust, outside_room, trust_markdown
+    from sim_sensor.room_truth import room_truth, scene_of_source
+
+    found = scene_of_source(named)
+    if found is None:
+        if room is not None:
+            raise UserError(f"--room {room}: neither sim:SEED nor a folder with the simulator's room.json")
+        return None
+    scene, name = found
+    room_gt = room_truth(scene, truth.voxel_size, name)
+    if (room_gt.objects.label.shape != truth.label.shape or not np.allclose(room_gt.origin, truth.origin)
+            or not np.array_equal(room_gt.objects.label, truth.label)):
+        message = f"{name}: the rebuilt room does not voxelize to the run's ground truth"
+        if room is not None:
+            raise UserError(message)
+        typer.echo(f"no label-trust numbers: {message}", err=True)
+        return None
+    sampled = sample_on_grid(prediction, truth)
+    objects = object_trust(room_gt.objects.instance, room_gt.objects.classes, sampled["label"], sampled["occupied"])
+    # The voxels depth made occupied: completion never changes a depth-observed voxel's occupancy
+    # (DESIGN.md section 5.5); a naive run's prediction replaces occupancy, so read the depth map's.
+    depth = prediction if fusion_mode == "gated" else load_map_prediction(run_dir / "map.npz", "gated")
+    outside = outside_room(prediction.occupied, prediction.origin, prediction.voxel_size, prediction.world_to_map,
+                           room_gt.shell, mapping_occupied=depth.occupied & depth.observed)
+    document = {"room": name, "objects": objects.as_dict(), "outside_room": outside.as_dict()}
+    return document, trust_markdown(objects, outside)
 
 
 def _fusion_mode(run_dir: Path) -> str:
