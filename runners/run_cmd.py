@@ -65,6 +65,10 @@ class Covering(str, Enum):
 
 INTERRUPTED_EXIT = 130  # the shell's status for Ctrl-C; the outputs are complete all the same
 # SIGTERM gives 143 and SIGHUP 129 (128 + the signal's number), outputs complete too.
+# A run that went to its end but failed (no frame integrated, or semantic completion failed: every
+# sub-map, or the worker's processes): its outputs are written, one line on stderr says why.
+# (A user's mistake found before any work is exit 2: runners/cli.py.)
+RUN_FAILED_EXIT = 1
 
 
 @dataclass(frozen=True)
@@ -311,6 +315,9 @@ def _print_result(console: Console, result: RunResult) -> None:
         console.print("pictures: " + ", ".join(printable(result.folder / name) for name in pictures))
     if result.facts.interrupted:
         raise typer.Exit(stop_exit_code(signal.Signals[result.facts.stopped_by]))
+    if result.facts.failure:
+        typer.echo(f"error: the run failed: {result.facts.failure} (outputs in {printable(result.folder)})", err=True)
+        raise typer.Exit(RUN_FAILED_EXIT)
 
 
 def register(app: typer.Typer) -> None:

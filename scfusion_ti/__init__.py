@@ -4,8 +4,10 @@ The pipeline's stages live in sub-packages named after the data flow:
 sensor -> frame -> mapping -> submap -> completion -> fusion -> crf -> mapping.
 
 The Python API (README "Python API", scfusion_ti/api.py) is importable from here:
-`Config`, `load_config`, `open_sequence`, `reconstruction`, `write_mesh`, `SCFusion`, `Frame`,
-`UserError`. They load on first use, so `import scfusion_ti` starts neither Taichi nor torch.
+`Config`, `load_config`, `open_sequence`, `reconstruction`, `write_mesh` (a reader's frames in),
+`DepthReconstruction`, `OccupiedVoxels`, `LabelledMesh` (numpy in and out), `SCFusion`, `Frame`,
+`UserError`, `SystemClosedError`. They load on first use, so `import scfusion_ti` starts neither
+Taichi nor torch.
 """
 
 from __future__ import annotations
@@ -21,9 +23,13 @@ _PUBLIC = {
     "open_sequence": "scfusion_ti.api",
     "reconstruction": "scfusion_ti.api",
     "write_mesh": "scfusion_ti.api",
+    "DepthReconstruction": "scfusion_ti.api",
+    "OccupiedVoxels": "scfusion_ti.api",
+    "LabelledMesh": "scfusion_ti.api",
     "SCFusion": "scfusion_ti.pipeline",
     "Frame": "scfusion_ti.sensor.frame",
     "UserError": "scfusion_ti.errors",
+    "SystemClosedError": "scfusion_ti.errors",
 }
 __all__ = [*_PUBLIC, "__version__"]
 

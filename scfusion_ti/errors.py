@@ -13,3 +13,8 @@ def missing_extra(what: str, packages: str, extra: str, missing: ImportError) ->
 
 class ConfigError(UserError):
     """A configuration value or key is invalid; the message names the key."""
+
+
+class SystemClosedError(UserError, RuntimeError):
+    """A call on a reconstruction (`SCFusion`, `DepthReconstruction`) after `close()` or the end of its
+    `with` block: its map went back to the process's pool and may already be another system's."""

@@ -20,8 +20,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import taichi as ti
 
-from scfusion_ti.backend.stats import BackendStats, CompletionCounts
+from scfusion_ti.backend.stats import BackendStats, CompletionCounts, CompletionStatus
 from scfusion_ti.config import Config
+from scfusion_ti.errors import SystemClosedError
 from scfusion_ti.geometry import intrinsics_problem, pose_problem
 from scfusion_ti.mapping import DepthIntegrator, IntegrationStats, OccupancyMap
 from scfusion_ti.mapping.colour_integrator import ColourIntegrator
@@ -92,13 +93,20 @@ class SCFusion:
     Counters: `frames_integrated`, `frames_empty` (processed, fused nothing: all holes or outside
     the extent; by reason in `empty_reasons`), `frames_rejected`; latency: `timer` (per stage, ms, ti.sync
     included; the worker's stages as it measured them) and `front_end_ms` (per integrated frame);
-    the back-end's counts and trace in `backend_stats`."""
+    the back-end's counts and trace in `backend_stats`.
+
+    After `close()` (or the end of its `with` block) every method and `map` raise
+    `SystemClosedError`: the map went back to the process's pool and may be the next system's. The
+    counters and records above (plain attributes with no map behind them), `mapping_only` and
+    `completion_status` stay readable."""
 
     def __init__(self, config: Config, occupancy_map: OccupancyMap, floor_height: float | None = None,
                  completer: Completes | None = None) -> None:
         self.config = config
         self.observer: RunObserver | None = None  # set_observer: told of each frame and fused sub-map
-        self.map = occupancy_map
+        self._map: OccupancyMap | None = occupancy_map  # None once closed (see `map`)
+        self._closed = False
+        self._closed_status: CompletionStatus | None = None  # completion_status as close() left it
         self.integrator = DepthIntegrator(config.input, config.sensor_model)
         # output.colour = rgb: frames that come with an RGB image colour the map (mapping/colour_integrator.py).
         self.colour_integrator = ColourIntegrator(config.colour) if config.output.colour == "rgb" else None
@@ -119,6 +127,7 @@ class SCFusion:
             if completer is None:
                 raise ValueError("completion is on (pipeline.completion) but no completer was given")
             self._scheduler = self._start_backend(completer, floor_height)
+        self._mapping_only = self._scheduler is None
 
     def _start_backend(self, completer: Completes, floor_height: float | None) -> CompletionScheduler:
         from scfusion_ti.backend.floor import FloorTracker
@@ -154,12 +163,25 @@ class SCFusion:
         """A fresh map whose extent is placed around the first camera (DESIGN.md section 2)."""
         return cls(config, OccupancyMap.around_camera(config.map, first_pose, world_to_map), floor_height, completer)
 
+    @property
+    def map(self) -> OccupancyMap:
+        """The occupancy map (only the owner's thread may call into it)."""
+        self._check_open("map")
+        assert self._map is not None
+        return self._map
+
+    def _check_open(self, what: str) -> None:
+        if self._closed:
+            raise SystemClosedError(f"SCFusion.{what}: this system was closed (its map went back to the pool and "
+                                    "may be another system's now); make a new one")
+
     def warm_up(self, width: int, height: int, intrinsics: np.ndarray, pose: np.ndarray) -> float:
         """Compile (or load from Taichi's cache) the per-frame kernels on an all-hole frame, which
         changes no voxel and no counter, so that the first real frame is not a 0.5 s outlier that a
         live sensor would answer with dropped frames; with completion on, also the back-end's
         kernels (on a box outside the extent) and the network and CRF, once each. Returns its
         milliseconds."""
+        self._check_open("warm_up")
         start = time.perf_counter()
         frame_count = self.map.frame_count
         self.integrator.integrate(self.map, np.zeros((height, width), np.float32), intrinsics, pose)
@@ -171,6 +193,7 @@ class SCFusion:
 
     def set_observer(self, observer: RunObserver | None) -> None:
         """Tell `observer` (observer.py) of each frame processed and sub-map fused from now on."""
+        self._check_open("set_observer")
         self.observer = observer
         if self._scheduler is not None:
             self._scheduler.observer = observer
@@ -178,6 +201,7 @@ class SCFusion:
     def resume_state(self) -> dict[str, object]:
         """What a run resumed from this one needs besides the map (its frame count is in map_state.npz):
         the last frame given to `integrate` and the back-end's floor estimate. JSON-ready."""
+        self._check_open("resume_state")
         floor = None if self._scheduler is None else self._scheduler.floor.state()
         return {"last_frame": self.last_frame_index, "floor": floor}
 
@@ -185,6 +209,7 @@ class SCFusion:
         """Continue from a `resume_state()` of a run whose saved map this object was made with; with
         completion synchronous or off, the frames after it then give the map an uninterrupted run
         would have made, bit for bit (the due queue is empty between frames then)."""
+        self._check_open("restore")
         last_frame = state.get("last_frame")
         self.last_frame_index = None if last_frame is None else int(last_frame)  # type: ignore[call-overload]
         floor = state.get("floor")
@@ -193,11 +218,13 @@ class SCFusion:
 
     @property
     def mapping_only(self) -> bool:
-        return self._scheduler is None
+        """Completion off (config.pipeline.completion false); answered after `close` too."""
+        return self._mapping_only
 
     def integrate(self, frame: Frame) -> FrameReport:
         """Process and map one frame, then do the owner's back-end work for it. A frame with an
         unusable pose or intrinsics is counted as rejected and changes nothing."""
+        self._check_open("integrate")
         self.last_frame_index = frame.index
         problem = intrinsics_problem(frame.intrinsics) or pose_problem(frame.pose)
         if problem is not None:
@@ -250,12 +277,14 @@ class SCFusion:
     @property
     def queue_length(self) -> int:
         """Due boxes waiting for the worker."""
+        self._check_open("queue_length")
         return 0 if self._scheduler is None else len(self._scheduler.queue)
 
     def finish(self, complete_queued: bool = True, stop_requested: Callable[[], bool] = lambda: False) -> None:
         """Complete what is still queued and in flight (complete_queued False: only what is in
         flight, e.g. after Ctrl-C; `stop_requested()` true, checked between sub-maps: no more from
         the queue), then wait for the device."""
+        self._check_open("finish")
         if self._scheduler is not None:
             self._scheduler.finish(complete_queued, stop_requested)
         ti.sync()
@@ -263,15 +292,29 @@ class SCFusion:
 
     def completion_counts(self) -> CompletionCounts:
         """timings.json's "completion" (zeros while mapping only)."""
+        self._check_open("completion_counts")
         if self._scheduler is None:
             return CompletionCounts()
         return self.backend_stats.counts(self._scheduler.queue.dropped)
 
+    @property
+    def completion_status(self) -> CompletionStatus:
+        """Whether semantic completion is working (backend/stats.py): `.failure` is one line saying
+        why not (the worker's processes exited, or every sub-map sent to it failed), None while it
+        works or mapping only. A record, readable after `close()` too."""
+        if self._closed_status is not None:
+            return self._closed_status
+        if self._scheduler is None:
+            return CompletionStatus()
+        return self._scheduler.status()
+
     def export(self) -> dict[str, np.ndarray]:
         """The map.npz arrays (docs/FORMATS.md)."""
+        self._check_open("export")
         return self.map.export(self.config.sensor_model.observed_weight)
 
     def __enter__(self) -> "SCFusion":
+        self._check_open("__enter__")
         return self
 
     def __exit__(self, *exc_info: object) -> None:
@@ -279,11 +322,24 @@ class SCFusion:
 
     def close(self) -> None:
         """Stop the completion worker (after its current job) and give the map's storage back to the
-        process's pool (mapping/pool.py); the object is unusable afterwards."""
-        self.stop_worker()
-        self.map.release()
+        process's pool (mapping/pool.py). The object then holds no path to the map (the next
+        system of its layout may take it, as the very same object): every later call raises
+        `SystemClosedError`; a second `close` does nothing."""
+        if self._closed:
+            return
+        self._closed = True
+        scheduler, occupancy_map = self._scheduler, self._map
+        self._scheduler = self._map = None  # the scheduler holds the map too
+        try:
+            if scheduler is not None:
+                scheduler.worker.close()
+                self._closed_status = scheduler.status()
+        finally:
+            if occupancy_map is not None:
+                occupancy_map.release()
 
     def stop_worker(self) -> None:
         """Stop the completion worker, keeping the map (jobs still out are abandoned)."""
+        self._check_open("stop_worker")
         if self._scheduler is not None:
             self._scheduler.worker.close()

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from runners import run_cmd
 from runners.cli import app
 from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.base import ReaderOptions
@@ -110,9 +111,12 @@ def test_a_bad_depth_scale_is_a_one_line_error(scale: float) -> None:
         ReaderOptions(depth_scale=scale)
 
 
-def run_in_process(source: Path, out: Path, *more: str) -> tuple[dict, str]:
+def run_in_process(source: Path, out: Path, *more: str, exit_code: int = 0) -> tuple[dict, str]:
     result = CliRunner().invoke(app, ["run", str(source), "--no-completion", "--out", str(out), "--no-progress", *more])
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == exit_code, result.output
+    if exit_code == run_cmd.RUN_FAILED_EXIT:  # it ran to its end, wrote its outputs and said why it failed
+        failed = [line for line in result.output.splitlines() if line.startswith("error: the run failed: ")]
+        assert len(failed) == 1 and "no frame was integrated" in failed[0], result.output
     timings = json.loads((out / "timings.json").read_text())
     check_timings_schema(timings)
     return timings, (out / "summary.md").read_text()
@@ -122,7 +126,7 @@ def test_a_run_on_wrong_units_warns_once_and_the_suggested_scale_fixes_it(
     taichi_cpu, decimetre_sequence: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     with caplog.at_level(logging.WARNING, logger="scfusion"):
-        timings, summary = run_in_process(decimetre_sequence, tmp_path / "wrong")
+        timings, summary = run_in_process(decimetre_sequence, tmp_path / "wrong", exit_code=run_cmd.RUN_FAILED_EXIT)
     units = [record for record in caplog.records if "probably in other units" in record.getMessage()]
     assert len(units) == 1 and "--depth-scale 10 " in units[0].getMessage()
     assert "**warning**" in summary and "--depth-scale 10 " in summary
@@ -144,7 +148,7 @@ def test_all_zero_depth_runs_with_one_warning_and_every_frame_empty(
     root = write_room_sequence(tmp_path / "scan")
     write_depth_pngs(root, np.zeros_like)
     with caplog.at_level(logging.WARNING, logger="scfusion"):
-        timings, summary = run_in_process(root, tmp_path / "run")
+        timings, summary = run_in_process(root, tmp_path / "run", exit_code=run_cmd.RUN_FAILED_EXIT)
     messages = [record.getMessage() for record in caplog.records]
     assert sum("at every pixel" in message for message in messages) == 1
     assert sum("fused nothing" in message for message in messages) == 1  # not one line per frame

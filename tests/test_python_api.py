@@ -21,12 +21,18 @@ def python_script(script: str) -> subprocess.CompletedProcess:
     return done
 
 
-def readme_python_example() -> str:
+def readme_python_examples() -> list[str]:
+    """The ```python blocks of the README's Python API section, in order: the reader's, then numpy's."""
     readme = (REPO_ROOT / "README.md").read_text()
     section = readme[readme.index("## Python API"):]
-    match = re.search(r"```python\n(.*?)```", section, re.DOTALL)
-    assert match is not None, "README's Python API section has no ```python block"
-    return match.group(1)
+    section = section[:section.index("\n## ", 1)]
+    examples = re.findall(r"```python\n(.*?)```", section, re.DOTALL)
+    assert len(examples) == 2, f"README's Python API section has {len(examples)} ```python blocks, expected 2"
+    return examples
+
+
+def readme_python_example() -> str:
+    return readme_python_examples()[0]
 
 
 def test_the_readme_example_runs_and_writes_a_world_frame_mesh(tmp_path: Path) -> None:
@@ -43,6 +49,21 @@ def test_the_readme_example_runs_and_writes_a_world_frame_mesh(tmp_path: Path) -
     assert -0.1 < heights.min() < 0.1 and 1.0 < heights.max() < 3.6
     labels = mesh.metadata["_ply_raw"]["vertex"]["data"]["label"]
     assert labels.dtype == np.uint8
+
+
+def test_the_readme_numpy_example_runs_as_a_plain_script_with_completion_and_labels_voxels(tmp_path: Path) -> None:
+    example = readme_python_examples()[1]
+    assert "pipeline.completion=false" not in example and "__main__" not in example  # as a user runs it
+    (tmp_path / "numpy_example.py").write_text(example)
+    done = subprocess.run([sys.executable, "numpy_example.py"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    labelled, occupied = re.search(r"(\d+) labelled voxels of (\d+) occupied", done.stdout).groups()
+    assert int(occupied) > 1000 and int(labelled) > 0, done.stderr[-3000:]
+    mesh = trimesh.load(tmp_path / "room0.obj", force="mesh", process=False)
+    assert len(mesh.faces) > 1000
+    heights = mesh.vertices[:, 2]  # the simulator's world: z up, the floor at 0
+    assert -0.1 < heights.min() < 0.1 and 1.0 < heights.max() < 3.6
 
 
 def test_import_gives_the_public_names_lazily() -> None:

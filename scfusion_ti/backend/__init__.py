@@ -14,9 +14,10 @@ thread (`worker.CompletionWorker`; pipeline.worker). Per due box:
     owner:  write_back_crf (skips voxels changed since) <- CRFDone -------
 
 Modules: `messages` (what crosses the queues), `worker` (the torch thread, and the job code both
-kinds run), `worker_process` (the same in a child process), `floor` (the floor
+kinds run), `worker_process` (the same in a child process), `worker_child` (that process's entry
+point: a fresh interpreter, never the caller's `__main__`), `floor` (the floor
 height for sub-map bottoms, cached), `scheduler` (the owner's side), `stats` (counts, lag and the
-latency trace).
+latency trace, and `CompletionStatus`: whether completion works).
 
 Sharing the cores: the worker runs config.pipeline.torch_threads torch threads (default 1) at nice
 +config.pipeline.worker_niceness (default 19), and Taichi uses all cores (pipeline.taichi_threads

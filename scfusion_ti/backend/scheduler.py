@@ -37,7 +37,7 @@ import taichi as ti
 
 from scfusion_ti.backend.floor import FloorTracker
 from scfusion_ti.backend.messages import CRFDone, CRFJob, JobFailed, NetworkDone, NetworkJob, Outcome, Ticket
-from scfusion_ti.backend.stats import BackendStats
+from scfusion_ti.backend.stats import BackendStats, CompletionStatus
 from scfusion_ti.backend.worker import CompletionWorker
 from scfusion_ti.backend.worker_process import ProcessCompletionWorker, ProcessWorkerPool
 from scfusion_ti.config import Config
@@ -98,6 +98,8 @@ class CompletionScheduler:
         self._network_out: dict[int, tuple[Ticket, np.ndarray]] = {}
         self._outstanding = 0  # jobs submitted whose outcome has not been handled
         self._tickets = 0
+        self._failures_told: set[str] = set()  # failure messages already logged (once each)
+        self._worker_gone_told = False
         size = config.submap.size
         # Reused: a buffer is refilled only after its job's outcome is back.
         self._free_inputs = [np.empty((2, size, size, size), np.float32) for _ in range(self._slots)]
@@ -170,6 +172,8 @@ class CompletionScheduler:
         (one not overlapping a box out by more than half: that space is being completed); True if
         one was handed over."""
         if len(self._network_out) >= self._slots:
+            return False
+        if self._worker_problem() is not None:  # its processes have exited: extracting for it is wasted time
             return False
         out = [ticket.anchor for ticket, _ in self._network_out.values()]
         size = self.config.submap.size
@@ -260,7 +264,31 @@ class CompletionScheduler:
         ticket = failed.ticket
         if failed.stage == COMPLETION:
             self._network_back(ticket)
+            self.stats.network_errors += 1
         self.stats.worker_errors += 1
+        self.stats.last_error = failed.message
         self.stats.record_event("failed", ticket.anchor, self.map.frame_count - ticket.queued_frame)
-        log.warning("completion worker: %s of the box at %s failed, box dropped (%s)",
-                    "the network" if failed.stage == COMPLETION else "the CRF", ticket.anchor, failed.message)
+        # Once per distinct reason: a worker that fails every box would otherwise print a line per box.
+        if failed.message not in self._failures_told:
+            self._failures_told.add(failed.message)
+            log.warning("completion worker: %s of the box at %s failed, box dropped (%s); further failures "
+                        "for this reason are counted, not repeated",
+                        "the network" if failed.stage == COMPLETION else "the CRF", ticket.anchor, failed.message)
+
+    # --- status ---------------------------------------------------------------------------------
+    def status(self) -> CompletionStatus:
+        """Whether completion is working (backend/stats.py, CompletionStatus); readable after the
+        worker was closed too."""
+        stats = self.stats
+        return CompletionStatus(
+            enabled=True, submaps_completed=stats.submaps, submaps_failed=stats.network_errors,
+            crf_failed=stats.worker_errors - stats.network_errors, worker_problem=self._worker_problem(),
+            last_error=stats.last_error,
+        )
+
+    def _worker_problem(self) -> str | None:
+        problem = getattr(self.worker, "problem", None)
+        if problem is not None and not self._worker_gone_told:
+            self._worker_gone_told = True
+            log.warning("%s: no more sub-maps are completed; mapping goes on", problem)
+        return problem

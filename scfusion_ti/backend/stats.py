@@ -41,6 +41,38 @@ class LatencyTrace:
     events: list[CompletionEvent] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class CompletionStatus:
+    """Whether semantic completion is working (`SCFusion.completion_status`, the scheduler's
+    `status()`): `failure` is one line saying why it is not, or None. It fails when the worker can
+    complete nothing more (its process exited: killed, out of memory, died at start-up) or when
+    every sub-map sent to it failed (e.g. a network that cannot load there); some failed boxes
+    among completed ones are counted, not a failure. Mapping only: `enabled` False, never failed."""
+
+    enabled: bool = False
+    submaps_completed: int = 0  # network results fused into the map
+    submaps_failed: int = 0  # network jobs that failed: those boxes were dropped
+    crf_failed: int = 0  # CRF jobs that failed (the box keeps its fused labels)
+    worker_problem: str | None = None  # why the worker takes no more jobs, if it does not
+    last_error: str = ""  # the last failed job's one-line message
+
+    @property
+    def failure(self) -> str | None:
+        if not self.enabled:
+            return None
+        if self.worker_problem is not None:
+            counts = f"{self.submaps_completed} sub-maps completed, {self.submaps_failed} failed"
+            return f"{self.worker_problem} ({counts})"
+        if self.submaps_failed and not self.submaps_completed:
+            return (f"every sub-map sent to the completion worker failed ({self.submaps_failed}): "
+                    f"{self.last_error or 'no reason given'}")
+        return None
+
+    @property
+    def ok(self) -> bool:
+        return self.failure is None
+
+
 class BackendStats:
     def __init__(self, clock=time.perf_counter) -> None:
         self._clock = clock
@@ -50,7 +82,9 @@ class BackendStats:
         self.lag_frames: list[int] = []
         self.submaps = 0  # network results fused into the map
         self.regularized = 0  # CRF results written back
-        self.worker_errors = 0
+        self.worker_errors = 0  # failed jobs, network and CRF
+        self.network_errors = 0  # of which network jobs (boxes dropped)
+        self.last_error = ""  # the last failed job's message
         self.voxels_completed = 0  # unknown voxels made occupied by fusion
         self.crf_written = 0
         self.crf_skipped = 0  # CRF nodes changed between snapshot and write-back

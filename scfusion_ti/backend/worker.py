@@ -78,6 +78,12 @@ class CompletionWorker:
     def start(self) -> None:
         self._thread.start()
 
+    @property
+    def problem(self) -> str | None:
+        """Why the worker can complete nothing more, or None (the process worker's interface): a
+        thread turns every job's exception into a JobFailed, so it ends only when closed."""
+        return None
+
     def submit(self, job: Job) -> None:
         self._jobs.put(job)
 

@@ -7,53 +7,85 @@ takes 1.5 s (docs/RESULTS.md, "The completion worker in its own process"). A pro
 interpreter, and the kernel's scheduler alone shares the cores: the worker still runs niced, so
 the front-end preempts it.
 
+How it starts: as a fresh interpreter through `subprocess` (`backend/worker_child.py`), not
+through `multiprocessing`, whose spawn and forkserver run the caller's `__main__` again in the
+child: a script without a main guard re-ran itself in each worker, which died at once. Nothing of
+the caller runs in the child, so workers start alike from a script, a notebook, a pytest test or
+an interactive shell; and nothing is forked, so the owner's Taichi, oneDNN or CUDA threads are
+never copied half-alive.
+
 The child builds its completer itself from a picklable recipe (`Completer.recipe`, set by
-`load_completer`; or a completer that pickles) and then runs the thread worker's own job code
-(`CompletionWorker.run_job`) on each job, so both kinds compute the same thing. The interface is
-the thread worker's: `start`, `submit`, `poll`, `wait`, `start_warm_up`, `close`. The child
-never imports the owner's Taichi fields; arrays cross as pickles through two queues, in order.
+`load_completer`; or a completer that pickles), with the owner's `sys.path`, and then runs the
+thread worker's own job code (`CompletionWorker.run_job`) on each job, so both kinds compute the
+same thing. The interface is the thread worker's: `start`, `submit`, `poll`, `wait`,
+`start_warm_up`, `close`. The child never imports the owner's Taichi fields; jobs and outcomes
+cross as pickles through two pipes, in order: a feeder thread writes the jobs (the owner never
+blocks on a busy child) and a reader thread collects the outcomes.
 
 If the child dies (killed, out of memory), every job still out, and every later one, comes back
-as a `JobFailed` naming its exit code: the owner drops those boxes and mapping goes on. The
-child ignores SIGINT and SIGHUP (the terminal sends them to the whole process group; the owner
-decides how a run stops) and exits on its own when the owner's process is gone.
+as a `JobFailed` naming its exit code, and `problem` says so (the scheduler's `status()`): the
+owner drops those boxes and mapping goes on. The child ignores SIGINT and SIGHUP (the terminal
+sends them to the whole process group; the owner decides how a run stops) and exits within a
+fraction of a second when the owner's process is gone, in the middle of a job too
+(`worker_child.die_with_parent`).
 """
 
 from __future__ import annotations
 
 import logging
-import multiprocessing
+import os
 import pickle
+import pickletools
 import queue
-import signal
+import subprocess
+import sys
+import threading
 import time
+import weakref
 from collections import deque
 from collections.abc import Callable
-from typing import Any
+from pathlib import Path
+from typing import IO, Any
 
 from scfusion_ti.backend.messages import Job, JobFailed, Outcome, job_stage
+from scfusion_ti.backend.worker_child import ChannelClosed, encode, read_message, write_frame, write_message
 from scfusion_ti.config import CRFConfig
 
 log = logging.getLogger("scfusion")
 
-# spawn, not fork: the owner has Taichi's and oneDNN's threads running, which a fork would copy
-# half-alive into the child.
-_CONTEXT = multiprocessing.get_context("spawn")
-_WARM_UP = "warm-up"
-_STOP = None
+_WARM_UP = "warm-up"  # owner -> child: run the network and the CRF once
+_WARMED = "warmed"  # child -> owner: done (or failed: a broken completer fails on its first box)
+_STOP = None  # owner -> child: exit after the jobs before this one
+_CLOSE_PIPE = object()  # owner -> its feeder thread: close the jobs pipe
 # How often a blocked wait looks whether the child is still alive.
 _ALIVE_CHECK_S = 0.25
 # close(): how long to let the child finish the jobs already handed over before it is killed.
 CLOSE_TIMEOUT_S = 120.0
+# Where the scfusion_ti package was imported from: the child finds it there first.
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
+_BOOTSTRAP = ("import sys; sys.path[0:1] = [{root!r}]; "
+              "from scfusion_ti.backend.worker_child import main; main()")
 
 
 def can_pickle(completer: object) -> str | None:
     """None if the completer (or its recipe) can be sent to a worker process; else why not."""
     try:
-        pickle.dumps(_factory_of(completer))
-        return None
+        data = pickle.dumps(_factory_of(completer))
     except Exception as error:  # noqa: BLE001 - any pickling failure means "use a thread"
         return f"{type(error).__name__}: {error}"
+    if _names_main(data):
+        return ("it is defined in the script's __main__, which a worker process does not run; define it in a "
+                "module that the worker can import")
+    return None
+
+
+def _names_main(data: bytes) -> bool:
+    """Whether a pickle refers to anything in __main__ (a class or function of the caller's script)."""
+    try:
+        return any(isinstance(arg, str) and (arg == "__main__" or arg.startswith("__main__ "))
+                   for _, arg, _ in pickletools.genops(data))
+    except Exception:  # noqa: BLE001 - not a judgement we can make: let the child try
+        return False
 
 
 def _factory_of(completer: object) -> Callable[[], Any] | object:
@@ -64,19 +96,19 @@ def _factory_of(completer: object) -> Callable[[], Any] | object:
 class _Ready:
     """start_warm_up's answer: `wait()` returns when the child has warmed up, or has died."""
 
-    def __init__(self, event: Any, process: Any) -> None:
+    def __init__(self, event: threading.Event, alive: Callable[[], bool]) -> None:
         self._event = event
-        self._process = process
+        self._alive = alive
 
     def wait(self, timeout: float | None = None) -> bool:
         deadline = None if timeout is None else time.monotonic() + timeout
         while not self._event.wait(_ALIVE_CHECK_S):
-            if not self._process.is_alive() or (deadline is not None and time.monotonic() >= deadline):
+            if not self._alive() or (deadline is not None and time.monotonic() >= deadline):
                 return self._event.is_set()
         return True
 
     def is_set(self) -> bool:
-        return bool(self._event.is_set())
+        return self._event.is_set()
 
 
 class ProcessCompletionWorker:
@@ -87,41 +119,81 @@ class ProcessCompletionWorker:
 
     def __init__(self, completer: object, crf_config: CRFConfig, label_weight_max: float, submap_size: int,
                  torch_threads: int = 1, niceness: int = 0, device: str = "cpu", sched_idle: bool = False) -> None:
-        self._jobs = _CONTEXT.Queue()
-        self._outcomes = _CONTEXT.Queue()
-        self._warmed = _CONTEXT.Event()
-        self._process = _CONTEXT.Process(
-            target=_serve_in_child, name="completion-worker", daemon=True,
-            args=(_factory_of(completer), crf_config, float(label_weight_max), int(submap_size),
-                  int(torch_threads), int(niceness), device, bool(sched_idle), self._jobs, self._outcomes,
-                  self._warmed),
+        self._payload = pickle.dumps(
+            (_factory_of(completer), crf_config, float(label_weight_max), int(submap_size), int(torch_threads),
+             int(niceness), device, bool(sched_idle)),
+            protocol=pickle.HIGHEST_PROTOCOL,
         )
+        self._process: subprocess.Popen | None = None
+        self._outbox: queue.Queue = queue.Queue()  # to the feeder thread, in order; the setup first
+        self._outbox.put({"sys_path": [entry for entry in sys.path if isinstance(entry, str)],
+                          "payload": self._payload})
+        self._outcomes: queue.Queue = queue.Queue()  # from the reader thread, in order
+        self._warmed = threading.Event()
+        self._reader: threading.Thread | None = None
         self._pending: deque[Job] = deque()  # handed over, no outcome yet, in order
         self._failed: deque[JobFailed] = deque()  # outcomes made here because the child is gone
         self._closed = False
         self._stop_sent = False
+        self._death: str | None = None  # close(): how the child had ended before it was closed, if it had
 
     capacity = 1  # network jobs that may be out at once (the scheduler reads it)
 
     @property
     def pid(self) -> int | None:
-        return self._process.pid
+        return None if self._process is None else self._process.pid
 
     @property
     def alive(self) -> bool:
-        return not self._closed and (self._process.exitcode is None)
+        return not self._closed and self._exit_code() is None
+
+    @property
+    def problem(self) -> str | None:
+        """Why this worker can complete nothing more (its process exited without being closed), or
+        None; after close(), how it had ended before, if it had."""
+        if self._closed:
+            return self._death
+        code = self._exit_code()
+        return None if code is None else f"the completion worker process exited (code {code})"
 
     def start(self) -> None:
-        self._process.start()
+        if not sys.executable:
+            raise RuntimeError("no Python executable to start a completion worker process with (sys.executable "
+                               "is empty); use pipeline.worker=thread")
+        jobs_read, jobs_write = os.pipe()
+        outcomes_read, outcomes_write = os.pipe()
+        # The kernel's parent-death signal follows the thread that started the child: ask for it only
+        # from the main thread, which lives as long as the process (worker_child.die_with_parent).
+        death_signal = int(threading.current_thread() is threading.main_thread())
+        command = [sys.executable, "-c", _BOOTSTRAP.format(root=_PACKAGE_ROOT), str(jobs_read), str(outcomes_write),
+                   str(os.getpid()), str(death_signal)]
+        try:
+            self._process = subprocess.Popen(command, stdin=subprocess.DEVNULL, pass_fds=(jobs_read, outcomes_write),
+                                             env=_child_environment())
+        except BaseException:
+            os.close(jobs_write)
+            os.close(outcomes_read)
+            raise
+        finally:
+            os.close(jobs_read)
+            os.close(outcomes_write)
+        to_child = os.fdopen(jobs_write, "wb")
+        from_child = os.fdopen(outcomes_read, "rb")
+        threading.Thread(target=self._feed, args=(to_child,), name="completion-worker-feeder", daemon=True).start()
+        self._reader = threading.Thread(target=self._read, args=(from_child,), name="completion-worker-reader",
+                                        daemon=True)
+        self._reader.start()
+        # Garbage-collected or left open at interpreter exit: the child goes too.
+        weakref.finalize(self, _kill, self._process)
 
     def submit(self, job: Job) -> None:
-        """Hand a job over. The arrays are pickled by the queue's feeder thread after this returns:
-        as with the thread worker, the owner must not refill a NetworkJob's input before its outcome."""
+        """Hand a job over. The arrays are pickled by the feeder thread after this returns: as with
+        the thread worker, the owner must not refill a NetworkJob's input before its outcome."""
         if not self.alive:
             self._failed.append(self._died(job))
             return
         self._pending.append(job)
-        self._jobs.put(job)
+        self._outbox.put(job)
 
     def poll(self) -> Outcome | None:
         """The oldest outcome ready now, or None; never blocks."""
@@ -156,35 +228,79 @@ class ProcessCompletionWorker:
     def start_warm_up(self) -> _Ready:
         """Have the child run the network and the CRF once; the answer's wait() returns when it has
         (or when the child has died: its first real job then fails)."""
-        self._jobs.put(_WARM_UP)
-        return _Ready(self._warmed, self._process)
+        self._outbox.put(_WARM_UP)
+        return _Ready(self._warmed, lambda: self._exit_code() is None)
 
     def close(self) -> None:
         """Stop after the jobs already submitted (killed after CLOSE_TIMEOUT_S); outcomes not read
         are discarded."""
         if self._closed:
             return
+        self._death = self.problem
         self.stop_soon()
         self._closed = True
-        if self._process.is_alive():
-            self._process.join(CLOSE_TIMEOUT_S)
-            if self._process.is_alive():
+        process = self._process
+        if process is not None:
+            try:
+                process.wait(CLOSE_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
                 log.warning("the completion worker process did not stop within %.0f s; killed", CLOSE_TIMEOUT_S)
-                self._process.kill()
-                self._process.join()
-        # Nothing more will be read or written: do not let interpreter exit wait on the queues' feeders.
-        for channel in (self._jobs, self._outcomes):
-            channel.cancel_join_thread()
-            channel.close()
+                process.kill()
+                process.wait()
+        self._outbox.put(_CLOSE_PIPE)
+        if self._reader is not None:
+            self._reader.join(1.0)  # it ends at the end of the pipe, which the child's exit closed
 
     def stop_soon(self) -> None:
         """Ask the child to stop after the jobs already submitted, without waiting (close waits);
         a pool asks all its children first, so that they finish side by side."""
-        if not self._stop_sent and self._process.is_alive():
+        if not self._stop_sent and self._exit_code() is None:
             self._stop_sent = True
-            self._jobs.put(_STOP)
+            self._outbox.put(_STOP)
+
+    # --- the feeder and reader threads ---------------------------------------------------------
+    def _feed(self, to_child: IO[bytes]) -> None:
+        try:
+            while (message := self._outbox.get()) is not _CLOSE_PIPE:
+                try:
+                    frame = encode(message)
+                except Exception as error:  # noqa: BLE001 - a job that does not pickle: its outcome cannot come
+                    log.error("the completion worker's job could not be sent (%s: %s); the worker process is "
+                              "stopped", type(error).__name__, error)
+                    _kill(self._process)  # the owner then fails every job out (_if_dead)
+                    return
+                try:
+                    write_frame(to_child, frame)
+                except (OSError, ValueError):
+                    return  # the child is gone: the owner fails what is out (_if_dead)
+        finally:
+            try:
+                to_child.close()
+            except OSError:
+                pass
+
+    def _read(self, from_child: IO[bytes]) -> None:
+        try:
+            while True:
+                message = read_message(from_child)
+                if isinstance(message, str) and message == _WARMED:
+                    self._warmed.set()
+                else:
+                    self._outcomes.put(message)
+        except (ChannelClosed, OSError):
+            pass  # the child has exited (or the owner closed): _if_dead takes it from here
+        except Exception as error:  # noqa: BLE001 - an outcome that does not unpickle: nothing more can be read
+            log.error("the completion worker's outcome could not be read (%s: %s); the worker process is stopped",
+                      type(error).__name__, error)
+            _kill(self._process)
+        finally:
+            from_child.close()
 
     # --- the owner's bookkeeping --------------------------------------------------------------
+    def _exit_code(self) -> int | None:
+        """The child's exit status (negative: the signal that ended it), None while it runs or before start."""
+        return None if self._process is None else self._process.poll()
+
     def _received(self, outcome: Outcome) -> Outcome:
         if self._pending:
             self._pending.popleft()
@@ -192,63 +308,85 @@ class ProcessCompletionWorker:
 
     def _if_dead(self) -> Outcome | None:
         """If the child has exited, fail every job still out (in order) and return the first."""
-        if self._process.is_alive() or self._process.exitcode is None:
+        if self._exit_code() is None:
             return None
+        if self._reader is not None:
+            self._reader.join(1.0)  # every outcome it managed to send before dying is queued then
         try:  # an outcome it managed to send before dying comes first
             return self._received(self._outcomes.get_nowait())
-        except (queue.Empty, EOFError, OSError):
+        except queue.Empty:
             pass
         while self._pending:
             self._failed.append(self._died(self._pending.popleft()))
         return self._failed.popleft() if self._failed else None
 
     def _died(self, job: Job) -> JobFailed:
-        why = "was closed" if self._closed and self._process.exitcode == 0 else f"exited (code {self._process.exitcode})"
+        code = self._exit_code()
+        why = "was closed" if self._closed and code == 0 else f"exited (code {code})"
         return JobFailed(job.ticket, job_stage(job), f"the completion worker process {why}")
 
 
-def _serve_in_child(factory: Callable[[], Any] | object, crf_config: CRFConfig, label_weight_max: float,
-                    submap_size: int, torch_threads: int, niceness: int, device: str, sched_idle: bool,
-                    jobs: Any, outcomes: Any, warmed: Any) -> None:
-    """The child's main: build the completer, then answer jobs until told to stop."""
-    for signum in (signal.SIGINT, getattr(signal, "SIGHUP", None)):
-        if signum is not None:
-            signal.signal(signum, signal.SIG_IGN)
+def _child_environment() -> dict[str, str]:
+    # The child imports Taichi's module (the CRF snapshot's class) but never runs it: no banner per worker.
+    return {**os.environ, "ENABLE_TAICHI_HEADER_PRINT": "False"}
+
+
+def _kill(process: subprocess.Popen | None) -> None:
+    if process is not None and process.poll() is None:
+        try:
+            process.kill()
+            process.wait(5.0)
+        except (OSError, subprocess.TimeoutExpired):
+            pass
+
+
+def serve_child(jobs: IO[bytes], outcomes: IO[bytes], payload: bytes) -> None:
+    """The child's work (worker_child.main runs it): build the completer, then answer jobs until
+    told to stop or until the owner closes the pipe."""
     import torch
 
     from scfusion_ti.backend.worker import CompletionWorker, lower_this_threads_priority
 
-    lower_this_threads_priority(niceness, sched_idle)
-    if torch_threads > 0:
-        torch.set_num_threads(torch_threads)
     worker: CompletionWorker | None = None
     problem = ""
     try:
-        completer = factory() if callable(factory) and not hasattr(factory, "complete") else factory
-        worker = CompletionWorker(completer, crf_config, label_weight_max, submap_size, device=device)
+        factory, crf_config, label_weight_max, submap_size, torch_threads, niceness, device, sched_idle = \
+            pickle.loads(payload)
     except Exception as error:  # noqa: BLE001 - every job then fails with this line
-        text = str(error).strip().splitlines()
-        problem = f"the completion worker process could not load its network: {type(error).__name__}: " \
-                  f"{text[0] if text else ''}"
-    parent = multiprocessing.parent_process()
-    while True:
+        problem = _load_problem(error)
+    else:
+        lower_this_threads_priority(niceness, sched_idle)
+        if torch_threads > 0:
+            torch.set_num_threads(torch_threads)
         try:
-            job = jobs.get(timeout=1.0)
-        except queue.Empty:
-            if parent is not None and not parent.is_alive():
+            completer = factory() if callable(factory) and not hasattr(factory, "complete") else factory
+            worker = CompletionWorker(completer, crf_config, label_weight_max, submap_size, device=device)
+        except Exception as error:  # noqa: BLE001 - every job then fails with this line
+            problem = _load_problem(error)
+    try:
+        while True:
+            try:
+                job = read_message(jobs)
+            except ChannelClosed:
+                return  # the owner closed the pipe (or is gone)
+            if job is _STOP:
                 return
-            continue
-        if job is _STOP:
-            return
-        if isinstance(job, str) and job == _WARM_UP:
-            if worker is not None:
-                worker.warm_up_here()
-            warmed.set()
-            continue
-        if worker is None:
-            outcomes.put(JobFailed(job.ticket, job_stage(job), problem))
-        else:
-            outcomes.put(worker.run_job(job))
+            if isinstance(job, str) and job == _WARM_UP:
+                if worker is not None:
+                    worker.warm_up_here()
+                write_message(outcomes, _WARMED)
+            elif worker is None:
+                write_message(outcomes, JobFailed(job.ticket, job_stage(job), problem))
+            else:
+                write_message(outcomes, worker.run_job(job))
+    except (BrokenPipeError, ConnectionError):
+        return  # the owner is gone
+
+
+def _load_problem(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return (f"the completion worker process could not load its network: {type(error).__name__}: "
+            f"{text[0] if text else ''}")
 
 
 class _AllReady:
@@ -289,6 +427,16 @@ class ProcessWorkerPool:
     @property
     def pids(self) -> list[int | None]:
         return [worker.pid for worker in self._workers]
+
+    @property
+    def problem(self) -> str | None:
+        """Why the pool can complete nothing more (every child has exited), or None while one can."""
+        problems = [worker.problem for worker in self._workers]
+        if any(problem is None for problem in problems):
+            return None
+        if len(set(problems)) == 1:
+            return f"all {len(problems)} completion worker processes exited: {problems[0]}"
+        return f"all {len(problems)} completion worker processes exited: " + "; ".join(str(p) for p in problems)
 
     def start(self) -> None:
         for worker in self._workers:

@@ -1,20 +1,26 @@
 """Pictures of the occupied space: a surface mesh (marching cubes on the occupied indicator) with
 per-vertex class colours, and a point cloud of occupied voxel centres with labels. Both are made in
-the map frame (y up, metres) and written as PLY in the recording's world frame (`in_frame`, the
-default of `output.frame`) or the map frame, with a per-vertex `label` property."""
+the map frame (y up, metres) and written in the recording's world frame (`in_frame`, the default of
+`output.frame`) or the map frame: as PLY with a per-vertex `label` property (our writer, ply.py),
+the mesh also as OBJ or GLB through trimesh (`surface_trimesh`)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt
 from skimage.measure import marching_cubes
 
+from scfusion_ti.errors import UserError
 from scfusion_ti.labels import colorize
 from scfusion_ti.mapping.export import STATE_OCCUPIED, STATE_UNKNOWN
 from scfusion_ti.mapping.ply import write_ply
+
+if TYPE_CHECKING:
+    import trimesh
 
 UNLABELLED_COLOR = np.array([128, 128, 128], dtype=np.uint8)
 COLOUR_REACH_VOXELS = 6.0  # an occupied voxel without fused colour takes the nearest one's within this
@@ -170,12 +176,42 @@ def write_points_ply(
     write_ply(path, points, colours, extra_uchar={"label": labels}, comments=(FRAME_COMMENTS[frame],))
 
 
-def write_map_mesh(path: Path | str, exported: dict[str, np.ndarray], frame: str = "world", colour: str = "class") -> None:
-    """The occupied surface of map.npz arrays as PLY, in `frame` ("world": the recording's; "map"),
-    with class colours or ("rgb") the fused colours (see `occupied_surface_mesh`)."""
+# Mesh files by suffix. PLY is our writer's (write_ply: RGB and a uchar `label` per vertex, a comment
+# naming the frame); trimesh's PLY export cannot carry that comment and adds an alpha channel, so it
+# writes only the formats ours does not: OBJ (vertex colours) and GLB (vertex colours, `_label`).
+MESH_SUFFIXES = (".ply", ".obj", ".glb")
+
+
+def map_mesh(exported: dict[str, np.ndarray], frame: str = "world", colour: str = "class") -> SurfaceMesh:
+    """`occupied_surface_mesh` of map.npz arrays with its vertices in `frame` ("world": the
+    recording's, through inverse(world_to_map); "map")."""
     mesh = occupied_surface_mesh(exported, colour)
-    moved = SurfaceMesh(in_frame(mesh.vertices, exported["world_to_map"], frame), mesh.faces, mesh.labels, mesh.rgb)
-    write_mesh_ply(path, moved, frame)
+    return SurfaceMesh(in_frame(mesh.vertices, exported["world_to_map"], frame), mesh.faces, mesh.labels, mesh.rgb)
+
+
+def surface_trimesh(mesh: SurfaceMesh, frame: str) -> trimesh.Trimesh:
+    """The mesh as a trimesh.Trimesh, vertices and faces as they are (not processed): vertex colours
+    (RGBA, opaque), the labels as vertex attribute `label`, the frame's words in metadata["frame"]."""
+    import trimesh  # only here: a run's PLY files do not need it
+
+    return trimesh.Trimesh(
+        vertices=mesh.vertices, faces=mesh.faces, vertex_colors=mesh.colors, vertex_attributes={"label": mesh.labels},
+        metadata={"frame": FRAME_COMMENTS[frame]}, process=False,
+    )
+
+
+def write_map_mesh(path: Path | str, exported: dict[str, np.ndarray], frame: str = "world", colour: str = "class") -> None:
+    """The occupied surface of map.npz arrays as a mesh file, in `frame` ("world": the recording's;
+    "map"), with class colours or ("rgb") the fused colours (see `occupied_surface_mesh`); the format
+    by the suffix (MESH_SUFFIXES): .ply ours, .obj and .glb trimesh's."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise UserError(f"{path}: a mesh is written as {', '.join(MESH_SUFFIXES)} (by the file's suffix)")
+    mesh = map_mesh(exported, frame, colour)
+    if suffix == ".ply":
+        write_mesh_ply(path, mesh, frame)
+    else:
+        surface_trimesh(mesh, frame).export(str(path), file_type=suffix[1:])
 
 
 def write_map_points(path: Path | str, exported: dict[str, np.ndarray], frame: str = "world", colour: str = "class") -> None:

@@ -88,6 +88,9 @@ class RunFacts:
     resumed_from: str = ""  # the run this one continued, if it did (--resume)
     colour: str = ""  # with output.colour = rgb: how many frames brought colour
     stream: str = ""  # the stream perturbations that were on (stream section), if any
+    # Why the run failed though it ran to its end (no frame integrated, completion failed), one
+    # line, or "": `scfusion run` then exits non-zero (runners/run_cmd.py, RUN_FAILED_EXIT).
+    failure: str = ""
 
 
 def _cells(summary: dict[str, float | int], off: bool) -> list[str]:
@@ -157,6 +160,8 @@ def summary_markdown(facts: RunFacts, timings: dict[str, Any], off: set[str]) ->
         if facts.backend_counts:
             lines.append("- back-end: " + ", ".join(f"{count} {name}" for name, count in facts.backend_counts.items()))
     lines += [f"- **warning**: {warning}" for warning in facts.warnings]
+    if facts.failure:
+        lines.append(f"- **failed**: {facts.failure}")
     if facts.interrupted:
         lines.append(f"- **interrupted** ({stop_text(facts.stopped_by)}): the outputs hold the frames integrated "
                      "until then")

@@ -258,6 +258,7 @@ class RunPipeline:
         staged.commit({
             "status": "interrupted" if stopped_by else "complete",
             "stopped_by": stopped_by,
+            "failure": facts.failure or None,  # why a run that ran to its end failed (exit 1), if it did
             "source": self.source,
             "started": started,
             "finished": datetime.now().isoformat(timespec="seconds"),
@@ -331,4 +332,24 @@ class RunPipeline:
                 f"`{printable(self.resume.folder)}` after frame {self.resume.last_frame} "
                 f"({self.resume.frames.get('integrated', '?')} frames integrated there)"
             ),
+            failure=self._failure(system, loop, stopped_by, reasons),
         )
+
+    def _failure(self, system: SCFusion, loop: LoopResult, stopped_by: str | None, reasons: dict[str, int]) -> str:
+        """Why a run that went to its end failed, in one line ("" if it did not): no frame was
+        integrated (with what happened to the frames, and the depth-units warning, e.g. a wrong
+        --depth-scale), or semantic completion failed (SCFusion.completion_status). A run stopped
+        by a signal before its first frame has not failed: it was stopped."""
+        problems = []
+        if system.frames_integrated == 0 and stopped_by is None:
+            counts = [f"{count} {reason}" for reason, count in sorted(reasons.items())]
+            if loop.dropped:
+                counts.append(f"{loop.dropped} dropped by the playback")
+            text = "no frame was integrated" + (f" ({', '.join(counts)})" if counts else "")
+            if self.reader.depth_warning:
+                text += f"; {printable(self.reader.depth_warning)}"
+            problems.append(text)
+        completion = system.completion_status.failure
+        if completion is not None:
+            problems.append(f"semantic completion failed: {completion}")
+        return "; ".join(problems)
