@@ -29,6 +29,7 @@ from scfusion_ti.bench.blocks import (
 )
 from scfusion_ti.bench.scene import machine_description
 from scfusion_ti.errors import UserError
+from scfusion_ti.limits import MAX_SUBMAP_SIZE, check_threads
 from scfusion_ti.text import printable
 
 _SIZES = ", ".join(f"{size} ({channels} channels)" for size, channels in DEFAULT_CHANNELS.items())
@@ -67,6 +68,10 @@ def blocks(
     scfusion bench blocks --size 16 --channels 32 --batch 4 --json runs/blocks.json
     """
     sizes = check_settings(size, channels, batch, train_batch, threads, repeats, warmup, block)
+    check_threads(threads, "--threads", zero_means=None)
+    largest = max(side for side, _ in sizes)
+    if largest > MAX_SUBMAP_SIZE:
+        raise UserError(f"--size must be at most {MAX_SUBMAP_SIZE} voxels (got {largest})")
     if json_path is not None and not json_path.parent.is_dir():
         raise UserError(f"{printable(json_path)}: --json folder {printable(json_path.parent)} not found")
     names = blocks_to_time(block)

@@ -26,6 +26,8 @@ from scfusion_ti.bench.completion import (
     widest_within,
     widths_to_time,
 )
+from scfusion_ti.errors import UserError
+from scfusion_ti.limits import MAX_SUBMAP_SIZE, check_threads
 
 TARGET_MS = 120.0  # the engine issue's target per 64^3 box on 2 threads
 TARGET_SPEEDUP = 4.0  # the CPU-sized network issue's: at least 4x faster per box than the paper's arch
@@ -63,6 +65,9 @@ def completion(
     scfusion bench completion --threads 2 --archs
     """
     check_settings(threads, repeats, warmup, size)
+    check_threads(threads, "--threads", zero_means=None)
+    if size > MAX_SUBMAP_SIZE:
+        raise UserError(f"--size must be at most {MAX_SUBMAP_SIZE} voxels (got {size})")
     widths_wanted = bool(width) or sweep
     archs_wanted = bool(arch) or archs
     arch_names = archs_to_time(arch) if archs_wanted else []

@@ -74,6 +74,7 @@ from scfusion_ti.bench.octomap_reference import (
 from scfusion_ti.bench.steal import cpu_times, steal_percent
 from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
+from scfusion_ti.limits import check_threads
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.text import printable
 
@@ -199,6 +200,8 @@ def frontend(
     _check_json_path(json_path)
     scheme_options = {**parse_camera_speed(camera_speed, source), **parse_scan_path(path, source)}
     config = resolve_config(config_file, overrides, "pipeline.completion=false", f"pipeline.taichi_threads={threads}")
+    if open3d_threads is not None:
+        check_threads(open3d_threads, "--open3d-threads", zero_means="all cores")
     o3d = import_systems(threads if open3d_threads is None else open3d_threads)
     octomap, octomap_missing = _octomap(not no_octomap, octomap_mode)
     console = Console(highlight=False, soft_wrap=True)
@@ -387,6 +390,8 @@ def _parse_threads(text: str) -> list[int]:
         counts = []
     if not counts or any(count < 1 for count in counts):
         raise UserError(f"--threads: expected comma-separated thread counts >= 1, e.g. 1,2 (got '{text}')")
+    for count in counts:
+        check_threads(count, "--threads", zero_means=None)
     return counts
 
 

@@ -49,12 +49,53 @@ def open_gate(baseline_path: Optional[Path], save_path: Optional[Path], toleranc
     if save_path is not None and not save_path.parent.is_dir():
         raise UserError(f"{save_path}: --save-baseline folder {save_path.parent} not found")
     baseline = gate_logic.load_baseline(baseline_path) if baseline_path is not None else None
+    if baseline is not None:
+        problem = _compares_nothing(baseline, latency_tolerance)
+        if problem:
+            raise UserError(f"{printable(baseline_path)}: the baseline compares nothing ({problem}); "
+                            "make it again with --save-baseline")
     gate = Gate(baseline_path, baseline, save_path, tolerance, latency_tolerance,
                 _identity(checkpoint, settings, command), {method.key: method.label for method in methods})
     if baseline is not None:
         planned = {protocol.key: gate_logic.protocol_entry(protocol, seeds, gate.methods) for protocol, seeds in plan}
         gate_logic.check_compatible(baseline, gate_logic.new_record(gate.identity, planned))
     return gate
+
+
+# A frame always takes time: a baseline whose front-end latency is 0 (or absent) would gate nothing.
+_FRONT_END_LATENCY = ("per_frame.mean_ms", "per_frame.p95_ms")
+_NETWORK_LATENCY, _NETWORK_COUNT = "stages.completion.mean_ms", "stages.completion.count"
+
+
+def _compares_nothing(baseline: dict[str, Any], latency_tolerance: float) -> Optional[str]:
+    """Why a (well-formed) baseline would let the gate pass without comparing anything, or None: a
+    protocol without rooms or methods, a method without a finished room, a run without an IoU, and,
+    with latency gated, a run whose front-end latency is missing or not above 0, or whose network
+    latency is 0 although sub-maps were completed (a stage that did not run records 0 ms, count 0)."""
+    for key, entry in baseline["protocols"].items():
+        if not entry["rooms"] or not entry["methods"]:
+            return f"protocol {key} has no {'rooms' if not entry['rooms'] else 'methods'}"
+        for method in entry["methods"]:
+            runs = entry["runs"].get(method) or {}
+            finished = [str(room) for room in entry["rooms"] if str(room) in runs]
+            if not finished:
+                return f"protocol {key}, method {method}: no finished run"
+            for room in finished:
+                quality, latency = runs[room]["quality"], runs[room]["latency"]
+                where = f"protocol {key}, method {method}, room {room}"
+                if not any(value is not None and gate_logic.GATED_QUALITY.match(name) for name, value in quality.items()):
+                    return f"{where}: no IoU among its quality metrics"
+                if not latency_tolerance:
+                    continue  # latency reported, not gated
+                for metric in _FRONT_END_LATENCY:
+                    value = latency.get(metric)
+                    if value is None or not value > 0:
+                        return f"{where}: latency {metric} is {value!r} (give --latency-tolerance 0 to leave latency ungated)"
+                network, count = latency.get(_NETWORK_LATENCY), latency.get(_NETWORK_COUNT)
+                if network is not None and not network > 0 and (network != 0 or count is None or count > 0):
+                    completed = "an unrecorded number of" if count is None else f"{count:g}"
+                    return f"{where}: latency {_NETWORK_LATENCY} is {network!r} with {completed} sub-maps completed"
+    return None
 
 
 def _identity(checkpoint: Optional[Path], settings: Sequence[str], command: str) -> dict[str, Any]:
@@ -100,6 +141,9 @@ def close_gate(gate: Optional[Gate], finished: Sequence[tuple[Protocol, list[Job
     if not comparison.passed:
         typer.echo(gate_logic.failure_line(comparison, name), err=True)
         raise typer.Exit(1)
+    if not any(d.gated and d.kind == "quality" and d.delta is not None for d in comparison.deltas):
+        # open_gate refuses such a baseline up front; this is the last guard against a hollow pass.
+        raise UserError(f"{name}: the benchmark gate compared no quality metric; no verdict")
     console.print(gate_logic.pass_line(comparison, name))
 
 

@@ -12,6 +12,7 @@ import typer
 
 from scfusion_ti import __version__
 from scfusion_ti.errors import UserError
+from scfusion_ti.text import printable
 
 app = typer.Typer(
     name="scfusion",
@@ -88,7 +89,8 @@ def main() -> None:
     try:
         app()
     except UserError as error:
-        typer.echo(f"error: {error}", err=True)
+        # A name that is not UTF-8 shows as \xNN, as documented (docs/FORMATS.md), not as \udcNN.
+        typer.echo(f"error: {printable(str(error))}", err=True)
         sys.exit(2)
 
 

@@ -30,6 +30,9 @@ def eval_submaps(
 
     Example: scfusion eval-submaps runs/train_full/best.pt data/submaps --out runs/train_full
     """
+    from scfusion_ti.limits import check_threads
+
+    check_threads(threads, "--threads", zero_means="torch's default")  # before torch loads (seconds)
     import torch
     from tqdm import tqdm
 
@@ -38,8 +41,6 @@ def eval_submaps(
     from scfusion_ti.completion.shards import iter_split, load_split, read_manifest
     from scfusion_ti.errors import UserError
 
-    if threads < 0:
-        raise typer.BadParameter("must be >= 0", param_hint="--threads")
     if threads:
         torch.set_num_threads(threads)
     completer = Completer.from_checkpoint(checkpoint)

@@ -12,6 +12,7 @@ import typer
 from runners.options import ConfigFile, ExecutorKind, RayAddress, SetOverrides
 from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
+from scfusion_ti.limits import check_trajectory_frames
 
 if TYPE_CHECKING:
     from scfusion_ti.datagen import DatasetSummary
@@ -23,6 +24,8 @@ RESERVED_SEEDS = 1000
 # The v2 family training never sees: small, low, cluttered rooms with bunk beds and stools
 # (sim_sensor.families), the proportions least like the other families'.
 DEFAULT_HELDOUT_FAMILY = "compact"
+# More rooms than a generation could render in years; the seeds are listed up front.
+MAX_ROOMS = 1_000_000
 
 
 def gen_data(
@@ -113,8 +116,9 @@ def _check_arguments(rooms: int, workers: int, first_seed: int, every: int, fram
                         ("--submaps-per-room", submaps_per_room)):
         if value < 1:
             raise UserError(f"{flag} must be at least 1 (got {value})")
-    if frames is not None and frames < 1:
-        raise UserError(f"--frames must be at least 1 (got {frames})")
+    if rooms > MAX_ROOMS:
+        raise UserError(f"--rooms must be at most {MAX_ROOMS:,} (got {rooms:,})")
+    check_trajectory_frames(frames, "--frames")
     if first_seed < 0:
         raise UserError(f"--first-seed must be >= 0 (got {first_seed})")
     if not (0 <= val_fraction < 1 and 0 <= test_fraction < 1 and val_fraction + test_fraction < 1):

@@ -100,6 +100,7 @@ def profile(
         raise UserError("--voxel: voxel sizes must be > 0")
     config = resolve_config(config_file, overrides, *BackendFlags(crf=crf, checkpoint=checkpoint).overrides(),
                             "pipeline.completion=true", "pipeline.sync_completion=false")
+    _check_maps_fit(config, voxels)
     if verify and not find_max_rate:
         raise UserError("--verify checks --find-max-rate's answer: give both")
     axes = [parse_sweep(text) for text in sweep or ()]
@@ -184,6 +185,15 @@ class _SearchOptions:
         """Frames a run at `rate` plays: --frames, or enough to stream long enough to judge
         completion's lag, whichever is more, up to the recording's."""
         return min(available, max(self.min_frames, math.ceil(rate * self._judging_s) + 1))
+
+
+def _check_maps_fit(config, voxels: list[float]) -> None:
+    """Every --voxel's map fits here (a one-line error before the first setting runs, not after the others)."""
+    from scfusion_ti.config import replace
+    from scfusion_ti.mapping.occupancy_map import check_map_fits
+
+    for voxel_size in voxels:
+        check_map_fits(replace(config, map={"voxel_size": float(voxel_size)}).map)
 
 
 def _find_max_rates(console: Console, reader, config, completer, sizes: list[tuple[int, int]], voxels: list[float],

@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from scfusion_ti.errors import UserError
+from scfusion_ti.limits import check_image_size, check_trajectory_frames
 from sim_sensor.sensors import DEFAULT_SENSOR, SENSORS, SensorModel, sensor_model
 from sim_sensor.source import check_scan_path
 
@@ -76,12 +77,12 @@ def sim(
         raise UserError(f"sim: SEED must be >= 0 (got {seed})")
     _check_generator(generator)
     width, height = check_sensor_option(sensor).resolution(width, height)
-    if frames < 1:
-        raise UserError(f"--frames must be at least 1 (got {frames})")
+    check_trajectory_frames(frames, "--frames")
     check_camera_speed(camera_speed)
     check_path_option(path)
     if width < 16 or height < 16:
         raise UserError(f"--width and --height must be at least 16 (got {width}x{height})")
+    check_image_size(width, height)
     _prepare(out, overwrite)
     from sim_sensor.record import record  # pyrender loads only for this command
 
@@ -125,6 +126,10 @@ def bench_sim(
     import time
 
     _check_generator(generator)
+    check_trajectory_frames(frames, "--frames")
+    if width < 16 or height < 16:
+        raise UserError(f"--width and --height must be at least 16 (got {width}x{height})")
+    check_image_size(width, height)
 
     import numpy as np
 

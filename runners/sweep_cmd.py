@@ -17,6 +17,7 @@ import typer
 from runners.options import SetOverrides
 from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
+from scfusion_ti.limits import check_workers
 
 # Held-out rooms the reported tables use; a sweep never runs on them.
 REPORTED_SEEDS = range(0, 20)
@@ -51,12 +52,11 @@ def sweep(
     chosen = PROTOCOLS_BY_KEY.get(protocol)
     if chosen is None or not chosen.sync:
         raise UserError(f"--protocol: expected skip or stream (got '{protocol}')")
-    seeds = list(range(first_seed, first_seed + rooms))
-    if rooms < 1 or first_seed < 0 or seeds[-1] >= 1000 or set(seeds) & set(REPORTED_SEEDS):
+    seeds = list(range(first_seed, first_seed + max(1, min(rooms, 1000))))  # a room count beyond 1000 is refused
+    if rooms < 1 or rooms > 1000 or first_seed < 0 or seeds[-1] >= 1000 or set(seeds) & set(REPORTED_SEEDS):
         raise UserError("--first-seed/--rooms: validation rooms must lie in 20..999 (0..19 are reported, "
                         ">= 1000 are training rooms)")
-    if workers < 1:
-        raise UserError(f"--workers must be at least 1 (got {workers})")
+    check_workers(workers, "--workers")
     if checkpoint is not None and not checkpoint.is_file():
         raise UserError(f"{checkpoint}: checkpoint not found")
     settings = list(overrides or ())

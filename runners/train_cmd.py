@@ -65,14 +65,15 @@ def train(
 
     On several processes: torchrun --nproc-per-node 2 -m runners.cli train ... (README: Data, training).
     """
+    from scfusion_ti.limits import check_threads
+
+    check_threads(threads, "--threads", zero_means="torch's default")  # before torch loads (seconds)
     import torch
 
     from scfusion_ti.completion.distributed import group_from_env
     from scfusion_ti.completion.train import Budget, train_model
     from scfusion_ti.config import config_to_dict
 
-    if threads < 0:
-        raise typer.BadParameter("must be >= 0", param_hint="--threads")
     if threads:
         torch.set_num_threads(threads)
     budget = Budget(steps=steps, minutes=minutes)

@@ -12,6 +12,7 @@ from typing import Any, Literal, get_args
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
+from scfusion_ti import limits
 from scfusion_ti.errors import ConfigError
 
 
@@ -42,7 +43,7 @@ class MapConfig(_Section):
     """The sparse occupancy map and its placement (DESIGN.md sections 2 and 4)."""
 
     voxel_size: float = Field(0.05, gt=0, description="metres")
-    block_size: int = Field(8, gt=0, description="voxels per block side")
+    block_size: int = Field(8, gt=0, le=limits.MAX_BLOCK_SIZE, description="voxels per block side")
     extent: tuple[float, float, float] = Field(
         (25.6, 6.4, 25.6), description="map extent in metres along map x, y (up), z"
     )
@@ -137,7 +138,7 @@ class ColourConfig(_Section):
 class SubmapConfig(_Section):
     """Sub-map covering, staleness and the completion queue (DESIGN.md section 5)."""
 
-    size: int = Field(64, gt=0, description="sub-map side in voxels")
+    size: int = Field(64, gt=0, le=limits.MAX_SUBMAP_SIZE, description="sub-map side in voxels")
     floor_margin: int = Field(
         2, ge=0, description="sub-maps start this many voxels below the floor, so they hold the floor itself (ours)"
     )
@@ -150,7 +151,7 @@ class SubmapConfig(_Section):
     lattice_overlap: int = Field(16, ge=0, description="voxels shared by neighbouring lattice boxes (x and z)")
     tau_s: float = Field(0.3, ge=0, le=1, description="stale fraction from which a sub-map is due")
     tau_t: int = Field(30, ge=0, description="frames after which a completed voxel is stale again")
-    queue_size: int = Field(8, ge=1, description="due sub-maps waiting for completion")
+    queue_size: int = Field(8, ge=1, le=limits.MAX_DUE_QUEUE, description="due sub-maps waiting for completion")
     priority: Literal["fraction", "volume"] = Field(
         "fraction", description="which due box the worker takes first: the most stale fraction of its allocated "
         "voxels (paper), or the most stale voxels (volume)",
@@ -278,7 +279,9 @@ class PipelineConfig(_Section):
         "live, up to this many due boxes (not overlapping by more than half) are completed at once; synchronous "
         "runs use one at a time; a thread worker is one",
     )
-    input_queue_size: int = Field(4, ge=1, description="frames buffered by sensor playback")
+    input_queue_size: int = Field(
+        4, ge=1, le=limits.MAX_INPUT_QUEUE_FRAMES, description="frames buffered by sensor playback"
+    )
     worker_niceness: int = Field(
         19, ge=0, le=19, description="the completion worker's nice increment (Linux): under CPU "
         "contention the front-end wins; 0: same priority",
@@ -293,6 +296,17 @@ class PipelineConfig(_Section):
         description="asynchronous completion covers the view and measures staleness on every k-th frame "
         "(synchronous: every frame)",
     )
+
+    @field_validator("taichi_threads", "torch_threads")
+    @classmethod
+    def _at_most_the_cpus(cls, value: int, info: ValidationInfo) -> int:
+        # More threads than cores never runs faster; 100,000 exhaust the machine's process limit.
+        cap = limits.parallel_cap()
+        if value > cap:
+            zero = ("0: all cores; scfusion run's --threads sets it" if info.field_name == "taichi_threads"
+                    else "0: torch's default")
+            raise ValueError(f"must be at most {cap}, the CPUs of this machine ({zero})")
+        return value
 
 
 class OutputConfig(_Section):

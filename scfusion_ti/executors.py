@@ -19,6 +19,7 @@ from functools import partial
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence, TypeVar
 
 from scfusion_ti.errors import UserError
+from scfusion_ti.limits import check_workers
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -51,6 +52,8 @@ def make_executor(kind: str, workers: int, ray_address: str | None = None) -> Ex
         raise UserError(f"--executor: unknown '{kind}' (expected {' or '.join(EXECUTORS)})")
     if workers < 1:
         raise UserError(f"--workers must be at least 1 (got {workers})")
+    if ray_address is None:  # processes here, or a Ray instance started here with --workers CPUs
+        check_workers(workers, "--workers")
     if ray_address is not None and kind != "ray":
         raise UserError("--ray-address needs --executor ray")
     if kind == "ray":

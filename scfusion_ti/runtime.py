@@ -12,6 +12,7 @@ from pathlib import Path
 import taichi as ti
 
 from scfusion_ti.errors import UserError
+from scfusion_ti.limits import parallel_problem
 
 _ARCHES = {"cpu": ti.cpu, "cuda": ti.cuda}
 _current: tuple[str, int, bool] | None = None
@@ -30,6 +31,9 @@ def init_taichi(arch: str = "cpu", threads: int = 0, kernel_profiler: bool = Fal
     global _current
     if arch not in _ARCHES:
         raise UserError(f"pipeline.arch: unknown Taichi arch '{arch}' (expected cpu or cuda)")
+    problem = parallel_problem(int(threads), zero_means="all cores")  # the config checks it too; code may not
+    if problem:
+        raise UserError(f"pipeline.taichi_threads {problem}")
     wanted = (arch, threads, kernel_profiler)
     if _current == wanted:
         return

@@ -10,4 +10,9 @@ import os
 
 def printable(text: str | os.PathLike[str]) -> str:
     """`text` with every byte that is not UTF-8 shown as a \\xNN escape; other text unchanged."""
-    return os.fspath(text).encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    text = os.fspath(text)
+    try:
+        return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    except UnicodeEncodeError:  # a lone surrogate that stands for no byte (no file name holds one)
+        return "".join(printable(char) if not "\ud800" <= char <= "\udfff" or "\udc80" <= char <= "\udcff"
+                       else f"\\u{ord(char):04x}" for char in text)

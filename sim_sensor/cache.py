@@ -14,6 +14,7 @@ import tempfile
 from pathlib import Path
 
 from scfusion_ti.errors import UserError
+from scfusion_ti.limits import MAX_TRAJECTORY_FRAMES
 from sim_sensor.record import SIMULATOR_VERSION, record
 from sim_sensor.scene import GENERATORS
 from sim_sensor.sensors import DEFAULT_SENSOR, sensor_model
@@ -89,6 +90,9 @@ def recording_for(
         raise UserError(f"sim:{seed}: the room seed must be >= 0")
     if frames is not None and frames < 1:
         raise UserError(f"sim:{seed}: a recording needs at least one frame (got {frames})")
+    if frames is not None and frames > MAX_TRAJECTORY_FRAMES:
+        raise UserError(f"sim:{seed}: a recording holds at most {MAX_TRAJECTORY_FRAMES:,} frames (got {frames:,}; "
+                        "--sim-frames or --frames sets it)")
     root = cache_root()
     final = root / recording_key(seed, frames, noise, width, height, every, generator, sensor, speed, path)
     if _complete(final):

@@ -48,7 +48,8 @@ def test_the_sensor_layer_never_imports_the_simulator() -> None:
 
 
 def test_the_simulator_uses_only_the_layers_below_the_map() -> None:
-    allowed = ("scfusion_ti", "scfusion_ti.errors", "scfusion_ti.geometry", "scfusion_ti.labels", "scfusion_ti.config")
+    allowed = ("scfusion_ti", "scfusion_ti.errors", "scfusion_ti.geometry", "scfusion_ti.labels", "scfusion_ti.config",
+               "scfusion_ti.limits")  # limits: the resource caps config checks, a leaf beside errors
     offenders = [f"{path.relative_to(ROOT)} imports {name}"
                  for path, names in _imports_under("sim_sensor").items() for name in sorted(names)
                  if name.startswith("scfusion_ti") and name not in allowed and not name.startswith("scfusion_ti.sensor")]

@@ -17,6 +17,7 @@ import hashlib
 import logging
 import os
 import pickle
+import warnings
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,14 +110,43 @@ def _check_weights(path: Path, weights: dict[str, Any], recorded: Any) -> None:
                         "edited); use an intact copy or train again")
 
 
+# Lines of torch's weights-only error that advise rather than explain.
+_TORCH_ADVICE = ("weights_only", "Weights only load failed", "Check the documentation", "Please file an issue")
+
+
+def _load_failure(error: Exception) -> str:
+    """Why torch.load failed, in one line, without torch's advice to load with weights_only=False
+    (which would run whatever code the file holds)."""
+    text = str(error).strip()
+    if isinstance(error, pickle.UnpicklingError) and "Weights only load failed" in text:
+        # torch wraps the unpickler's reason in that advice: keep the reason only.
+        reasons = []
+        for line in text.splitlines():
+            line = line.partition("WeightsUnpickler error:")[2] if "WeightsUnpickler error:" in line else line
+            if line.strip() and not any(advice in line for advice in _TORCH_ADVICE):
+                reasons.append(line.strip())
+        reason = reasons[0] if reasons else ""
+        if "GLOBAL" in reason:  # e.g. "Unsupported global: GLOBAL os.system was not an allowed global by default."
+            reason = reason.split(" by default")[0].rstrip(".") + "; a checkpoint holds weights only"
+        text = reason if reason and "weights_only" not in reason else "not a file of weights"
+    if not isinstance(error, (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError, OSError,
+                              ValueError)):
+        text = "not a torch file"  # the unpickler's own words (KeyError 544502645, ...) say nothing more
+    if not text and isinstance(error, EOFError):
+        text = "the file ends early"
+    return text.splitlines()[0] if text else type(error).__name__
+
+
 def _read(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise UserError(f"{path}: checkpoint not found")
     try:
-        document = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError, OSError, ValueError) as error:
-        first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise UserError(f"{path}: not a readable checkpoint ({first_line})") from None
+        with warnings.catch_warnings():  # its warning on a pickle of another protocol precedes the error
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            document = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - whatever torch's unpickler meets in a file that is not a checkpoint
+        # (a text file: IndexError "pop from empty list"; random bytes: UnpicklingError, ...)
+        raise UserError(f"{path}: not a readable checkpoint ({_load_failure(error)})") from None
     if not isinstance(document, dict) or document.get("format") != FORMAT:
         raise UserError(f"{path}: not a scfusion completion checkpoint")
     missing = [key for key in _REQUIRED if key not in document]

@@ -22,6 +22,7 @@ from scfusion_ti.completion.shards import SubmapBatch
 from scfusion_ti.config import Config, config_to_dict
 from scfusion_ti.datagen.room import RoomSettings, RoomSubmaps
 from scfusion_ti.errors import UserError
+from scfusion_ti.mapping.export import write_npz
 from scfusion_ti.text import printable
 from sim_sensor.record import SIMULATOR_VERSION
 
@@ -66,8 +67,7 @@ class RoomCache:
         arrays = {key: getattr(room.batch, key) for key in _BATCH_KEYS}
         path = self._path(room.seed)
         partial = path.with_name(f".{path.name}.partial")
-        with open(partial, "wb") as file:
-            np.savez_compressed(file, anchors=room.anchors, record=np.array(json.dumps(record)), **arrays)
+        write_npz(partial, {"anchors": room.anchors, "record": np.array(json.dumps(record)), **arrays})
         os.replace(partial, path)
 
     def load(self, seed: int) -> RoomSubmaps:

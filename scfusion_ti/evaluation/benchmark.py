@@ -16,10 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import numpy as np
-
-from scfusion_ti.errors import UserError
-from scfusion_ti.evaluation.scene import SceneConfusions
+from scfusion_ti.evaluation.scene import SceneConfusions, _load_npz
+from scfusion_ti.limits import check_trajectory_frames
+from scfusion_ti.mapping.export import write_npz
 
 # Room seeds 0..999 never enter training data (`scfusion gen-data` starts at 1000).
 FIRST_HELD_OUT_SEED = 0
@@ -76,8 +75,7 @@ def with_frames(protocol: Protocol, frames: int | None) -> Protocol:
     tables, results sections or baselines with the protocol's full-length ones."""
     if frames is None:
         return protocol
-    if frames < 1:
-        raise UserError(f"--frames must be at least 1 (got {frames})")
+    check_trajectory_frames(frames, "--frames")
     return replace(protocol, key=f"{protocol.key}-{frames}f", label=f"{protocol.label}; here a trajectory of {frames} frames (--frames)",
                    trajectory_frames=frames)
 
@@ -117,13 +115,15 @@ CONFUSIONS_FILE = "scene_confusions.npz"
 
 
 def save_confusions(path: Path, confusions: SceneConfusions) -> None:
-    np.savez(path, filled=confusions.filled, surface=confusions.surface,
-             geometry_all=confusions.geometry_all, geometry_unobserved=confusions.geometry_unobserved)
+    write_npz(path, {"filled": confusions.filled, "surface": confusions.surface,
+                     "geometry_all": confusions.geometry_all, "geometry_unobserved": confusions.geometry_unobserved},
+              compress=False)
 
 
 def load_confusions(path: Path) -> SceneConfusions:
-    with np.load(path) as data:
-        return SceneConfusions(data["filled"], data["surface"], data["geometry_all"], data["geometry_unobserved"])
+    """A room's saved confusions; a UserError naming the file if it is missing, truncated or damaged."""
+    data = _load_npz(path, ("filled", "surface", "geometry_all", "geometry_unobserved"))
+    return SceneConfusions(data["filled"], data["surface"], data["geometry_all"], data["geometry_unobserved"])
 
 
 def total_confusions(parts: list[SceneConfusions]) -> SceneConfusions:

@@ -12,6 +12,8 @@ geometric IoU is reported on all voxels and on the voxels depth never observed.
 from __future__ import annotations
 
 import math
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +23,7 @@ import numpy as np
 from scfusion_ti.errors import UserError
 from scfusion_ti.evaluation.metrics import TABLE_COLUMNS, confusion_matrix, geometric_scores, scores_table
 from scfusion_ti.mapping.export import STATE_OCCUPIED
+from scfusion_ti.text import printable
 
 
 @dataclass(frozen=True)
@@ -88,15 +91,18 @@ def map_prediction_from_arrays(arrays: dict[str, np.ndarray], fusion_mode: str =
 
 def _load_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     if not Path(path).is_file():
-        raise UserError(f"{path}: file not found")
+        raise UserError(f"{printable(path)}: file not found")
     try:
-        with np.load(path) as data:
+        with np.load(path, allow_pickle=False) as data:
             missing = [key for key in keys if key not in data.files]
             if missing:
-                raise UserError(f"{path}: missing key(s) {', '.join(missing)}")
+                raise UserError(f"{printable(path)}: missing key(s) {', '.join(missing)}")
             return {key: data[key] for key in keys}
-    except (OSError, ValueError) as error:
-        raise UserError(f"{path}: not a readable .npz ({error})") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+        # A truncated or damaged file: BadZipFile (no central directory), zlib.error or EOFError (a
+        # member cut short), ValueError (a bad array header).
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise UserError(f"{printable(path)}: not a readable .npz, truncated or damaged ({reason})") from None
 
 
 def sample_on_grid(prediction: MapPrediction, grid: VoxelGrid) -> dict[str, np.ndarray]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,9 +76,29 @@ def map_npz_arrays(
 
 
 def write_map_npz(path: Path | str, arrays: dict[str, np.ndarray]) -> None:
-    # Through a file object: given a name, numpy would append ".npz" to one without it.
+    write_npz(path, arrays, compress=True)
+
+
+def write_npz(path: Path | str, arrays: dict[str, np.ndarray], compress: bool = True) -> None:
+    """What np.savez_compressed (or np.savez) writes, under exactly `path` (numpy would append ".npz"
+    to a name without it), with the archive closed on every way out: numpy leaves it open when a
+    write fails (a full disk), and its ZipFile.__del__ then prints "Exception ignored in ... seek of
+    closed file" after the error has been reported."""
     with open(path, "wb") as stream:
-        np.savez_compressed(stream, **arrays)
+        archive = zipfile.ZipFile(stream, mode="w", compression=zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED,
+                                  allowZip64=True)
+        try:
+            for key, value in arrays.items():
+                with archive.open(f"{key}.npy", "w", force_zip64=True) as member:  # zip64 always, as numpy does
+                    np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+        except BaseException:
+            try:
+                archive.close()  # its end record may fail to write as well: the first error is the one to report
+            except Exception:  # noqa: BLE001
+                pass
+            archive.fp = None  # closed or not, nothing is left for __del__ to write
+            raise
+        archive.close()
 
 
 def write_map_state(
@@ -112,7 +133,7 @@ def read_map_state(path: Path | str) -> tuple[BlockData, MapLayout, int, ColourB
     try:
         with np.load(path, allow_pickle=False) as stored:
             arrays = {key: stored[key] for key in stored.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error) as error:
         raise UserError(f"{path}: not a readable map state ({error})") from None
     if str(arrays.get("format", "")) != STATE_FORMAT:
         raise UserError(f"{path}: not a scfusion map state (no '{STATE_FORMAT}' format key)")

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from scfusion_ti.errors import UserError
+from scfusion_ti.text import printable
 
 MARKER = "run.json"  # written last: the run's status, counts and outputs
 MARKER_FORMAT = "scfusion-run"
@@ -41,13 +42,57 @@ def prepare_run_folder(out: Path | None, overwrite: bool, runs_root: Path = Path
     if out is None:
         return new_timestamped_folder(runs_root), True
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: exists and is not a folder")
-    created = not out.exists()
-    if not created and not overwrite and any(not _ours(path.name) for path in out.iterdir()):
-        raise UserError(f"{out}: folder is not empty; pass --overwrite to replace the run outputs in it")
-    _make_folder(out)
+    check_path_length(out, "--out")
+    # `created` is what this call's own mkdir did: two runs racing for a new --out cannot both
+    # believe they created it (and so both think it theirs to remove, discard_failed_run).
+    try:
+        out.mkdir(parents=True)
+        created = True
+    except FileExistsError:
+        created = False
+    except OSError as error:
+        raise UserError(f"{printable(out)}: cannot create the folder ({error.strerror})") from None
+    try:
+        if not out.is_dir():
+            raise UserError(f"{printable(out)}: exists and is not a folder")
+        if not created and not overwrite and any(not _ours(path.name) for path in out.iterdir()):
+            raise UserError(f"{printable(out)}: folder is not empty; pass --overwrite to replace the run outputs in it")
+    except OSError as error:
+        raise UserError(f"{printable(out)}: cannot read the folder ({error.strerror})") from None
     return out, created
+
+
+# Linux's limits (NAME_MAX, PATH_MAX); a file system may allow less, which pathconf says.
+NAME_MAX_BYTES = 255
+PATH_MAX_BYTES = 4096
+
+
+def check_path_length(path: Path, flag: str) -> None:
+    """A one-line UserError naming `flag` if a name in `path` or the whole path is longer than the
+    system takes (instead of an OSError 'File name too long' from the first call that uses it)."""
+    try:
+        name_max = os.pathconf(_existing_ancestor(path), "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = NAME_MAX_BYTES
+    for part in Path(path).parts:
+        size = len(os.fsencode(part))
+        if size > name_max:
+            shown = printable(part)
+            raise UserError(f"{flag}: the name '{shown[:40]}...' is {size} bytes, longer than the {name_max} a file "
+                            "name may have here")
+    size = len(os.fsencode(os.path.abspath(path)))
+    if size >= PATH_MAX_BYTES:
+        raise UserError(f"{flag}: the path is {size} bytes long, the system takes paths under {PATH_MAX_BYTES} bytes")
+
+
+def _existing_ancestor(path: Path) -> Path:
+    for candidate in (Path(os.path.abspath(path)), *Path(os.path.abspath(path)).parents):
+        try:
+            if candidate.is_dir():
+                return candidate
+        except OSError:
+            continue
+    return Path("/")
 
 
 def _ours(name: str) -> bool:
@@ -74,16 +119,22 @@ class RunFolderLock:
         try:
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as error:
-            raise UserError(f"{self.path.parent}: cannot write into the run folder ({error.strerror})") from None
+            raise UserError(f"{printable(self.path.parent)}: cannot write into the run folder ({error.strerror})") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as error:
             holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
             os.close(fd)
             if error.errno in (errno.EWOULDBLOCK, errno.EACCES):
-                raise UserError(f"{self.path.parent}: another scfusion run (pid {holder}) is writing into this "
-                                "folder; wait for it or choose another --out") from None
+                raise UserError(f"{printable(self.path.parent)}: another scfusion run (pid {holder}) is writing into "
+                                "this folder; wait for it or choose another --out") from None
             raise
+        if not _still_linked(fd, self.path):
+            # The folder was removed (a run that created it and failed, discard_failed_run) between
+            # our open and our lock: the lock guards nothing; say so rather than write nowhere.
+            os.close(fd)
+            raise UserError(f"{printable(self.path.parent)}: the run folder was removed while this run started; "
+                            "run it again")
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self._fd = fd
@@ -93,6 +144,34 @@ class RunFolderLock:
         if self._fd is not None:
             os.close(self._fd)  # closing drops the lock; the file stays (removing it would race)
             self._fd = None
+
+
+def _still_linked(fd: int, path: Path) -> bool:
+    """Whether the open lock file `fd` is still the file at `path` (not unlinked or replaced)."""
+    try:
+        opened, linked = os.fstat(fd), os.stat(path)
+    except OSError:
+        return False
+    return (opened.st_dev, opened.st_ino) == (linked.st_dev, linked.st_ino)
+
+
+def _lock_if_free(folder: Path) -> int | None:
+    """The folder's lock taken without waiting, as an open descriptor (close it to release), or None
+    if another run holds it (or the folder cannot be locked)."""
+    path = Path(folder) / LOCK_FILE
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return None
+    if not _still_linked(fd, path):
+        os.close(fd)
+        return None
+    return fd
 
 
 class StagedOutputs:
@@ -111,7 +190,7 @@ class StagedOutputs:
             (self.staging / ".probe").unlink()
         except OSError as error:
             _remove(self.staging)
-            raise UserError(f"{self.folder}: cannot write into the run folder ({error.strerror})") from None
+            raise UserError(f"{printable(self.folder)}: cannot write into the run folder ({error.strerror})") from None
 
     def commit(self, marker: dict[str, Any]) -> None:
         """Move the staged files into the run folder, replacing the previous run's (each move an
@@ -143,7 +222,7 @@ def check_room_for_outputs(folder: Path, expected_bytes: int) -> None:
     except OSError:
         return  # no answer (an exotic file system): the writing itself will say if it fails
     if free < expected_bytes:
-        raise UserError(f"{folder}: not enough free disk space for the run outputs (about {_megabytes(expected_bytes)} "
+        raise UserError(f"{printable(folder)}: not enough free disk space for the run outputs (about {_megabytes(expected_bytes)} "
                         f"expected, {_megabytes(free)} free); free some space or choose another --out")
 
 
@@ -157,12 +236,12 @@ def require_complete_run(folder: Path) -> dict[str, Any]:
     try:
         document = json.loads(path.read_text())
     except FileNotFoundError:
-        raise UserError(f"{folder}: incomplete run folder (no {MARKER}: the run was killed, failed, or is "
+        raise UserError(f"{printable(folder)}: incomplete run folder (no {MARKER}: the run was killed, failed, or is "
                         "still writing); run it again") from None
     except (OSError, ValueError) as error:
-        raise UserError(f"{path}: unreadable run marker ({error})") from None
+        raise UserError(f"{printable(path)}: unreadable run marker ({error})") from None
     if not isinstance(document, dict) or document.get("format") != MARKER_FORMAT:
-        raise UserError(f"{path}: not a run marker (format {MARKER_FORMAT!r} expected)")
+        raise UserError(f"{printable(path)}: not a run marker (format {MARKER_FORMAT!r} expected)")
     return document
 
 
@@ -177,10 +256,10 @@ def new_timestamped_folder(runs_root: Path, now: datetime | None = None) -> Path
         except FileExistsError:
             continue
         except OSError as error:
-            raise UserError(f"{folder}: cannot create the run folder ({error.strerror})") from None
+            raise UserError(f"{printable(folder)}: cannot create the run folder ({error.strerror})") from None
         point_latest_at(folder)
         return folder
-    raise UserError(f"{runs_root}: too many runs started in the second {stamp}")
+    raise UserError(f"{printable(runs_root)}: too many runs started in the second {stamp}")
 
 
 def point_latest_at(folder: Path) -> None:
@@ -196,16 +275,29 @@ def point_latest_at(folder: Path) -> None:
 
 def discard_failed_run(folder: Path, created: bool) -> None:
     """After a run that could not start: remove the folder if this run created it and left nothing
-    in it but its lock and staging folder."""
-    if created and folder.is_dir() and all(_ours(path.name) for path in folder.iterdir()):
-        shutil.rmtree(folder)
-        link = folder.parent / LATEST_LINK
-        if link.is_symlink() and os.readlink(link) == folder.name:
-            link.unlink()
+    in it but its lock and staging folder. Call it after leaving the run's RunFolderLock: it takes
+    the folder's lock itself and removes nothing unless it gets it, so a run refused by the lock
+    never touches the holder's folder, its staging folder included (issue 32)."""
+    if not created or not folder.is_dir():
+        return
+    fd = _lock_if_free(folder)
+    if fd is None:
+        return  # another run holds the folder: it is that run's, whatever this one created
+    try:
+        if all(_ours(path.name) for path in folder.iterdir()):
+            shutil.rmtree(folder)
+            link = folder.parent / LATEST_LINK
+            if link.is_symlink() and os.readlink(link) == folder.name:
+                link.unlink()
+    except OSError:
+        pass  # cleaning up after a run that failed anyway: the failure is what gets reported
+    finally:
+        if fd is not None:
+            os.close(fd)
 
 
 def _make_folder(folder: Path) -> None:
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as error:
-        raise UserError(f"{folder}: cannot create the folder ({error.strerror})") from None
+        raise UserError(f"{printable(folder)}: cannot create the folder ({error.strerror})") from None

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from scfusion_ti.errors import UserError
+from scfusion_ti.limits import MAX_IMAGE_SIDE
 
 SWEEP_AXES = ("sensor", "size", "voxel", "speed", "threads")
 
@@ -58,7 +59,10 @@ def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
     parts = text.lower().split("x")
     if len(parts) != 2 or not all(part.isdigit() and int(part) > 0 for part in parts):
         raise UserError(f"{option}: expected WIDTHxHEIGHT, e.g. 320x240 (got '{text}')")
-    return int(parts[0]), int(parts[1])
+    width, height = int(parts[0]), int(parts[1])
+    if max(width, height) > MAX_IMAGE_SIDE:
+        raise UserError(f"{option}: at most {MAX_IMAGE_SIDE} pixels a side (got '{text}')")
+    return width, height
 
 
 def write_sweep_plot(path: Path, entries: list[dict]) -> None:

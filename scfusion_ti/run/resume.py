@@ -16,6 +16,7 @@ from typing import Any
 
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.folder import require_complete_run
+from scfusion_ti.text import printable
 
 MAP_STATE = "map_state.npz"
 CONFIG = "config.yaml"
@@ -45,18 +46,18 @@ def read_resume_point(folder: Path) -> ResumePoint:
     what is missing otherwise."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise UserError(f"{folder}: --resume folder not found")
+        raise UserError(f"{printable(folder)}: --resume folder not found")
     marker = require_complete_run(folder)
     if marker.get("status") not in ("complete", "interrupted"):
-        raise UserError(f"{folder}: cannot resume a run whose status is {marker.get('status')!r}")
+        raise UserError(f"{printable(folder)}: cannot resume a run whose status is {marker.get('status')!r}")
     state = marker.get("resume")
     if not isinstance(state, dict) or "last_frame" not in state:
-        raise UserError(f"{folder}: run.json has no resume point (written by an older scfusion); run it again")
+        raise UserError(f"{printable(folder)}: run.json has no resume point (written by an older scfusion); run it again")
     if state["last_frame"] is None:
-        raise UserError(f"{folder}: the run processed no frame; there is nothing to resume, start a new run")
+        raise UserError(f"{printable(folder)}: the run processed no frame; there is nothing to resume, start a new run")
     for needed in (MAP_STATE, CONFIG):
         if not (folder / needed).is_file():
-            raise UserError(f"{folder}: incomplete run folder ({needed} missing); cannot resume from it")
+            raise UserError(f"{printable(folder)}: incomplete run folder ({needed} missing); cannot resume from it")
     frames = marker.get("frames") if isinstance(marker.get("frames"), dict) else {}
     return ResumePoint(folder, int(state["last_frame"]), state, frames, str(marker.get("source", "")))
 
@@ -64,4 +65,4 @@ def read_resume_point(folder: Path) -> ResumePoint:
 def check_resume_target(point: ResumePoint, out: Path | None) -> None:
     """A resumed run writes a new folder: never the one it reads from."""
     if out is not None and Path(out).resolve() == point.folder.resolve():
-        raise UserError(f"{out}: --out must differ from the --resume folder (the run resumed from stays as it is)")
+        raise UserError(f"{printable(out)}: --out must differ from the --resume folder (the run resumed from stays as it is)")
