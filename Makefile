@@ -8,7 +8,7 @@ STAMP  := $(VENV)/.installed
 export TI_OFFLINE_CACHE_FILE_PATH ?= $(CURDIR)/.cache/taichi
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo test clean
+.PHONY: setup demo test clean train-network
 
 setup: $(STAMP)
 
@@ -25,6 +25,17 @@ demo: $(STAMP)
 # Two worker processes (at most four on bigger machines): 11 min instead of 15 on the 2-core VM.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --maxprocesses 4
+
+# The CPU-sized network's recipe in one sitting (docs/RESULTS.md, "A network sized for
+# this CPU"): sub-maps of 1,500 rooms into data/ (about 20 min on 2 cores; an interrupted run resumes
+# from data/submaps_v3/room_cache), then 5,000 steps of plan2d on one thread (40-50 min quiet);
+# `make train-network` again continues an interrupted training (--resume).
+NET_DATA ?= data/submaps_v3
+NET_RUN  ?= data/train/plan2d
+train-network: $(STAMP)
+	$(BIN)/scfusion gen-data --rooms 1500 --first-seed 1000 --out $(NET_DATA) --workers 2 --submaps-per-room 8 --no-progress
+	$(BIN)/scfusion train $(NET_DATA) --out $(NET_RUN) --arch plan2d --steps 5000 --cosine-steps 5000 --lr 2e-3 \
+	  --val-every 500 --val-limit 64 --threads 1 $(if $(wildcard $(NET_RUN)/last.pt),--resume)
 
 clean:
 	rm -rf $(VENV) .cache runs
