@@ -31,13 +31,23 @@ def test_the_network_defaults_defer_to_the_checkpoint() -> None:
 
 
 def test_the_shipped_weights_are_the_documented_network() -> None:
-    """docs/RESULTS.md: gated, width 0.375, 1000 steps, fp16, trained on the data of manifest 9b836cbc2129."""
+    """docs/RESULTS.md "A network sized for this CPU": plan2d, width 1.0, step 4500 of 5000, fp16,
+    trained on the data of manifest 01d95ca2843b."""
     assert SHIPPED_CHECKPOINT.is_file() and SHIPPED_CHECKPOINT.stat().st_size < 10 * 2**20
     completer = load_completer(NetworkConfig())
-    assert (completer.variant, completer.width) == ("gated", 0.375)
-    assert completer.info.dtype == "float16" and completer.info.step == 1000
-    assert completer.info.data_sha256.startswith("9b836cbc2129")
+    assert (completer.arch, completer.variant, completer.width) == ("plan2d", "gated", 1.0)
+    assert completer.info.arch_options == {"height": 64}
+    assert completer.info.dtype == "float16" and completer.info.step == 4500
+    assert completer.info.data_sha256.startswith("01d95ca2843b")
     assert completer.info.classes == tuple(NAMES)
+
+
+def test_the_paper_arch_weights_it_replaced_still_load() -> None:
+    """The weights shipped until 2026-12-24 (no arch key: the paper's arch), gated, width 0.375."""
+    old = SHIPPED_CHECKPOINT.with_name("completion_scfusion.pt")
+    completer = load_completer(NetworkConfig(checkpoint=str(old)))
+    assert (completer.arch, completer.variant, completer.width) == ("scfusion", "gated", 0.375)
+    assert completer.info.step == 1000 and completer.info.data_sha256.startswith("9b836cbc2129")
 
 
 def test_defaults_take_the_checkpoints_own_architecture(gated_checkpoint: Path) -> None:
