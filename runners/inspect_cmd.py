@@ -11,10 +11,23 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from runners.options import DepthScale, Every, FormatName, Frames, Intrinsics, Trajectory, UpAxis
-from scfusion_ti.cli_support import reader_options
+from runners.options import (
+    CameraInfoTopic,
+    DepthScale,
+    DepthTopic,
+    Every,
+    FormatName,
+    Frames,
+    Intrinsics,
+    Odometry,
+    PoseTopic,
+    Trajectory,
+    UpAxis,
+)
+from scfusion_ti.cli_support import odometry_overrides, reader_options, resolve_config
 from scfusion_ti.sensor.base import SequenceReader
 from scfusion_ti.sensor.frame import Frame
+from scfusion_ti.sensor.odometry import odometry_stage
 from scfusion_ti.sensor.registry import open_source
 from scfusion_ti.text import printable
 
@@ -91,6 +104,14 @@ def summary_table(source: str, reader: SequenceReader, stats: DepthStats) -> Tab
         f"{reader.total_entries} listed, {len(reader)} selected, {stats.frames} usable, {reader.skipped.total} skipped",
     )
     table.add_row("poses", str(reader.pose_source))
+    topic_types = getattr(reader, "topic_types", None)  # a rosbag: its topics, the ones read marked
+    if topic_types is not None:
+        chosen = reader.topics()
+        read = {chosen.depth: "depth", chosen.camera_info: "intrinsics", chosen.pose: "poses"}
+        if chosen.pose == "tf":
+            read.update({"/tf": "poses", "/tf_static": "poses"})
+        table.add_row("topics", "\n".join(f"{name}  {kind}" + (f"  <- {read[name]}" if name in read else "")
+                                          for name, kind in topic_types().items()))
     table.add_row("intrinsics", f"fx {fx:g}  fy {fy:g}  cx {cx:g}  cy {cy:g}  ({reader.intrinsics_source})")
     table.add_row("image size", f"{size[0]} x {size[1]}" if size else "unknown")
     table.add_row("colour", colour_text(reader))
@@ -121,6 +142,10 @@ def inspect(
     trajectory: Optional[Path] = Trajectory,
     depth_scale: Optional[float] = DepthScale,
     format_name: Optional[str] = FormatName,
+    odometry: Optional[str] = Odometry,
+    depth_topic: Optional[str] = DepthTopic,
+    camera_info_topic: Optional[str] = CameraInfoTopic,
+    pose_topic: Optional[str] = PoseTopic,
 ) -> None:
     """Summarise a recorded sequence: format, frames, intrinsics, depth, invalid frames, up axis.
 
@@ -135,9 +160,14 @@ def inspect(
       scfusion inspect scans/scene0000_00 --every 10 --frames 50
 
       scfusion inspect rgbd_dataset_freiburg1_xyz --up -y
+
+      scfusion inspect recording.bag  (lists the bag's topics and the ones read)
     """
-    options = reader_options(up, every, frames, intrinsics, trajectory, depth_scale, format_name=format_name)
-    reader = open_source(source, options)
+    settings = resolve_config(None, odometry_overrides(odometry)).odometry
+    topics = {"depth_topic": depth_topic, "camera_info_topic": camera_info_topic, "pose_topic": pose_topic}
+    options = reader_options(up, every, frames, intrinsics, trajectory, depth_scale, format_name=format_name,
+                             poses=settings.method == "none", topics=topics)
+    reader = odometry_stage(open_source(source, options), settings)
     stats = depth_stats(reader)  # a UserError if no frame is usable
     Console(highlight=False, soft_wrap=True).print(summary_table(source, reader, stats))
 

@@ -171,7 +171,7 @@ def test_registry_detects_each_format(tmp_path: Path) -> None:
     build_redwood(tmp_path / "redwood")
     write_sens(tmp_path / "sens" / "scene.sens", list(open_source(tmp_path / "scannet")), SCANNET_INTRINSICS)
     # 7-Scenes and Replica: their own builders, tests/test_reader_seven_scenes_replica.py
-    assert set(READERS) == {"scannet", "tum", "redwood", "7scenes", "replica", "sens"}
+    assert set(READERS) == {"scannet", "tum", "redwood", "7scenes", "replica", "sens", "rosbag"}  # rosbag: its own tests
     for name in ("scannet", "tum", "redwood", "sens"):
         folder = next(tmp_path.glob(f"{name}*"))
         assert type(open_source(folder)) is READERS[name]

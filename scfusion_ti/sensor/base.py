@@ -32,11 +32,17 @@ from scfusion_ti.geometry import (
 from scfusion_ti.sensor.depth_png import png_size, read_depth_png
 from scfusion_ti.sensor.depth_units import DepthUnitsCheck
 from scfusion_ti.sensor.colour import ColourProblem, decode_rgb, read_bytes
-from scfusion_ti.sensor.frame import ColourImage, Frame
+from scfusion_ti.sensor.frame import NO_POSE, ColourImage, Frame
 from scfusion_ti.sensor.pose_text import read_pose_file
 from scfusion_ti.sensor.skips import FrameSkip, SkipReason
 
 log = logging.getLogger("scfusion")
+# `extra=` of a warning that summary.md reports another way (counted): scfusion_ti/run/input_warnings.py,
+# which puts every other warning of the input into summary.md, leaves it out.
+IN_SUMMARY = {"in_summary": True}
+
+# What a reader that needs poses says of a recording that has none.
+ODOMETRY_HINT = "pass --odometry kiss-icp to estimate the poses from the depth"
 
 SIZE_VOTES = 5  # depth images whose size decides the sequence's image size
 # A principal point more than this share of the image from its centre: intrinsics for another size.
@@ -54,6 +60,13 @@ class ReaderOptions:
     start_after: int | None = None  # only frames whose index is above this (resuming a run), before --frames
     format: str | None = None  # a registry name (sensor/registry.py): use that reader, do not detect
     colour: bool = False  # also read each frame's RGB image, where the format has registered colour
+    # False: read the frames without their poses (frame.NO_POSE; none is skipped for its pose), and a
+    # recording without any: for the odometry stage (sensor/odometry.py), which gives them poses.
+    poses: bool = True
+    # rosbag recordings (sensor/rosbag.py): the topics to read; None: detected from the bag.
+    depth_topic: str | None = None
+    camera_info_topic: str | None = None
+    pose_topic: str | None = None  # a PoseStamped or Odometry topic, or "tf" for /tf and /tf_static
 
     def __post_init__(self) -> None:
         if self.up is not None and self.up not in UP_CHOICES:
@@ -100,7 +113,7 @@ class SkipCounter:
 
     def add(self, skip: FrameSkip) -> None:
         self.reasons[skip.reason] += 1
-        log.warning("skipping %s: %s", skip.path, skip.detail)
+        log.warning("skipping %s: %s", skip.path, skip.detail, extra=IN_SUMMARY)  # counted by reason
 
     @property
     def total(self) -> int:
@@ -121,7 +134,7 @@ class SequenceReader(abc.ABC):
     default_up: ClassVar[str]
     accepts_file: ClassVar[bool] = False  # whether `root` may be a single file (a ScanNet .sens), not a folder
     floor_at_world_zero: ClassVar[bool] = False  # ScanNet and our simulator put the floor at height 0
-    depth_scale: ClassVar[float]  # raw depth units per metre
+    depth_scale: float  # raw depth units per metre: the format's (class attribute), or the instance's --depth-scale
     nominal_rate_hz: ClassVar[float] = 30.0  # gives timestamps to formats that have none
     pose_source: Path | str = ""  # the trajectory file, or the pattern of per-frame pose files
     # Whether the format's RGB images are registered to its depth (a known colour camera and
@@ -218,6 +231,16 @@ class SequenceReader(abc.ABC):
                 continue
         return None
 
+    def recorded_poses(self) -> dict[int, np.ndarray]:
+        """The usable recorded camera-to-world poses of the selected frames, by frame index (pose
+        files only, no images): the reference an odometry's trajectory is compared with."""
+        poses = {}
+        for entry in self.entries:
+            pose = self._recorded_pose_or_none(entry)
+            if pose is not None:
+                poses[entry.index] = pose
+        return poses
+
     def image_size(self) -> tuple[int, int] | None:
         """(width, height) of the sequence: the most common size among the first few selected depth
         images (PNG headers only), so one odd image at the start does not condemn all the others."""
@@ -287,7 +310,7 @@ class SequenceReader(abc.ABC):
         return read_depth_png(entry.depth_path)
 
     def _load_frame(self, entry: Entry) -> Frame:
-        pose = self._pose_of(entry)
+        pose = self._pose_of(entry) if self.options.poses else NO_POSE  # the odometry stage gives it one
         raw = self._read_raw_depth(entry)
         size = self.image_size()
         if size is not None and (raw.shape[1], raw.shape[0]) != size:
@@ -332,7 +355,7 @@ class SequenceReader(abc.ABC):
     def _colour_unavailable_once(self) -> ColourProblem | None:
         problem = self.colour_unavailable()
         if problem is not None:
-            log.warning("%s: %s; frames are read without colour", problem.path, problem.detail)
+            log.warning("%s: %s; frames are read without colour", problem.path, problem.detail, extra=IN_SUMMARY)
         return problem
 
     def colour_image_size(self) -> tuple[int, int] | None:
@@ -373,7 +396,8 @@ class SequenceReader(abc.ABC):
             intrinsics, depth_to_colour = self.colour_camera()
         except ColourProblem as problem:
             self.colour_problems += 1
-            log.warning("%s: %s; frame %d is integrated without colour", problem.path, problem.detail, entry.index)
+            log.warning("%s: %s; frame %d is integrated without colour", problem.path, problem.detail, entry.index,
+                        extra=IN_SUMMARY)  # counted in colour_problems
             return None
         return ColourImage(rgb, np.array(intrinsics, np.float64), np.array(depth_to_colour, np.float64))
 
@@ -382,6 +406,13 @@ class SequenceReader(abc.ABC):
         if entry.colour_path is None:
             raise ColourProblem(entry.depth_path, "no colour image for this depth image")
         return decode_rgb(entry.colour_path, read_bytes(entry.colour_path))
+
+    def _recorded_pose_or_none(self, entry: Entry) -> np.ndarray | None:
+        """The entry's usable recorded pose, or None."""
+        try:
+            return self._pose_of(entry)
+        except FrameSkip:
+            return None
 
     def _pose_of(self, entry: Entry) -> np.ndarray:
         """The entry's camera-to-world pose, or FrameSkip saying why it has no usable one."""

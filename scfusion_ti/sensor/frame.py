@@ -7,6 +7,17 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def _no_pose() -> np.ndarray:
+    pose = np.full((4, 4), np.nan)
+    pose.setflags(write=False)
+    return pose
+
+
+# The pose of a frame read without poses (ReaderOptions.poses False): all NaN, so that a map refuses it
+# (geometry.pose_problem) should one reach it before the odometry stage gives it a pose.
+NO_POSE = _no_pose()
+
+
 @dataclass(frozen=True)
 class ColourImage:
     """A frame's RGB image and the colour camera it was taken with.
@@ -33,7 +44,8 @@ class Frame:
 
     depth: (H, W) float32 metres along the optical axis, holes as 0.
     intrinsics: (3, 3) float64 OpenCV pinhole matrix.
-    pose: (4, 4) float64 camera-to-world (OpenCV camera axes).
+    pose: (4, 4) float64 camera-to-world (OpenCV camera axes); `NO_POSE` from a reader opened with
+    `ReaderOptions(poses=False)`, until the odometry stage (sensor/odometry.py) fills it in.
     colour: the RGB image, where the reader was asked for colour and the recording has it.
     """
 

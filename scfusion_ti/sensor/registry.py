@@ -13,6 +13,7 @@ from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.base import ReaderOptions, SequenceReader
 from scfusion_ti.sensor.redwood import RedwoodReader
 from scfusion_ti.sensor.replica import ReplicaReader
+from scfusion_ti.sensor.rosbag import ROSBAG_SUFFIXES, RosbagReader
 from scfusion_ti.sensor.scannet import ScanNetReader
 from scfusion_ti.sensor.sens import SENS_SUFFIX, SensReader
 from scfusion_ti.sensor.seven_scenes import SevenScenesReader
@@ -29,6 +30,7 @@ READERS: dict[str, type[SequenceReader]] = {
     "7scenes": SevenScenesReader,
     "replica": ReplicaReader,
     "sens": SensReader,
+    "rosbag": RosbagReader,  # a .bag, .db3 or .mcap file, or a ROS 2 bag folder (metadata.yaml): no other claims those
 }
 
 # scheme name -> opener(source, options, **scheme_options); filled by register_scheme.
@@ -58,18 +60,20 @@ def source_scheme(source: str | Path) -> str | None:
 def detect_format(root: Path, options: ReaderOptions) -> str:
     """The registry key of the folder's format, or a UserError naming the folder."""
     if not root.exists():
-        raise UserError(f"{root}: {'file' if root.suffix.lower() == SENS_SUFFIX else 'folder'} not found")
+        is_file = root.suffix.lower() in (SENS_SUFFIX, *ROSBAG_SUFFIXES)
+        raise UserError(f"{root}: {'file' if is_file else 'folder'} not found")
     for name, reader in READERS.items():
         if not root.is_dir() and not reader.accepts_file:
             continue
         if reader.detect(root, options):
             return name
     if not root.is_dir():
-        raise UserError(f"{root}: not a folder (a sequence is a folder, a ScanNet .sens file, or sim:SEED)")
+        raise UserError(f"{root}: not a folder (a sequence is a folder, a ScanNet .sens file, a rosbag "
+                        "(.bag, .db3, .mcap), or sim:SEED)")
     raise UserError(
         f"{root}: unknown sequence layout (expected a ScanNet export with depth/ and pose/, "
         "a TUM folder with depth.txt, a Redwood folder with depth/ and a .log, a 7-Scenes sequence with "
-        "frame-NNNNNN.depth.png, a Replica scene with traj.txt and results/, or a folder holding a .sens)"
+        "frame-NNNNNN.depth.png, a Replica scene with traj.txt and results/, a ROS 2 bag folder, or a folder holding a .sens)"
     )
 
 

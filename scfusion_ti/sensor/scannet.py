@@ -18,7 +18,14 @@ import numpy as np
 
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import intrinsics_problem
-from scfusion_ti.sensor.base import Entry, ReaderOptions, SequenceReader, matching_files, numbered_files
+from scfusion_ti.sensor.base import (
+    ODOMETRY_HINT,
+    Entry,
+    ReaderOptions,
+    SequenceReader,
+    matching_files,
+    numbered_files,
+)
 from scfusion_ti.sensor.colour import ColourProblem, depth_to_colour_transform
 
 INTRINSICS_FILE = Path("intrinsic") / "intrinsic_depth.txt"
@@ -57,7 +64,9 @@ class ScanNetReader(SequenceReader):
 
     @classmethod
     def detect(cls, root: Path, options: ReaderOptions) -> bool:
-        return (root / "depth").is_dir() and (root / "pose").is_dir()
+        """depth/ and pose/; or depth/ and intrinsic/intrinsic_depth.txt without poses (a depth-only
+        recording, read with --odometry)."""
+        return (root / "depth").is_dir() and ((root / "pose").is_dir() or (root / INTRINSICS_FILE).is_file())
 
     def _load_intrinsics(self) -> tuple[np.ndarray, str]:
         path = self.root / INTRINSICS_FILE
@@ -75,6 +84,8 @@ class ScanNetReader(SequenceReader):
         return matrix[:3, :3].copy(), str(INTRINSICS_FILE)
 
     def _list_entries(self) -> list[Entry]:
+        if not (self.root / "pose").is_dir() and self.options.poses:
+            raise UserError(f"{self.root}: no poses recorded (no pose/ folder); {ODOMETRY_HINT}")
         pose_files = dict(numbered_files(self.root / "pose", ".txt"))
         colours = colour_files(self.root / COLOUR_FOLDER)
         # A frame without colour is named as the others are, so its warning names the file it lacks.

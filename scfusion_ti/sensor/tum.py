@@ -18,7 +18,7 @@ import numpy as np
 
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import intrinsics_matrix
-from scfusion_ti.sensor.base import Entry, ReaderOptions, SequenceReader
+from scfusion_ti.sensor.base import ODOMETRY_HINT, Entry, ReaderOptions, SequenceReader
 from scfusion_ti.sensor.colour import ColourProblem
 
 log = logging.getLogger("scfusion")
@@ -169,10 +169,10 @@ class TumReader(SequenceReader):
 
     def _list_entries(self) -> list[Entry]:
         groundtruth = self.root / "groundtruth.txt"
-        if not groundtruth.is_file():
-            raise UserError(f"{groundtruth}: not found (TUM poses come from groundtruth.txt)")
+        if not groundtruth.is_file() and self.options.poses:
+            raise UserError(f"{groundtruth}: not found (TUM poses come from groundtruth.txt); {ODOMETRY_HINT}")
         self.pose_source = groundtruth
-        poses = read_groundtruth(groundtruth)
+        poses = read_groundtruth(groundtruth) if groundtruth.is_file() else []
         times = np.array([timed.timestamp for timed in poses], dtype=np.float64)
         colours = self._colour_files()
         colour_times = np.array([timed.timestamp for timed in colours], dtype=np.float64)

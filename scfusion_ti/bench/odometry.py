@@ -1,0 +1,165 @@
+"""Odometry against true poses, behind `scfusion bench odometry`: what mapping a depth-only
+recording with `--odometry kiss-icp` costs, on simulated rooms whose true poses and ground truth
+are known. Each room (`sim:SEED`, a walk of `sim_frames` frames) is mapped twice at rate 0, mapping
+only: with its recorded (true) poses, and with poses estimated by the odometry stage
+(scfusion_ti/sensor/odometry.py, the config's `odometry` section, method kiss-icp), whose trajectory
+starts at the recording's first pose. Per room:
+
+- absolute trajectory error (scfusion_ti/evaluation/trajectory.py): RMSE, largest and final
+  position error of the estimated trajectory after the first-frame alignment, and its mean rotation
+  error, against the recorded poses; the true path's length for scale;
+- surface precision and eval-scene's geometric IoU of both maps (the scores of `bench drift`,
+  scfusion_ti/bench/drift.py, against the room's gt_voxels.npz), and their difference;
+- the odometry's milliseconds per frame (back-projection and registration, in the reading thread).
+
+The maps are made in memory from the lower layers a run is made of, as in `bench drift`.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+from scfusion_ti.bench.drift import SurfacePrecision, geometric_all, ground_truth_of, surface_precision
+from scfusion_ti.config import Config, replace
+from scfusion_ti.errors import UserError
+from scfusion_ti.evaluation.trajectory import TrajectoryError, absolute_trajectory_error
+from scfusion_ti.sensor.base import ReaderOptions
+
+DEFAULT_SEEDS = (0, 1, 2)
+DEFAULT_SIM_FRAMES = 150  # 5 s of a 30 Hz walk
+TARGET_PRECISION_GAP = 0.03  # issue 30: surface precision within this of the true-pose run
+
+
+@dataclass(frozen=True)
+class MapScores:
+    frames_integrated: int
+    surface: SurfacePrecision
+    geometric: dict[str, float | None]
+    wall_s: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"frames_integrated": self.frames_integrated, "surface_voxels": self.surface.surface_voxels,
+                "surface_precision": self.surface.precision, "geometric": dict(self.geometric),
+                "wall_s": self.wall_s}
+
+
+@dataclass(frozen=True)
+class RoomResult:
+    seed: int
+    true_poses: MapScores
+    odometry: MapScores
+    trajectory: TrajectoryError
+    odometry_ms: float  # per frame registered
+
+    @property
+    def precision_gap(self) -> float | None:
+        """The true-pose map's surface precision minus the odometry map's."""
+        true, estimated = self.true_poses.surface.precision, self.odometry.surface.precision
+        return None if true is None or estimated is None else true - estimated
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"seed": self.seed, "trajectory": self.trajectory.as_dict(), "odometry_ms_per_frame": self.odometry_ms,
+                "true_poses": self.true_poses.as_dict(), "odometry": self.odometry.as_dict(),
+                "surface_precision_gap": self.precision_gap}
+
+
+def mean_of(values: Sequence[float | None]) -> float | None:
+    present = [value for value in values if value is not None]
+    return statistics.fmean(present) if present else None
+
+
+class OdometryBench:
+    """Maps each `sim:SEED` room twice (true poses, odometry) with `config` made mapping-only and
+    its odometry method kiss-icp (its other odometry settings kept), and scores both.
+    scheme_options: the sim: recording (path, sensor, ...); `report(result)` is told of each room."""
+
+    def __init__(self, seeds: Sequence[int], sim_frames: int, config: Config, every: int = 1,
+                 report: Callable[[RoomResult], None] = lambda result: None, **scheme_options: object) -> None:
+        from scfusion_ti.sensor.odometry import import_kiss_icp
+
+        if not seeds:
+            raise UserError("bench odometry: no rooms (give at least one --seed)")
+        import_kiss_icp()  # a missing package fails before any room is rendered
+        self.seeds = list(dict.fromkeys(seeds))
+        self.sim_frames = sim_frames
+        self.every = every
+        self.config = replace(config, pipeline={"completion": False}, odometry={"method": "kiss-icp"})
+        self.report = report
+        self.scheme_options = scheme_options
+
+    def run(self) -> list[RoomResult]:
+        results = []
+        for seed in self.seeds:
+            result = self._room(seed)
+            results.append(result)
+            self.report(result)
+        return results
+
+    def _open(self, seed: int, poses: bool):
+        from scfusion_ti.sensor.registry import open_source
+        from sim_sensor.source import register
+
+        register()
+        return open_source(f"sim:{seed}", ReaderOptions(every=self.every, poses=poses), frames=self.sim_frames,
+                           **self.scheme_options)
+
+    def _room(self, seed: int) -> RoomResult:
+        from scfusion_ti.evaluation.scene import load_ground_truth
+        from scfusion_ti.sensor.odometry import OdometryReader
+
+        recorded = self._open(seed, poses=True)
+        truth = load_ground_truth(ground_truth_of(recorded, f"sim:{seed}"))
+        reference = recorded.recorded_poses()
+        true_scores = self._map(recorded, truth)
+        estimated = OdometryReader(self._open(seed, poses=False), self.config.odometry)
+        odometry_scores = self._map(estimated, truth)
+        trajectory = absolute_trajectory_error({index: pose for index, _, pose in estimated.trajectory}, reference)
+        odometry = estimated.odometry
+        assert odometry is not None
+        return RoomResult(seed=seed, true_poses=true_scores, odometry=odometry_scores, trajectory=trajectory,
+                          odometry_ms=1000.0 * odometry.seconds / max(odometry.registered, 1))
+
+    def _map(self, reader, truth) -> MapScores:
+        from scfusion_ti.api import reconstruction
+        from scfusion_ti.evaluation.scene import map_prediction_from_arrays
+        from scfusion_ti.run.loop import run_frames
+        from scfusion_ti.sensor.perturb import stream_playback
+
+        config = self.config
+        start = time.perf_counter()
+        with reconstruction(config, reader) as system:
+            playback, _ = stream_playback(reader, 0.0, config.pipeline.input_queue_size, config.stream)
+            loop = run_frames(system, playback, len(reader), progress=False)
+            if loop.interrupted:
+                raise KeyboardInterrupt
+            system.finish()
+            arrays = system.export()
+            integrated = system.frames_integrated
+        prediction = map_prediction_from_arrays(arrays, config.fusion.mode)
+        return MapScores(integrated, surface_precision(truth, prediction), geometric_all(truth, prediction),
+                         time.perf_counter() - start)
+
+
+def summary(results: Sequence[RoomResult]) -> dict[str, float | None]:
+    """Means over the rooms, and the largest precision gap (the target's measure)."""
+    gaps = [result.precision_gap for result in results]
+    return {
+        "ate_rmse_m": mean_of([result.trajectory.rmse_m for result in results]),
+        "ate_max_m": mean_of([result.trajectory.max_m for result in results]),
+        "rotation_mean_deg": mean_of([result.trajectory.mean_deg for result in results]),
+        "surface_precision_true": mean_of([result.true_poses.surface.precision for result in results]),
+        "surface_precision_odometry": mean_of([result.odometry.surface.precision for result in results]),
+        "surface_precision_gap_max": max((gap for gap in gaps if gap is not None), default=None),
+        "geometric_iou_true": mean_of([result.true_poses.geometric["IoU"] for result in results]),
+        "geometric_iou_odometry": mean_of([result.odometry.geometric["IoU"] for result in results]),
+        "odometry_ms_per_frame": mean_of([result.odometry_ms for result in results]),
+    }
+
+
+def results_document(results: Sequence[RoomResult], facts: dict[str, Any]) -> dict[str, Any]:
+    """--json: the facts (command, machine, date, sim_frames, settings), the target, the rooms and the means."""
+    return {**facts, "target_precision_gap": TARGET_PRECISION_GAP, "mean": summary(results),
+            "rooms": [result.as_dict() for result in results]}
