@@ -3,8 +3,16 @@
 The top layer wires the layers below together: here the simulator registers its `sim:SEED` source
 scheme with the sensor layer's registry (which never imports the simulator). Every process that
 imports a runner, worker processes included, gets it.
+
+In the `scfusion` command itself, stop signals (Ctrl-C, SIGTERM, SIGHUP) are held first, before
+anything heavy is imported: one that arrives while starting is acted on by `runners/cli.py`, not
+raised inside an import (scfusion_ti/run/signals.py).
 """
 
-from sim_sensor.source import register as _register_sim_source
+from scfusion_ti.run.signals import hold_if_scfusion_command
+
+hold_if_scfusion_command()
+
+from sim_sensor.source import register as _register_sim_source  # noqa: E402 - after the signals are held
 
 _register_sim_source()

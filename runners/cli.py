@@ -12,7 +12,19 @@ import typer
 
 from scfusion_ti import __version__
 from scfusion_ti.errors import UserError
+from scfusion_ti.run.signals import (
+    RunStopped,
+    hold_process_signals,
+    process_signals,
+    release_process_signals,
+    stop_exit_code,
+)
 from scfusion_ti.text import printable
+
+# Commands that act on stop signals at safe points of their own (scfusion_ti/run/signals.py); the
+# others get the handlers they had before the `scfusion` command held them (Python's: Ctrl-C is a
+# KeyboardInterrupt where it lands, SIGTERM and SIGHUP end the process).
+HOLDS_STOP_SIGNALS = ("run",)
 
 app = typer.Typer(
     name="scfusion",
@@ -37,8 +49,15 @@ def _version_callback(value: bool) -> None:
         raise typer.Exit()
 
 
+def stopped_while_starting(stop: RunStopped) -> int:
+    """One line for a stop signal that arrived before a command did anything; its exit status."""
+    typer.echo(f"stopped ({stop}) while starting; nothing written", err=True)
+    return stop_exit_code(stop.signum)
+
+
 @app.callback()
 def _root(
+    ctx: typer.Context,
     version: bool = typer.Option(
         False, "--version", callback=_version_callback, is_eager=True, help="Print the version and exit."
     ),
@@ -51,6 +70,13 @@ def _root(
     )
     # PyOpenGL announces at INFO that its optional accelerator is missing; nothing a user can act on.
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
+    try:
+        if ctx.invoked_subcommand not in HOLDS_STOP_SIGNALS:
+            release_process_signals()
+        elif (held := process_signals()) is not None:
+            held.raise_if_stopped()
+    except RunStopped as stop:
+        raise typer.Exit(stopped_while_starting(stop)) from None
 
 
 def _register() -> None:
@@ -81,13 +107,27 @@ _register()
 
 
 def main() -> None:
-    """Run the CLI; a user's mistake is one line on stderr and exit status 2, never a traceback."""
+    """Run the CLI; a user's mistake is one line on stderr and exit status 2, never a traceback.
+    A stop signal is honoured from the process's first instruction (runners/__init__.py holds
+    them): one that arrived while starting exits 128 + its number with one line, nothing written;
+    one that arrives after `scfusion run`'s outputs are written still gives that status."""
+    signals = hold_process_signals()  # held since runners/__init__.py in the `scfusion` command
     # A path that is not UTF-8 (scfusion_ti/text.py) is printed with escapes, not a UnicodeEncodeError.
     for stream in (sys.stdout, sys.stderr):
         if hasattr(stream, "reconfigure"):
             stream.reconfigure(errors="backslashreplace")
     try:
-        app()
+        signals.raise_if_stopped()  # a signal during the imports
+        try:
+            app()
+        except SystemExit as done:
+            # A signal the run recorded after its last check (its outputs were complete by then).
+            held = process_signals()
+            if done.code in (0, None) and held is not None and held.first is not None:
+                sys.exit(stop_exit_code(held.first))
+            raise
+    except RunStopped as stop:
+        sys.exit(stopped_while_starting(stop))
     except UserError as error:
         # A name that is not UTF-8 shows as \xNN, as documented (docs/FORMATS.md), not as \udcNN.
         typer.echo(f"error: {printable(str(error))}", err=True)

@@ -13,8 +13,12 @@ import typer
 from rich.console import Console
 
 from runners.options import (
+    CameraInfoTopic,
     ConfigFile,
     DepthScale,
+    DepthTopic,
+    Odometry,
+    PoseTopic,
     Every,
     FormatName,
     Frames,
@@ -24,11 +28,13 @@ from runners.options import (
     UpAxis,
 )
 from runners.sim_cmd import PATH_CHOICES, SENSOR_CHOICES, check_camera_speed, check_path_option, check_sensor_option
-from scfusion_ti.cli_support import reader_options, resolve_config
+from scfusion_ti.cli_support import odometry_overrides, reader_options, resolve_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.folder import RunFolderLock, discard_failed_run, prepare_run_folder
 from scfusion_ti.run.resume import ResumePoint, check_resume_target, read_resume_point
-from scfusion_ti.run.signals import stop_exit_code
+from scfusion_ti.run.input_warnings import collect_input_warnings
+from scfusion_ti.run.signals import RunStopped, StopSignals, process_signals, stop_exit_code
+from scfusion_ti.sensor.odometry import OdometryReader, odometry_stage
 from scfusion_ti.sensor.registry import open_source
 from scfusion_ti.text import printable
 from sim_sensor.source import SIM_DEFAULT_FRAMES, sim_seed
@@ -217,6 +223,10 @@ def run(
     trajectory: Optional[Path] = Trajectory,
     depth_scale: Optional[float] = DepthScale,
     format_name: Optional[str] = FormatName,
+    odometry: Optional[str] = Odometry,
+    depth_topic: Optional[str] = DepthTopic,
+    camera_info_topic: Optional[str] = CameraInfoTopic,
+    pose_topic: Optional[str] = PoseTopic,
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
@@ -253,29 +263,55 @@ def run(
       scfusion run scans/scene0000_00 --resume runs/stopped --out runs/continued
 
       scfusion run ../shared/data/redwood_livingroom_5frames --no-completion --colour rgb
-    """
-    from scfusion_ti.run.report import mode_text, rate_text
-    from scfusion_ti.run.run_pipeline import RunPipeline, ViewerSettings
 
-    backend = BackendFlags(no_completion, crf, sync_completion, fusion, covering, checkpoint)
-    point = _resume_point(resume, config_file, out)
-    config = resolve_config(point.config if point else config_file, overrides,
-                            *_flag_overrides(backend, arch, threads, colour))
-    length = parse_sim_frames(sim_frames, source)
-    seen_by = {**parse_sim_sensor(sensor, source), **parse_camera_speed(camera_speed, source),
-               **parse_scan_path(path, source)}
-    options = reader_options(up, every, frames, intrinsics, trajectory, depth_scale,
-                             start_after=point.last_frame if point else None, format_name=format_name,
-                             colour=config.output.colour == "rgb")
-    reader = open_source(source, options, frames=length, **seen_by)
-    folder, created = prepare_run_folder(out, overwrite)
+      scfusion run depth_only_scan --odometry kiss-icp
+
+      scfusion run recording.bag --depth-topic /camera/depth/image_raw --pose-topic tf
+    """
+    # In the `scfusion` command stop signals are held from its start (scfusion_ti/run/signals.py):
+    # recorded, and acted on here between the steps, never inside an import or a half-made folder.
+    signals = process_signals() or StopSignals()
+    try:
+        with signals.deferred():
+            from scfusion_ti.run.report import mode_text, rate_text
+            from scfusion_ti.run.run_pipeline import RunPipeline, ViewerSettings  # Taichi (and torch) load here
+        signals.raise_if_stopped()
+        backend = BackendFlags(no_completion, crf, sync_completion, fusion, covering, checkpoint)
+        point = _resume_point(resume, config_file, out)
+        config = resolve_config(point.config if point else config_file, overrides,
+                                *_flag_overrides(backend, arch, threads, colour), *odometry_overrides(odometry))
+        if point is not None and config.odometry.method != "none":
+            raise UserError("--resume cannot continue a run with odometry (the tracker's state is not saved): "
+                            "run the recording again from its start")
+        length = parse_sim_frames(sim_frames, source)
+        seen_by = {**parse_sim_sensor(sensor, source), **parse_camera_speed(camera_speed, source),
+                   **parse_scan_path(path, source)}
+        options = reader_options(up, every, frames, intrinsics, trajectory, depth_scale,
+                                 start_after=point.last_frame if point else None, format_name=format_name,
+                                 colour=config.output.colour == "rgb", poses=config.odometry.method == "none",
+                                 topics={"depth_topic": depth_topic, "camera_info_topic": camera_info_topic,
+                                         "pose_topic": pose_topic})
+        with collect_input_warnings() as opening, signals.interruptible():
+            # Rendering a sim: recording into its cache may take minutes: a signal stops it at once
+            # (the cache renames a recording into place only when it is complete).
+            reader = odometry_stage(open_source(source, options, frames=length, **seen_by), config.odometry)
+        signals.raise_if_stopped()  # one that a library swallowed in there
+        with signals.deferred():  # the folder and its lock: made whole, or not at all
+            folder, created = prepare_run_folder(out, overwrite)
+    except RunStopped as stop:  # nothing written yet
+        typer.echo(f"stopped ({stop}) before the run started; nothing written", err=True)
+        raise typer.Exit(stop_exit_code(stop.signum)) from None
     console = Console(stderr=False, highlight=False, soft_wrap=True)
     try:
         with RunFolderLock(folder):
+            signals.raise_if_stopped()
             console.print(f"scfusion run {printable(source)}: {mode_text(config)}; {rate_text(rate)}; "
                           f"writing {printable(folder)}")
+            if isinstance(reader, OdometryReader):
+                console.print(reader.describe())
             view = ViewerSettings(spawn=viewer is Viewer.rerun, save=rerun_save)
-            result = RunPipeline(reader, config, folder, source, rate, progress, resume=point, viewer=view).run()
+            result = RunPipeline(reader, config, folder, source, rate, progress, resume=point, viewer=view,
+                                 input_warnings=opening.messages).run()
     except KeyboardInterrupt as stop:  # a stop signal before the first frame: nothing was written
         discard_failed_run(folder, created)
         signum = getattr(stop, "signum", 2)
@@ -284,7 +320,7 @@ def run(
     except BaseException:
         discard_failed_run(folder, created)
         raise
-    _print_result(console, result)
+    _print_result(console, result, signals)
 
 
 def _resume_point(resume: Optional[Path], config_file: Optional[Path], out: Optional[Path]) -> Optional[ResumePoint]:
@@ -297,7 +333,7 @@ def _resume_point(resume: Optional[Path], config_file: Optional[Path], out: Opti
     return point
 
 
-def _print_result(console: Console, result: RunResult) -> None:
+def _print_result(console: Console, result: RunResult, signals: StopSignals) -> None:
     from scfusion_ti.run.report import completion_line, frames_line, runtime_table, stop_text
 
     console.print(runtime_table(result.timings, result.stages_off))
@@ -315,6 +351,9 @@ def _print_result(console: Console, result: RunResult) -> None:
         console.print("pictures: " + ", ".join(printable(result.folder / name) for name in pictures))
     if result.facts.interrupted:
         raise typer.Exit(stop_exit_code(signal.Signals[result.facts.stopped_by]))
+    if signals.first is not None:  # after run.json was written: the run is complete, the status says the signal
+        typer.echo(f"stopped ({signals.name}) after the outputs were written; the run is complete", err=True)
+        raise typer.Exit(stop_exit_code(signals.first))
     if result.facts.failure:
         typer.echo(f"error: the run failed: {result.facts.failure} (outputs in {printable(result.folder)})", err=True)
         raise typer.Exit(RUN_FAILED_EXIT)

@@ -38,12 +38,13 @@ from scfusion_ti.stages import (  # noqa: F401 - re-exported: the stage names' h
     SUBMAP_EXTRACTION,
     SUBMAP_FUSION,
 )
-from scfusion_ti.timing import StageTimer
+from scfusion_ti.timing import Samples, StageTimer
 
 # The back-end (and torch with it) loads only when completion is on: mapping-only runs start faster.
 if TYPE_CHECKING:
     from scfusion_ti.backend.scheduler import CompletionScheduler
     from scfusion_ti.backend.worker import Completes
+    from scfusion_ti.backend.worker_process import ProcessCompletionWorker
 
 log = logging.getLogger("scfusion")
 
@@ -68,6 +69,40 @@ class FrameReport:
     def empty(self) -> str | None:
         """Why the frame fused nothing (counted in `frames_empty`, not as integrated), if it did."""
         return self.stats.fused_nothing
+
+
+class PoseSample:
+    """The camera poses of the integrated frames, in bounded memory: every `stride`-th one, at
+    most `MAX_POSES` (past that, every other one is let go and the stride doubles). `middle()` is
+    the middle frame's pose (views.png's camera): exactly it while at most `MAX_POSES` frames came,
+    else the kept pose nearest to it (within stride / 2 frames). `len()` counts every pose."""
+
+    MAX_POSES = 2048  # 256 KiB of 4x4 float64
+
+    def __init__(self) -> None:
+        self.stride = 1
+        self.count = 0
+        self._kept: list[np.ndarray] = []  # poses 0, stride, 2 stride, ...
+
+    def append(self, pose: np.ndarray) -> None:
+        if self.count % self.stride == 0:
+            self._kept.append(np.array(pose, np.float64))  # a copy: not the frame's array, whatever holds it
+            if len(self._kept) > self.MAX_POSES:
+                self._kept = self._kept[::2]
+                self.stride *= 2
+        self.count += 1
+
+    def middle(self) -> np.ndarray | None:
+        """The pose of frame count // 2 (the nearest kept one), None before any."""
+        if not self._kept:
+            return None
+        return self._kept[min(round((self.count // 2) / self.stride), len(self._kept) - 1)]
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __bool__(self) -> bool:
+        return self.count > 0
 
 
 def _worker_class(kind: str, completer: Completes) -> type:
@@ -112,14 +147,14 @@ class SCFusion:
         self.colour_integrator = ColourIntegrator(config.colour) if config.output.colour == "rgb" else None
         self.frames_coloured = 0
         self.timer = StageTimer(sync=ti.sync)
-        self.front_end_ms: list[float] = []
+        self.front_end_ms = Samples()  # per integrated frame, in bounded memory (timing.py)
         self.frames_integrated = 0
         self.frames_empty = 0
         self.empty_reasons: Counter[str] = Counter()
         self.frames_rejected = 0
         self.last_frame_index: int | None = None  # the sequence index of the last frame given to `integrate`
         self.backend_stats = BackendStats()
-        self.poses: list[np.ndarray] = []  # camera-to-world of each integrated frame, for pictures
+        self.poses = PoseSample()  # camera-to-world of the integrated frames (bounded), for pictures
         self._scheduler: CompletionScheduler | None = None
         # "thread", "process" or "N processes" once the back-end runs (pipeline.worker resolved)
         self.worker_kind = ""
@@ -141,6 +176,7 @@ class SCFusion:
         worker_class = _worker_class(pipeline.worker, completer)
         arguments = (completer, settings.crf, settings.fusion.label_weight_max, settings.submap.size,
                      pipeline.torch_threads, pipeline.worker_niceness, pipeline.device)
+        worker: CompletionWorker | ProcessCompletionWorker | ProcessWorkerPool
         if worker_class is CompletionWorker:  # one thread; worker_processes and sched_idle do not apply
             worker = worker_class(*arguments)
             self.worker_kind = "thread"
@@ -200,13 +236,19 @@ class SCFusion:
 
     def resume_state(self) -> dict[str, object]:
         """What a run resumed from this one needs besides the map (its frame count is in map_state.npz):
-        the last frame given to `integrate` and the back-end's floor estimate. JSON-ready."""
+        the last frame given to `integrate`, the back-end's floor estimate and the due boxes not
+        completed yet (queued, or abandoned in the worker by a stop), in the order they would have
+        been completed. JSON-ready."""
         self._check_open("resume_state")
-        floor = None if self._scheduler is None else self._scheduler.floor.state()
-        return {"last_frame": self.last_frame_index, "floor": floor}
+        if self._scheduler is None:
+            return {"last_frame": self.last_frame_index, "floor": None, "queued": []}
+        queued = [{"anchor": list(box.anchor), "priority": box.stale_fraction, "queued_frame": box.queued_frame,
+                   "measured_frame": box.measured_frame} for box in self._scheduler.pending_boxes()]
+        return {"last_frame": self.last_frame_index, "floor": self._scheduler.floor.state(), "queued": queued}
 
     def restore(self, state: dict[str, object]) -> None:
-        """Continue from a `resume_state()` of a run whose saved map this object was made with; with
+        """Continue from a `resume_state()` of a run whose saved map this object was made with: its
+        last frame, floor estimate and the due boxes it had not completed (queued again). With
         completion synchronous or off, the frames after it then give the map an uninterrupted run
         would have made, bit for bit (the due queue is empty between frames then)."""
         self._check_open("restore")
@@ -215,6 +257,13 @@ class SCFusion:
         floor = state.get("floor")
         if self._scheduler is not None and isinstance(floor, dict):
             self._scheduler.floor.restore(floor)
+        queued = state.get("queued")
+        if self._scheduler is not None and isinstance(queued, list) and queued:
+            from scfusion_ti.submap import DueBox
+
+            self._scheduler.put_back([DueBox((int(box["anchor"][0]), int(box["anchor"][1]), int(box["anchor"][2])),
+                                             float(box["priority"]), int(box["queued_frame"]),
+                                             int(box["measured_frame"])) for box in queued])
 
     @property
     def mapping_only(self) -> bool:
@@ -245,7 +294,7 @@ class SCFusion:
             self._count_empty(frame, stats.fused_nothing)
         else:
             self.frames_integrated += 1
-            self.poses.append(np.asarray(frame.pose, np.float64))
+            self.poses.append(frame.pose)
         self.backend_stats.record_frame(elapsed_ms, self.queue_length)
         if self.observer is not None:
             self.observer.on_frame(frame.index, frame.pose, frame.depth, elapsed_ms, stats.fused_nothing is None)

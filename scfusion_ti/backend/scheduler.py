@@ -96,6 +96,7 @@ class CompletionScheduler:
         # child is faster.
         self._slots = 1 if self.sync else worker.capacity
         self._network_out: dict[int, tuple[Ticket, np.ndarray]] = {}
+        self._boxes_out: dict[int, DueBox] = {}  # the queue's box of each network job out (`pending_boxes`)
         self._outstanding = 0  # jobs submitted whose outcome has not been handled
         self._tickets = 0
         self._failures_told: set[str] = set()  # failure messages already logged (once each)
@@ -166,6 +167,19 @@ class CompletionScheduler:
             staleness = measure_staleness(self.map, anchors, submap.size, submap.tau_t)
             queue_due_boxes(self.queue, staleness, submap, self.map.frame_count)
 
+    # --- what a resumed run takes over ----------------------------------------------------------
+    def pending_boxes(self) -> list[DueBox]:
+        """The boxes not completed yet: those whose network job is out (after a stop that abandoned
+        it, `SCFusion.stop_worker`), then the queue's in the order `pop` would take them."""
+        return [*(self._boxes_out[number] for number in sorted(self._boxes_out)), *self.queue.waiting()]
+
+    def put_back(self, boxes: list[DueBox]) -> int:
+        """Queue a saved run's `pending_boxes()` again (a resumed run, `SCFusion.restore`), so
+        they are completed as if that run had gone on; returns how many are waiting."""
+        for box in reversed(boxes):  # the last first: ties keep their order (DueQueue.put_back)
+            self.queue.put_back(box)
+        return len(self.queue)
+
     # --- handing boxes to the worker ----------------------------------------------------------
     def _dispatch(self) -> bool:
         """Extract the most stale box still due for the worker if it can take another network job
@@ -188,12 +202,14 @@ class CompletionScheduler:
                                        self.config.sensor_model.observed_weight, out=buffer)
         ticket = self._ticket(box, extracted.frame)
         self._network_out[ticket.number] = (ticket, buffer)
+        self._boxes_out[ticket.number] = box
         self._submit(NetworkJob(ticket, extracted.network_input))
         return True
 
     def _network_back(self, ticket: Ticket) -> None:
         """A network job's outcome is in: its buffer may be refilled."""
         _, buffer = self._network_out.pop(ticket.number)
+        self._boxes_out.pop(ticket.number, None)
         self._free_inputs.append(buffer)
 
     def _ticket(self, box: DueBox, extracted_frame: int) -> Ticket:
@@ -219,6 +235,7 @@ class CompletionScheduler:
             start = time.perf_counter()
             outcome = self.worker.wait()
             waited += (time.perf_counter() - start) * 1e3
+            assert outcome is not None, "wait() without a timeout gives None only after close()"
             self._handle(outcome)
         return waited
 

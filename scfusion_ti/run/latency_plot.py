@@ -1,6 +1,7 @@
 """latency.png: the front-end time of every frame over the run's wall time, against the sensor's
 frame budget, with the completion events (sub-maps fused, CRF results written back, failures) and
-the due queue's length below."""
+the due queue's length below. Past 10,000 frames the trace is thinned (backend/stats.py): each point
+is the slowest of consecutive frames, so spikes stay; the p95 line is the run's (timings.json)."""
 
 from __future__ import annotations
 
@@ -15,8 +16,10 @@ _EVENT_STYLE = {"fused": ("tab:green", "sub-map fused"), "crf": ("tab:purple", "
                 "failed": ("tab:red", "worker error")}
 
 
-def write_latency_plot(folder: Path, trace: LatencyTrace, rate_hz: float, mapping_only: bool) -> list[str]:
-    """latency.png (nothing if no frame was integrated)."""
+def write_latency_plot(folder: Path, trace: LatencyTrace, rate_hz: float, mapping_only: bool,
+                       p95_ms: float | None = None) -> list[str]:
+    """latency.png (nothing if no frame was integrated). p95_ms: the front-end p95 to draw (the
+    run's, timings.json's per_frame; default: the trace's, which a long run keeps thinned)."""
     if not trace.frame_seconds:
         return []
     import matplotlib
@@ -34,7 +37,7 @@ def write_latency_plot(folder: Path, trace: LatencyTrace, rate_hz: float, mappin
              color="tab:blue", label="front-end ms per frame")
     if rate_hz > 0:
         top.axhline(1000.0 / rate_hz, color="tab:orange", ls="--", lw=1, label=f"frame budget at {rate_hz:g} Hz")
-    p95 = float(np.percentile(milliseconds, 95))
+    p95 = float(np.percentile(milliseconds, 95)) if p95_ms is None else float(p95_ms)
     top.axhline(p95, color="grey", ls=":", lw=1, label=f"p95 {p95:.1f} ms")
     top.set_ylabel("ms")
     top.set_ylim(0, max(p95 * 2.0, 1000.0 / rate_hz * 1.3 if rate_hz > 0 else 0, 1.0))
@@ -71,6 +74,7 @@ def _gaps(seconds: np.ndarray) -> np.ndarray:
 def _draw_events(axis, trace: LatencyTrace) -> None:
     for kind, (colour, label) in _EVENT_STYLE.items():
         times = [event.seconds for event in trace.events if event.kind == kind]
-        if times:
+        if times:  # a long run's trace keeps every event_stride-th event; the legend counts them all
+            count = max(len(times), trace.event_counts.get(kind, 0))
             axis.vlines(times, 0, 1, transform=axis.get_xaxis_transform(), colors=colour, lw=0.6, alpha=0.6,
-                        label=f"{label} ({len(times)})")
+                        label=f"{label} ({count})")

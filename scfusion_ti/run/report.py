@@ -84,13 +84,14 @@ class RunFacts:
     threads: str = ""  # Taichi and torch thread counts
     backend_counts: dict[str, int] = field(default_factory=dict)  # voxels completed, CRF written / skipped
     owner_extras: dict[str, dict[str, float | int]] = field(default_factory=dict)  # other owner work, ms
-    warnings: tuple[str, ...] = ()  # about the input as a whole (depth implausible for its units)
+    warnings: tuple[str, ...] = ()  # about the input as a whole (depth implausible for its units, a truncated .sens)
     resumed_from: str = ""  # the run this one continued, if it did (--resume)
     colour: str = ""  # with output.colour = rgb: how many frames brought colour
     stream: str = ""  # the stream perturbations that were on (stream section), if any
     # Why the run failed though it ran to its end (no frame integrated, completion failed), one
     # line, or "": `scfusion run` then exits non-zero (runners/run_cmd.py, RUN_FAILED_EXIT).
     failure: str = ""
+    queued_left: int = 0  # due sub-maps still queued when the run was stopped (run.json's resume point has them)
 
 
 def _cells(summary: dict[str, float | int], off: bool) -> list[str]:
@@ -164,7 +165,8 @@ def summary_markdown(facts: RunFacts, timings: dict[str, Any], off: set[str]) ->
         lines.append(f"- **failed**: {facts.failure}")
     if facts.interrupted:
         lines.append(f"- **interrupted** ({stop_text(facts.stopped_by)}): the outputs hold the frames integrated "
-                     "until then")
+                     "until then" + (f"; {facts.queued_left} due sub-maps were still queued (recorded in run.json: "
+                                     "`--resume` completes them)" if facts.queued_left else ""))
     if facts.map_counts:
         lines.append("- map: " + ", ".join(f"{count} {name}" for name, count in facts.map_counts.items()))
     lines += ["", "## Runtime (ms per call)", "", "| Stage | mean ms | std ms | p95 ms | count |", "|---|---:|---:|---:|---:|"]

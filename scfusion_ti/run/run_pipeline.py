@@ -20,6 +20,7 @@ from scfusion_ti.mapping.occupancy_map import check_map_fits, expected_output_by
 from scfusion_ti.pipeline import SCFusion
 from scfusion_ti.run import outputs
 from scfusion_ti.run.folder import StagedOutputs, check_room_for_outputs
+from scfusion_ti.run.input_warnings import InputWarnings, collect_input_warnings
 from scfusion_ti.run.latency_plot import write_latency_plot
 from scfusion_ti.run.loop import LoopResult, run_frames
 from scfusion_ti.run.pictures import write_views
@@ -90,12 +91,13 @@ class RunPipeline:
     """Run `reader`'s frames through SCFusion at `rate_hz` (0: as fast as possible) and write
     everything into `folder`. completer: inject one (tests); default: load_network(config).
     resume: continue the saved run's map (run/resume.py); the reader then starts after its last frame.
-    viewer: stream the run to rerun (run/viewer.py)."""
+    viewer: stream the run to rerun (run/viewer.py). input_warnings: what the input warned of before
+    the run (opening the source); summary.md lists them with those logged during the run."""
 
     def __init__(
         self, reader: SequenceReader, config: Config, folder: Path, source: str, rate_hz: float = 0.0,
         progress: bool = True, completer: Completes | None = None, resume: ResumePoint | None = None,
-        viewer: ViewerSettings | None = None,
+        viewer: ViewerSettings | None = None, input_warnings: tuple[str, ...] | list[str] = (),
     ) -> None:
         self.reader = reader
         self.config = config
@@ -108,13 +110,16 @@ class RunPipeline:
         self.resume = resume
         self.viewer_settings = viewer
         self.stream: StreamPerturbation | None = None  # with the config's stream section on: what it did
+        self.opening_warnings = tuple(input_warnings)
+        self.logged_warnings = InputWarnings()  # the input's warnings logged during the run
 
     def run(self) -> RunResult:
         """Map every frame, then write the run folder. The caller holds the folder's RunFolderLock.
         SIGINT, SIGTERM and SIGHUP end the frame loop early (facts.interrupted, facts.stopped_by)
         and the outputs are written all the same; anything else that fails leaves the folder's
         previous outputs untouched."""
-        with stop_signals() as signals, signals.deferred():  # signals are checked at safe points only
+        with stop_signals() as signals, signals.deferred(), collect_input_warnings(self.logged_warnings):
+            # Signals are checked at safe points only (run/signals.py).
             staged = StagedOutputs(self.folder)  # before any frame: an unwritable folder fails now
             try:
                 result = self._run(signals, staged)
@@ -124,12 +129,16 @@ class RunPipeline:
         return result
 
     def _run(self, signals: StopSignals, staged: StagedOutputs) -> RunResult:
+        signals.raise_if_stopped()  # one that came while the folder was being made
         started = datetime.now().isoformat(timespec="seconds")
         first_pose = self.reader.first_valid_pose()
-        if first_pose is None and self.resume is not None:
+        # An interrupted run stopped after its last frame (while completing its queued sub-maps, or
+        # writing): resuming it completes what it left queued and writes it as a complete run.
+        finishing = first_pose is None and self.resume is not None and self.resume.stopped
+        if first_pose is None and self.resume is not None and not finishing:
             raise UserError(f"{self.reader.root}: no frame with a usable pose after frame {self.resume.last_frame}, "
                             f"where the run in {self.resume.folder} stopped: nothing to resume")
-        if first_pose is None:
+        if first_pose is None and not finishing:
             raise UserError(f"{self.reader.root}: no frame with a usable pose among {len(self.reader)} selected")
         colour_problem = self._colour_problem()
         if colour_problem is not None:
@@ -150,15 +159,21 @@ class RunPipeline:
         try:
             viewer = self._start_viewer(system)
             signals.raise_if_stopped()
-            size = self.reader.image_size()
-            warm_up_ms = system.warm_up(*size, self.reader.intrinsics, first_pose) if size is not None else 0.0
-            signals.raise_if_stopped()
-            playback, self.stream = stream_playback(self.reader, self.rate_hz, self.config.pipeline.input_queue_size,
-                                                    self.config.stream)
-            loop = run_frames(system, playback, len(self.reader), self.progress, lambda: signals.stop_requested)
+            if finishing:  # no frame left: the saved map and its queued sub-maps
+                log.info("no frame after frame %d: completing the %d sub-maps %s left queued", self.resume.last_frame,
+                         system.queue_length, self.resume.folder)
+                warm_up_ms, loop = 0.0, LoopResult(0, 0, False, 0.0)
+            else:
+                size = self.reader.image_size()
+                warm_up_ms = system.warm_up(*size, self.reader.intrinsics, first_pose) if size is not None else 0.0
+                signals.raise_if_stopped()
+                playback, self.stream = stream_playback(self.reader, self.rate_hz,
+                                                        self.config.pipeline.input_queue_size, self.config.stream)
+                loop = run_frames(system, playback, len(self.reader), self.progress, lambda: signals.stop_requested)
             interrupted = self._finish(system, loop.interrupted, signals)
             stopped_by = (signals.name or "SIGINT") if interrupted else None  # SIGINT: a KeyboardInterrupt
-            return self._write_outputs(system, loop, started, warm_up_ms, stopped_by, threads, staged)
+            return self._write_outputs(system, loop, started, warm_up_ms, stopped_by, threads, staged, signals,
+                                       finishing)
         finally:
             if viewer is not None:
                 viewer.close()  # logs what it still has queued
@@ -175,9 +190,10 @@ class RunPipeline:
         system.set_observer(viewer)
         return viewer
 
-    def _make_system(self, first_pose: np.ndarray) -> SCFusion:
+    def _make_system(self, first_pose: np.ndarray | None) -> SCFusion:
         completer = self.completer if self.config.pipeline.completion else None
         if self.resume is None:
+            assert first_pose is not None
             return SCFusion.around_first_camera(
                 self.config, self.reader.world_to_map, first_pose, self.reader.floor_height, completer
             )
@@ -225,17 +241,24 @@ class RunPipeline:
         return counts
 
     def _write_outputs(self, system: SCFusion, loop: LoopResult, started: str, warm_up_ms: float,
-                       stopped_by: str | None, threads: int, staged: StagedOutputs) -> RunResult:
+                       stopped_by: str | None, threads: int, staged: StagedOutputs, signals: StopSignals,
+                       finishing: bool = False) -> RunResult:
+        """Write every output (staged, then moved into place). A stop signal meanwhile does not cut
+        a file short: the writing goes on, and the run is marked stopped by it (run.json, summary.md;
+        `scfusion run` then exits with its status)."""
         try:
-            return self._write_staged(system, loop, started, warm_up_ms, stopped_by, threads, staged)
+            return self._write_staged(system, loop, started, warm_up_ms, stopped_by, threads, staged, signals,
+                                      finishing)
         except OSError as error:  # a full disk, a folder made read-only during the run, ...
             where = error.filename or self.folder
             raise UserError(f"{where}: cannot write the run outputs ({error.strerror or error}); "
                             f"the outputs already in {self.folder} are unchanged") from None
 
     def _write_staged(self, system: SCFusion, loop: LoopResult, started: str, warm_up_ms: float,
-                      stopped_by: str | None, threads: int, staged: StagedOutputs) -> RunResult:
+                      stopped_by: str | None, threads: int, staged: StagedOutputs, signals: StopSignals,
+                      finishing: bool) -> RunResult:
         folder = staged.staging
+        stopped_before = stopped_by
         exported = system.export()
         written = outputs.write_map_files(folder, system.map, exported, self.config.output.frame,
                                            self.config.output.colour)
@@ -248,13 +271,21 @@ class RunPipeline:
             self.config.output.colour, system.frames_coloured,
         )
         written.append(outputs.write_timings(folder, timings))
-        middle_pose = system.poses[len(system.poses) // 2] if system.poses else None
+        middle_pose = system.poses.middle()
         written += write_views(folder, system.map, exported, middle_pose, system.mapping_only,
                                self.config.sensor_model.observed_weight)
-        written += write_latency_plot(folder, system.backend_stats.trace, self.rate_hz, system.mapping_only)
-        facts = self._facts(system, loop, started, warm_up_ms, stopped_by, threads, exported, written)
+        written += write_latency_plot(folder, system.backend_stats.trace, self.rate_hz, system.mapping_only,
+                                      timings["per_frame"]["p95_ms"])
         off = stages_off(self.config)
-        outputs.write_summary(folder, summary_markdown(facts, timings, off))
+        while True:  # the summary says what run.json says, a signal during the writing included
+            stopped_by = stopped_by or signals.name
+            facts = self._facts(system, loop, started, warm_up_ms, stopped_by, threads, exported, written, finishing)
+            outputs.write_summary(folder, summary_markdown(facts, timings, off))
+            if stopped_by or not signals.stop_requested:
+                break
+        if stopped_by and not stopped_before:
+            log.warning("stopped (%s) while writing the outputs: they are written whole, and the run is marked "
+                        "interrupted", stopped_by)
         staged.commit({
             "status": "interrupted" if stopped_by else "complete",
             "stopped_by": stopped_by,
@@ -279,9 +310,13 @@ class RunPipeline:
         return system.timer.summary(names) if names else {}
 
     def _input_warnings(self) -> tuple[str, ...]:
+        """The input's warnings: the depth units, colour, and whatever the reader warned of while
+        the source was opened and read (run/input_warnings.py: a truncated .sens, say), each once."""
         warnings = [printable(self.reader.depth_warning)] if self.reader.depth_warning else []
         problem = self._colour_problem()
-        return (*warnings, *([problem] if problem else []))
+        warnings += [problem] if problem else []
+        warnings += [*self.opening_warnings, *self.logged_warnings.messages]
+        return tuple(dict.fromkeys(warnings))
 
     def _colour_problem(self) -> str | None:
         """Why output.colour = rgb cannot colour the map from this source, if it cannot."""
@@ -298,7 +333,7 @@ class RunPipeline:
         return text + (f" ({problems} colour images missing or unreadable, warned of)" if problems else "")
 
     def _facts(self, system: SCFusion, loop: LoopResult, started: str, warm_up_ms: float, stopped_by: str | None,
-               threads: int, exported: dict, written: list[str]) -> RunFacts:
+               threads: int, exported: dict, written: list[str], finishing: bool = False) -> RunFacts:
         reasons = dict(self.reader.skipped.reasons)
         if system.frames_rejected:
             reasons["unusable camera (refused by the map)"] = system.frames_rejected
@@ -332,16 +367,19 @@ class RunPipeline:
                 f"`{printable(self.resume.folder)}` after frame {self.resume.last_frame} "
                 f"({self.resume.frames.get('integrated', '?')} frames integrated there)"
             ),
-            failure=self._failure(system, loop, stopped_by, reasons),
+            failure=self._failure(system, loop, stopped_by, reasons, finishing),
+            queued_left=system.queue_length if stopped_by else 0,
         )
 
-    def _failure(self, system: SCFusion, loop: LoopResult, stopped_by: str | None, reasons: dict[str, int]) -> str:
+    def _failure(self, system: SCFusion, loop: LoopResult, stopped_by: str | None, reasons: dict[str, int],
+                 finishing: bool = False) -> str:
         """Why a run that went to its end failed, in one line ("" if it did not): no frame was
         integrated (with what happened to the frames, and the depth-units warning, e.g. a wrong
         --depth-scale), or semantic completion failed (SCFusion.completion_status). A run stopped
-        by a signal before its first frame has not failed: it was stopped."""
+        by a signal before its first frame has not failed: it was stopped; nor has a resumed run that
+        had no frame left to read (`finishing`: it completed what the run it resumed left queued)."""
         problems = []
-        if system.frames_integrated == 0 and stopped_by is None:
+        if system.frames_integrated == 0 and stopped_by is None and not finishing:
             counts = [f"{count} {reason}" for reason, count in sorted(reasons.items())]
             if loop.dropped:
                 counts.append(f"{loop.dropped} dropped by the playback")

@@ -111,7 +111,20 @@ class DueQueue:
         if waiting is not None:
             self._waiting[key] = replace(waiting, stale_fraction=float(stale_fraction), measured_frame=int(frame))
             return True
-        self._waiting[key] = DueBox(key, float(stale_fraction), int(frame), int(frame))
+        return self._arrive(DueBox(key, float(stale_fraction), int(frame), int(frame)))
+
+    def put_back(self, box: DueBox) -> bool:
+        """Queue a box as it was, its priority and frames kept (a resumed run's boxes: `waiting()`
+        of the run it resumes, put back in reverse, arrive in an order that keeps `pop`'s); a box
+        already waiting is left as it is. False if dropped because the queue is full."""
+        key = _as_anchor(box.anchor)
+        if key in self._waiting:
+            return True
+        return self._arrive(replace(box, anchor=key))
+
+    def _arrive(self, box: DueBox) -> bool:
+        key = box.anchor
+        self._waiting[key] = box
         self._arrival[key] = self._arrivals
         self._arrivals += 1
         if len(self._waiting) > self.capacity:
