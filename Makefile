@@ -1,4 +1,4 @@
-# Two entry points for a fresh clone: `make demo` and `make test`.
+# Two entry points for a fresh clone: `make demo` and `make test`; day to day, `make test-fast` and `make lint`.
 # Everything is installed into .venv from the pinned constraints.txt.
 PYTHON ?= python3
 VENV   := .venv
@@ -8,14 +8,14 @@ STAMP  := $(VENV)/.installed
 export TI_OFFLINE_CACHE_FILE_PATH ?= $(CURDIR)/.cache/taichi
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo test clean train-network
+.PHONY: setup demo test test-fast lint clean train-network
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade "pip>=23.2"
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[dev,sim,rerun,engines,ray]"
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[dev,sim,rerun,engines,ray,odometry,rosbag]"
 	touch $(STAMP)
 
 # sim:0 at the sensor rate with completion on (the first time also renders the room, ~1 min).
@@ -25,6 +25,17 @@ demo: $(STAMP)
 # Two worker processes (at most four on bigger machines): 11 min instead of 15 on the 2-core VM.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --maxprocesses 4
+
+# Day to day: the same suite less the cases marked `slow` (long end-to-end runs, training, benchmarks),
+# under 3 min on the 2-core VM (docs/DEVELOPMENT.md). `make test` still runs them all.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -n auto --maxprocesses 4 -m "not slow"
+
+# ruff's lint rules over the tree and mypy over the core, both configured in pyproject.toml (.ci/run runs it
+# before the tests). `ruff format` is configured but not enforced: the tree is not formatted with it yet.
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/mypy
 
 # The CPU-sized network's recipe in one sitting (docs/RESULTS.md, "A network sized for
 # this CPU"): sub-maps of 1,500 rooms into data/ (about 20 min on 2 cores; an interrupted run resumes

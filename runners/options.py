@@ -41,5 +41,18 @@ DepthScale = typer.Option(
 )
 FormatName = typer.Option(
     None, "--format", help="Read SOURCE as this format instead of detecting it: scannet, tum, redwood, 7scenes, "
-    "replica or sens (a ScanNet .sens file, or a folder holding one)."
+    "replica, sens (a ScanNet .sens file, or a folder holding one) or rosbag (.bag, .db3, .mcap, a ROS 2 bag folder)."
 )
+
+# --- poses from the depth, rosbag topics (run, inspect) ------------------------------------------
+Odometry = typer.Option(
+    None, "--odometry", help="Estimate the camera poses from the depth frames: kiss-icp (the odometry extra), "
+    "for recordings without poses; the recorded poses, if any, then only place the first frame "
+    "(odometry.method; none: the recording's poses)."
+)
+DepthTopic = typer.Option(None, "--depth-topic", help="rosbag: the depth image topic (16UC1 or 32FC1; default: "
+                          "detected).")
+CameraInfoTopic = typer.Option(None, "--camera-info-topic", help="rosbag: the CameraInfo topic of the depth "
+                               "camera (default: the depth topic's camera_info).")
+PoseTopic = typer.Option(None, "--pose-topic", help="rosbag: a PoseStamped or Odometry topic with the camera's "
+                         "poses, or tf (/tf and /tf_static); default: detected, none without such topics.")

@@ -63,7 +63,7 @@ def train(
 
     Example: scfusion train data/submaps --out runs/train_full --variant full --width 0.5 --minutes 45
 
-    On several processes: torchrun --nproc-per-node 2 -m runners.cli train ... (README: Data, training).
+    On several processes: torchrun --nproc-per-node 2 -m runners.cli train ... (docs/TRAINING.md).
     """
     from scfusion_ti.limits import check_threads
 
@@ -103,7 +103,7 @@ def train(
     except KeyboardInterrupt:
         if main:
             typer.echo(f"interrupted; {out / 'last.pt'} saved, continue with --resume", err=True)
-        raise typer.Exit(130)
+        raise typer.Exit(130) from None
     if not main:
         return
     best = "n/a" if result.best_val_miou == float("-inf") else f"{result.best_val_miou:.3f}"

@@ -31,7 +31,7 @@ _PUBLIC = {
     "UserError": "scfusion_ti.errors",
     "SystemClosedError": "scfusion_ti.errors",
 }
-__all__ = [*_PUBLIC, "__version__"]
+__all__ = [*_PUBLIC, "__version__"]  # noqa: PLE0604 - the keys of _PUBLIC are strings
 
 
 def __getattr__(name: str) -> Any:

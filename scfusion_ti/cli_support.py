@@ -42,11 +42,29 @@ def reader_options(
     start_after: Optional[int] = None,
     format_name: Optional[str] = None,
     colour: bool = False,
+    poses: bool = True,
+    topics: Optional[dict[str, Optional[str]]] = None,
 ) -> ReaderOptions:
     """The ReaderOptions of the --up, --every, --frames, --intrinsics, --trajectory, --depth-scale and
     --format flags; start_after: the last frame of the run --resume continues (only later frames are read);
-    colour: read the RGB images too (output.colour = rgb)."""
+    colour: read the RGB images too (output.colour = rgb); poses: False for the odometry stage (frames
+    without recorded poses are read too); topics: a rosbag's --depth-topic, --camera-info-topic and
+    --pose-topic as ReaderOptions' depth_topic, camera_info_topic, pose_topic (None: detected)."""
     return ReaderOptions(
         up=up, every=every, frames=frames, intrinsics=parse_intrinsics(intrinsics), trajectory=trajectory,
-        depth_scale=depth_scale, start_after=start_after, format=format_name, colour=colour,
+        depth_scale=depth_scale, start_after=start_after, format=format_name, colour=colour, poses=poses,
+        **{name: value for name, value in (topics or {}).items() if value is not None},
     )
+
+
+ODOMETRY_CHOICES = ("none", "kiss-icp")
+
+
+def odometry_overrides(name: Optional[str]) -> list[str]:
+    """--odometry NAME as the config assignment it stands for (none given: none), or a one-line
+    UserError for an unknown name."""
+    if name is None:
+        return []
+    if name not in ODOMETRY_CHOICES:
+        raise UserError(f"--odometry: unknown method {name!r} (known: {', '.join(ODOMETRY_CHOICES)})")
+    return [f"odometry.method={name}"]

@@ -30,6 +30,8 @@ class _Section(BaseModel):
     @classmethod
     def _no_boolean_for_a_number(cls, value: Any, info: ValidationInfo) -> Any:
         # YAML reads `true` as a bool, which pydantic would take as 1 (or 1.0).
+        if info.field_name is None:  # a field validator always has its field's name
+            return value
         annotation = cls.model_fields[info.field_name].annotation
         if annotation is bool or bool in get_args(annotation) or not _takes_numbers(annotation):
             return value
@@ -375,6 +377,47 @@ class StreamConfig(_Section):
         return self.perturbs_poses or self.perturbs_timing or self.drop_probability > 0
 
 
+class OdometryConfig(_Section):
+    """Poses estimated from the depth frames themselves (scfusion_ti/sensor/odometry.py), for recordings
+    without poses: `scfusion run --odometry kiss-icp` sets `method`. KISS-ICP (the odometry extra)
+    registers each frame's point cloud, back-projected from its depth, to a local voxel map. The
+    first frame's pose is the recording's where it has one (the map then lies in the recording's
+    world), else the identity (the world is the first camera's frame)."""
+
+    method: Literal["none", "kiss-icp"] = Field(
+        "none", description="none: the recording's poses; kiss-icp: estimate them (the recorded poses, if any, "
+        "are not used beyond the first frame's)",
+    )
+    voxel_size: float = Field(
+        0.08, gt=0.005, le=1.0, description="KISS-ICP's local map voxel, m (its source points are 1.5 times "
+        "coarser, its map points half)",
+    )
+    pixel_stride: int = Field(3, ge=1, le=16, description="back-project every k-th pixel of each row and column")
+    min_depth: float = Field(0.1, ge=0, description="nearer depth is not registered (m)")
+    max_depth: float = Field(6.0, gt=0, le=100, description="farther depth is not registered (m)")
+    initial_threshold: float = Field(
+        0.2, gt=0, description="KISS-ICP's first correspondence distance scale, m (adapted as it runs)"
+    )
+    min_motion: float = Field(
+        0.01, gt=0, description="KISS-ICP adapts its threshold from frames that moved at least this far (m)"
+    )
+    threads: int = Field(1, ge=0, description="KISS-ICP's threads; 0: all cores")
+
+    @field_validator("threads")
+    @classmethod
+    def _at_most_the_cpus(cls, value: int) -> int:
+        cap = limits.parallel_cap()
+        if value > cap:
+            raise ValueError(f"must be at most {cap}, the CPUs of this machine (0: all cores)")
+        return value
+
+    @model_validator(mode="after")
+    def _check_depths(self) -> "OdometryConfig":
+        if self.min_depth >= self.max_depth:
+            raise ValueError(f"min_depth ({self.min_depth:g}) must be below max_depth ({self.max_depth:g})")
+        return self
+
+
 class Config(_Section):
     map: MapConfig = MapConfig()
     input: InputConfig = InputConfig()
@@ -387,6 +430,7 @@ class Config(_Section):
     pipeline: PipelineConfig = PipelineConfig()
     output: OutputConfig = OutputConfig()
     stream: StreamConfig = StreamConfig()
+    odometry: OdometryConfig = OdometryConfig()
 
     @model_validator(mode="after")
     def _check_cross_section(self) -> "Config":

@@ -273,7 +273,7 @@ class _PlacerV2(_Placer):
         if not _inside(self.room, outline):
             return False
         box = footprint.bounds()
-        for other, other_box, other_outline in zip(self.footprints, self.boxes, self.outlines):
+        for _other, other_box, other_outline in zip(self.footprints, self.boxes, self.outlines):
             # Only footprints whose bounding boxes come within GAP can come within GAP.
             near = np.all(box[0] < other_box[1] + GAP) and np.all(other_box[0] < box[1] + GAP)
             if near and _overlap(outline, other_outline, GAP):

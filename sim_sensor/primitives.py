@@ -223,9 +223,9 @@ Primitive = Union[Box, Cylinder, Oval]
 
 def box_from_bounds(lo: tuple[float, float, float], hi: tuple[float, float, float], label: int) -> Box:
     """An axis-aligned box between two corners (local furniture coordinates or world)."""
-    assert all(h > l for l, h in zip(lo, hi)), f"empty box {lo} .. {hi}"
-    center = tuple(0.5 * (l + h) for l, h in zip(lo, hi))
-    half = tuple(0.5 * (h - l) for l, h in zip(lo, hi))
+    assert all(high > low for low, high in zip(lo, hi)), f"empty box {lo} .. {hi}"
+    center = tuple(0.5 * (low + high) for low, high in zip(lo, hi))
+    half = tuple(0.5 * (high - low) for low, high in zip(lo, hi))
     return Box(center=center, half_size=half, label=label)  # type: ignore[arg-type]
 
 

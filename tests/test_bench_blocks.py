@@ -34,6 +34,7 @@ def _parameters(name: str, size: int = S, channels: int = C) -> int:
 # ---- counts against hand computations (FlopCounterMode: 2 FLOPs per multiply-add, bias not counted) ---------
 
 
+@pytest.mark.slow
 def test_dense3_flops_are_two_per_multiply_add_of_the_hand_count() -> None:
     macs = C * C * 27 * S ** 3  # every output voxel and channel: C inputs x 27 taps
     assert _flops("dense3") == 2 * macs == 442_368

@@ -136,6 +136,7 @@ def _plain_run(source: Path, out: Path, *more: str) -> dict:
     return json.loads((out / "scene_eval.json").read_text())
 
 
+@pytest.mark.slow
 def test_zero_drift_scores_a_plain_run_and_large_drift_lowers_surface_precision(
     taichi_cpu, room_with_truth: Path, tmp_path: Path
 ) -> None:

@@ -150,6 +150,7 @@ def test_octomap_frames_cover_a_short_cycle() -> None:
     assert frames == ["a", "b", "c", "a", "b", "c", "a"]
 
 
+@pytest.mark.slow
 def test_a_missing_sample_is_reported_not_failed(tmp_path: Path) -> None:
     done = scfusion_process("bench", "frontend-suite", "--kinds", "redwood", "--redwood", str(tmp_path / "absent"))
     assert done.returncode == 0, done.stderr
@@ -188,6 +189,7 @@ def test_steal_is_the_stolen_share_of_the_cpu_time_between_two_readings(tmp_path
     assert cpu_times(tmp_path / "missing") is None
 
 
+@pytest.mark.slow
 def test_the_thread_reference_times_its_kernel_and_needs_two_thread_counts() -> None:
     import subprocess
     import sys

@@ -135,6 +135,7 @@ def test_a_degraded_config_fails_the_gate_with_one_line(suites) -> None:
     assert gate.compare(gate.load_baseline(COMMITTED), degraded, tolerance=1.0, latency_tolerance=0).passed
 
 
+@pytest.mark.slow
 def test_a_mismatched_baseline_fails_in_one_line_before_any_run(tmp_path: Path) -> None:
     out = tmp_path / "runs"
     done = subprocess.run([sys.executable, "-m", "runners.cli", "benchmark", "--out", str(out), "--protocol", "stream",

@@ -81,6 +81,7 @@ def coloured_voxels(occupancy_map):
     return occupancy_map.voxel_centers(cells), layer.colour[seen], layer.weight[seen]
 
 
+@pytest.mark.slow
 def test_voxels_near_the_wall_take_the_colour_of_the_pixel_they_project_to(fresh_map, config):
     integrate(fresh_map, config, split_image(WIDTH, HEIGHT))
     centres, colours, weights = coloured_voxels(fresh_map)
@@ -143,6 +144,7 @@ def test_the_weight_stops_at_max_weight(fresh_map, config):
     np.testing.assert_allclose(colours, np.tile(expected, (len(colours), 1)), atol=1e-3)
 
 
+@pytest.mark.slow
 def test_save_and_load_keep_the_colour_bit_for_bit_and_reset_clears_it(fresh_map, config, tmp_path):
     integrate(fresh_map, config, split_image(WIDTH, HEIGHT))
     before = fresh_map.read_colour()
@@ -192,6 +194,7 @@ def coloured_frame(index: int) -> Frame:
 
 
 @pytest.mark.parametrize("mode", ["rgb", "class"])
+@pytest.mark.slow
 def test_the_pipeline_fuses_colour_only_with_output_colour_rgb(taichi_cpu, mode):
     config = load_config(overrides=["map.extent=[3.2, 3.2, 3.2]", "pipeline.completion=false", f"output.colour={mode}"])
     with SCFusion(config, OccupancyMap(config.map, ORIGIN, WORLD_TO_MAP)) as system:

@@ -39,6 +39,7 @@ def test_round_trip_keeps_weights_and_record(tmp_path: Path) -> None:
     assert loaded.training is None
 
 
+@pytest.mark.slow
 def test_half_precision_storage_is_smaller_and_predicts_alike(tmp_path: Path) -> None:
     net = _net("gated", 0.5)
     _save(tmp_path / "full.pt", net)
@@ -87,6 +88,7 @@ def test_what_does_not_fit_is_a_clear_error(tmp_path: Path) -> None:
     assert "not a readable checkpoint" in _error(path)
 
 
+@pytest.mark.slow
 def test_completer_returns_labels_confidence_and_softmax() -> None:
     net = _net("gated", 0.25)
     submap = blocky_submaps(1, 32, seed=2).network_input(0)

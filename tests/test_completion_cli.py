@@ -45,6 +45,7 @@ def _rows(run: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(handle))
 
 
+@pytest.mark.slow
 def test_train_then_eval_submaps(data16: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
     _ok("train", data16, "--out", run, "--variant", "gated", "--steps", "3", "--val-every", "2", *TINY)
@@ -77,6 +78,7 @@ def test_train_then_eval_submaps(data16: Path, tmp_path: Path) -> None:
     assert "| Metric | Ceiling | Floor |" in markdown and "Unknown voxels" in markdown
 
 
+@pytest.mark.slow
 def test_resume_continues_as_one_uninterrupted_run(data16: Path, tmp_path: Path) -> None:
     split, whole = tmp_path / "split", tmp_path / "whole"
     common = ["--variant", "gated", "--val-every", "2", "--seed", "4", *TINY]
@@ -109,6 +111,7 @@ def test_full_variant_trains_its_discriminator(tmp_path: Path) -> None:
     assert "discriminator" in last.training["trainer"]
 
 
+@pytest.mark.slow
 def test_user_mistakes_are_one_line_errors(data16: Path, tmp_path: Path) -> None:
     def error(*args: str) -> str:
         result = _invoke(*args)

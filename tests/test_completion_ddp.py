@@ -36,6 +36,8 @@ from scfusion_ti.completion.synthetic import blocky_submaps, write_synthetic_dat
 from scfusion_ti.completion.trainer import OPTIMISER_PRESETS, Trainer
 from scfusion_ti.errors import UserError
 
+pytestmark = pytest.mark.slow  # every case here is a long end-to-end run (make test-fast skips them)
+
 REPO = Path(__file__).resolve().parents[1]
 STEPS, POISONED = 5, 2  # POISONED: a step whose gradients one rank makes infinite
 LR, BETAS = OPTIMISER_PRESETS["authors"]

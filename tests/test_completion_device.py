@@ -22,6 +22,7 @@ CUDA = torch.cuda.is_available()
 
 
 @pytest.mark.skipif(CUDA, reason="a CUDA device is present: the no-CUDA error cannot happen here")
+@pytest.mark.slow
 def test_cuda_without_a_device_is_a_one_line_error(tmp_path: Path) -> None:
     with pytest.raises(UserError, match="pipeline.device=cuda, but torch .* sees no CUDA device"):
         load_completer(NetworkConfig(), device="cuda")

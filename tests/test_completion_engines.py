@@ -20,6 +20,7 @@ from scfusion_ti.config import EngineName, NetworkConfig, load_config
 from scfusion_ti.errors import ConfigError, UserError
 
 SIZE = 16
+PAPER_WEIGHTS = Path(__file__).resolve().parents[1] / "scfusion_ti" / "weights" / "completion_scfusion.pt"
 
 
 pytestmark = pytest.mark.usefixtures("restore_torch_threads")
@@ -28,7 +29,9 @@ pytestmark = pytest.mark.usefixtures("restore_torch_threads")
 @pytest.fixture(scope="module")
 def network():
     torch.set_num_threads(2)
-    return load_completer(NetworkConfig(engine="torch")).network
+    # The paper-arch weights: the engines are checked on the network with the most layer kinds, at
+    # SIZE (the shipped plan2d network is built for 64-voxel-high boxes).
+    return load_completer(NetworkConfig(engine="torch", checkpoint=str(PAPER_WEIGHTS))).network
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +46,8 @@ def cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _engine_params() -> list:
-    slow = {"torch-compile"}  # compiles for tens of seconds
+    # torch-compile compiles for tens of seconds; ONNX Runtime and OpenVINO export and load the network (10 s each)
+    slow = {"torch-compile", "onnxruntime", "openvino"}
     return [pytest.param(name, marks=pytest.mark.slow) if name in slow else name for name in engines.ENGINES]
 
 
@@ -178,7 +182,7 @@ def test_engines_with_their_own_threads_take_the_callers_torch_threads(network, 
 
 
 def test_bench_completion_prints_the_engine_table() -> None:
-    result = CliRunner().invoke(app, ["bench", "completion", "--size", str(SIZE), "--repeats", "1", "--warmup", "0",
+    result = CliRunner().invoke(app, ["bench", "completion", "--size", "64", "--repeats", "1", "--warmup", "0",
                                       "--threads", "1", "--engine", "torch-plain", "--engine", "torch-int8-dynamic"])
     assert result.exit_code == 0, f"{result.output}\n{result.exception!r}"
     rows = [line for line in result.output.splitlines() if line.startswith("| ")]

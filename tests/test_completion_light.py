@@ -184,6 +184,7 @@ def test_train_options_resolve_the_arch_width_and_schedule() -> None:
 
 
 @pytest.mark.parametrize("arch", sorted(LIGHT_ARCHS))
+@pytest.mark.slow
 def test_light_network_memorises_two_submaps(arch: str, one_thread: None) -> None:
     data = blocky_submaps(2, 16, seed=3)
     inputs = np.stack([data.network_input(i) for i in range(2)])

@@ -13,6 +13,8 @@ from scfusion_ti.completion.synthetic import blocky_submaps
 from scfusion_ti.completion.trainer import Trainer
 from scfusion_ti.evaluation.metrics import confusion_matrix, mean_iou, present_classes
 
+pytestmark = pytest.mark.slow  # every case here is a long end-to-end run (make test-fast skips them)
+
 STEPS = 60  # mean IoU 0.95 at 40 steps, 0.986 from 50 on (1 or 2 threads)
 
 

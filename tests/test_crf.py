@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from scfusion_ti.config import CRFConfig
-from scfusion_ti.crf import CRFResult, merge_write_back, regularize
+from scfusion_ti.crf import merge_write_back, regularize
 from scfusion_ti.labels import NUM_SEMANTIC
 
 W_MAX = 10.0

@@ -74,6 +74,7 @@ def _by_room(batch: SubmapBatch, seed: int) -> SubmapBatch:
     return batch.take(np.flatnonzero(batch.room_seed == seed))
 
 
+@pytest.mark.slow
 def test_manifest_counts_and_splits_by_seed(two_workers: Path) -> None:
     manifest = read_manifest(two_workers)
     assert manifest.submap_size == SIZE and manifest.voxel_size == 0.05
@@ -87,6 +88,7 @@ def test_manifest_counts_and_splits_by_seed(two_workers: Path) -> None:
     assert manifest.generator["config"]["submap"]["size"] == SIZE
 
 
+@pytest.mark.slow
 def test_every_submap_passes_the_filters_and_sits_on_the_floor(everything: SubmapBatch) -> None:
     assert len(everything) == ROOMS * 3
     for target in everything.target:
@@ -116,6 +118,7 @@ def test_filters_at_their_boundaries() -> None:
     assert not passes_filters(target)  # one label only
 
 
+@pytest.mark.slow
 def test_a_room_matches_a_map_and_voxelization_rebuilt_here(taichi_cpu, one_worker: SubmapBatch) -> None:
     # Room 1001 of the one-worker run, made on a reused map, against a fresh map built here.
     seed = 1001
@@ -160,6 +163,7 @@ def _reference_input(occupancy_map: OccupancyMap, anchor: np.ndarray) -> tuple[n
     return observed, np.where(observed, np.clip(2 * p - 1, -1, 1), 0.0)
 
 
+@pytest.mark.slow
 def test_same_seeds_same_data_whatever_the_worker_count(one_worker: SubmapBatch, everything: SubmapBatch) -> None:
     assert sorted(set(one_worker.room_seed.tolist())) == [1000, 1001]
     for seed in (1000, 1001):
@@ -184,12 +188,14 @@ def test_bad_arguments_are_one_line_errors(tmp_path: Path, args: list, message: 
     assert not (tmp_path / "data").exists()
 
 
+@pytest.mark.slow
 def test_refuses_to_overwrite_data(two_workers: Path) -> None:
     result = _invoke("--rooms", 1, "--out", two_workers)
     assert isinstance(result.exception, UserError) and "--overwrite" in str(result.exception)
     assert read_manifest(two_workers).counts["train"] > 0
 
 
+@pytest.mark.slow
 def test_v2_rooms_of_the_heldout_family_form_their_own_split(tmp_path: Path) -> None:
     # Rooms 1003..1005 are classic, loft and compact (sim_sensor.scene.family_of).
     seeds = [1003, 1004, 1005]

@@ -224,6 +224,7 @@ def test_eval_scene_adds_label_trust_for_a_simulated_room(tmp_path: Path) -> Non
     assert "Label trust" in markdown and "(-f)" in markdown and "Label trust" in result.output
 
 
+@pytest.mark.slow
 def test_eval_scene_without_a_simulated_room_has_no_trust_and_a_wrong_room_is_caught(tmp_path: Path) -> None:
     _simulated_run(tmp_path / "plain", "/some/recording", spill=False)
     result = _eval_scene(str(tmp_path / "plain"))

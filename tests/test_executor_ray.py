@@ -74,6 +74,7 @@ def local_data(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     return root / "data", kept
 
 
+@pytest.mark.slow
 def test_ray_writes_the_local_pools_data_byte_for_byte(ray_cluster: None, local_data: tuple[Path, Path],
                                                          tmp_path: Path) -> None:
     local, _ = local_data
@@ -86,6 +87,7 @@ def test_ray_writes_the_local_pools_data_byte_for_byte(ray_cluster: None, local_
     assert not (out / ROOM_CACHE).exists()  # removed once the manifest is written
 
 
+@pytest.mark.slow
 def test_an_interrupted_generation_resumes_without_making_its_rooms_again(
         ray_cluster: None, local_data: tuple[Path, Path], tmp_path: Path) -> None:
     local, kept = local_data
@@ -105,6 +107,7 @@ def test_an_interrupted_generation_resumes_without_making_its_rooms_again(
     assert after["1001"]["seconds"] != before["1001"]["seconds"]
 
 
+@pytest.mark.slow
 def test_resuming_with_other_settings_is_refused(local_data: tuple[Path, Path], tmp_path: Path) -> None:
     _, kept = local_data
     out = tmp_path / "data"
@@ -123,6 +126,7 @@ def local_benchmark(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_a_ray_benchmark_job_scores_like_a_local_one_and_is_not_run_again(
         ray_cluster: None, local_benchmark: Path, tmp_path: Path) -> None:
     out = tmp_path / "bench"

@@ -122,6 +122,7 @@ def run_in_process(source: Path, out: Path, *more: str, exit_code: int = 0) -> t
     return timings, (out / "summary.md").read_text()
 
 
+@pytest.mark.slow
 def test_a_run_on_wrong_units_warns_once_and_the_suggested_scale_fixes_it(
     taichi_cpu, decimetre_sequence: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -180,6 +181,7 @@ def test_frames_entirely_outside_the_extent_count_as_empty(taichi_cpu, tmp_path:
     assert timings["stages"]["mapping"]["count"] == FRAMES  # processed (and timed) all the same
 
 
+@pytest.mark.slow
 def test_a_source_and_out_with_non_utf8_names_run_and_are_shown_with_escapes(tmp_path: Path) -> None:
     """Linux file names are bytes: b'\\xff' is no UTF-8. The run reads and writes such folders and
     names them with \\x escapes in its summary, marker and terminal lines, under a strict UTF-8 locale."""

@@ -14,6 +14,8 @@ import pytest
 
 from scfusion_ti.backend.stats import CompletionStatus
 
+pytestmark = pytest.mark.slow  # every case here is a long end-to-end run (make test-fast skips them)
+
 RUN_FAILED_EXIT = 1  # runners/run_cmd.py
 
 

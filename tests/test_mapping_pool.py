@@ -185,6 +185,7 @@ def test_maps_alive_at_once_never_share_storage(new_tree, config, integrator, fr
     fourth.release()
 
 
+@pytest.mark.slow
 def test_a_reused_map_takes_another_sensor_model_from_its_integrator(new_tree, config, integrator, frames) -> None:
     # The map bakes in only its layout: the same map object, reused, follows whichever integrator
     # feeds it, and the first integrator's compiled kernels still give the first model's voxels.

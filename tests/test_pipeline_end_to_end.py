@@ -24,6 +24,8 @@ from scfusion_ti.pipeline import COMPLETION, CRF, SUBMAP_EXTRACTION, SUBMAP_FUSI
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.sensor.scannet import ScanNetReader
 
+pytestmark = pytest.mark.slow  # every case here is a long end-to-end run (make test-fast skips them)
+
 SEED, TRAJECTORY_FRAMES, EVERY = 7, 300, 5
 COMPLETION_LOG_ODDS = math.log2(0.51 / 0.49)
 

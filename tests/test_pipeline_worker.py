@@ -151,6 +151,7 @@ def test_a_prediction_of_the_wrong_shape_is_a_counted_worker_error(make_system, 
     assert system.frames_integrated == 2
 
 
+@pytest.mark.slow
 def test_one_failure_drops_one_box_only(make_system, config, room_frames) -> None:
     fake = FakeCompleter(fail_first=1)
     system = make_system(replace(config, pipeline={"sync_completion": True}, crf={"enabled": True}), fake)

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import trimesh
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -51,6 +52,7 @@ def test_the_readme_example_runs_and_writes_a_world_frame_mesh(tmp_path: Path) -
     assert labels.dtype == np.uint8
 
 
+@pytest.mark.slow
 def test_the_readme_numpy_example_runs_as_a_plain_script_with_completion_and_labels_voxels(tmp_path: Path) -> None:
     example = readme_python_examples()[1]
     assert "pipeline.completion=false" not in example and "__main__" not in example  # as a user runs it

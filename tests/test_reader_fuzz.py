@@ -344,7 +344,7 @@ def chunk(kind: bytes, payload: bytes) -> bytes:
 def fix_crcs(data: bytes) -> bytes:
     """The same bytes with the CRC of every complete chunk recomputed."""
     fixed = bytearray(data)
-    for offset, length, kind in png_chunks(data):
+    for offset, length, _kind in png_chunks(data):
         end = offset + 8 + length
         fixed[end : end + 4] = struct.pack(">I", zlib.crc32(bytes(fixed[offset + 4 : end])))
     return bytes(fixed)
@@ -858,6 +858,7 @@ def damage_cli_frame(root: Path, number: int, damage: tuple) -> None:
 @example(damage=("depth", ("edits", [("truncate", 120)])), every_frame=False)  # one frame skipped: a run
 @example(damage=("depth", ("edits", [("flip", 60, 3)])), every_frame=True)  # nothing usable: an error
 @example(damage=("pose", b"1 0 0 0\n0 1 0 0\n0 0 1 nan\n0 0 0 1\n"), every_frame=True)  # refused before mapping
+@pytest.mark.slow
 def test_scfusion_run_on_a_damaged_sequence_skips_or_fails_in_one_line(damage: tuple, every_frame: bool) -> None:
     with fresh_dir() as tmp:
         root, out = tmp / "scan", tmp / "out"

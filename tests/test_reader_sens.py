@@ -354,6 +354,7 @@ def run_mapping_in_process(source: Path, out: Path) -> None:
     assert result.exit_code == 0, result.output
 
 
+@pytest.mark.slow
 def test_the_room_as_a_scannet_export_and_as_a_sens_file_maps_bit_for_bit(taichi_cpu, tmp_path: Path) -> None:
     export = write_room_sequence(tmp_path / "export")
     # ScanNetWriter's text keeps 9 decimals of a pose and 6 of the intrinsics, which float32 cannot

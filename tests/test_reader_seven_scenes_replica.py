@@ -355,6 +355,7 @@ def test_the_same_frames_read_the_same_as_from_a_scannet_export(room_in_three_fo
         assert np.array_equal(mine.pose, theirs.pose) and np.array_equal(mine.intrinsics, theirs.intrinsics)
 
 
+@pytest.mark.slow
 def test_a_seven_scenes_folder_maps_bit_identically_to_the_scannet_export(
     taichi_cpu, room_in_three_formats, tmp_path: Path
 ) -> None:

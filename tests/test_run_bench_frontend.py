@@ -34,6 +34,7 @@ def test_missing_pyoctomap_is_a_one_line_hint_and_leaves_the_column_out(monkeypa
     assert _octomap(False, "discretised") == (None, NO_OCTOMAP)
 
 
+@pytest.mark.slow
 def test_user_mistakes_are_one_line_errors(tmp_path: Path) -> None:
     for arguments, expected in (
         (["bench", "frontend", str(tmp_path), "--octomap-mode", "all"], "--octomap-mode: expected discretised or rays"),

@@ -39,6 +39,7 @@ def ply_colours(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(mesh.vertices), np.asarray(mesh.visual.vertex_colors)[:, :3]
 
 
+@pytest.mark.slow
 def test_colour_rgb_paints_the_mesh_from_the_colour_images(coloured_room: Path, tmp_path: Path) -> None:
     done = run_mapping_only(coloured_room, tmp_path / "rgb", "--colour", "rgb")
     assert "colour: 10 of 10 integrated frames coloured the map from RGB" in done.stdout
@@ -68,6 +69,7 @@ def test_colour_rgb_paints_the_mesh_from_the_colour_images(coloured_room: Path, 
         assert "colour" not in arrays.files
 
 
+@pytest.mark.slow
 def test_colour_rgb_on_a_recording_without_colour_warns_and_keeps_class_colours(tmp_path: Path) -> None:
     plain = write_room_sequence(tmp_path / "plain", frames=3)
     done = run_mapping_only(plain, tmp_path / "out", "--colour", "rgb")

@@ -90,6 +90,7 @@ def check_timings_schema(timings: dict) -> None:
     }
 
 
+@pytest.mark.slow
 def test_run_writes_every_output_with_the_documented_keys(room_sequence: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     done = run_mapping_only(room_sequence, out)
@@ -135,6 +136,7 @@ def test_run_writes_every_output_with_the_documented_keys(room_sequence: Path, t
     assert marker["frames"] == timings["frames"] and set(marker["outputs"]) == {*RUN_FILES, "gt_voxels.npz"}
 
 
+@pytest.mark.slow
 def test_the_map_frame_is_an_option_for_mesh_and_points(room_sequence: Path, tmp_path: Path) -> None:
     world = tmp_path / "world"
     map_frame = tmp_path / "map"
@@ -150,6 +152,7 @@ def test_the_map_frame_is_an_option_for_mesh_and_points(room_sequence: Path, tmp
         assert b"world frame" in (world / name).read_bytes()[:500]
 
 
+@pytest.mark.slow
 def test_bad_frames_are_counted_as_skipped(bad_frame_sequence: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     run_mapping_only(bad_frame_sequence, out)
@@ -163,6 +166,7 @@ def test_bad_frames_are_counted_as_skipped(bad_frame_sequence: Path, tmp_path: P
     assert "lost tracking" in summary and "unreadable depth" in summary
 
 
+@pytest.mark.slow
 def test_run_refuses_a_non_empty_out_unless_overwrite(room_sequence: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     out.mkdir()
@@ -177,6 +181,7 @@ def test_run_refuses_a_non_empty_out_unless_overwrite(room_sequence: Path, tmp_p
     assert json.loads((out / "timings.json").read_text())["frames"]["integrated"] == 3
 
 
+@pytest.mark.slow
 def test_without_out_a_timestamped_folder_and_runs_latest(room_sequence: Path, tmp_path: Path) -> None:
     done = scfusion_process("run", str(room_sequence), "--no-completion", "--frames", "2", "--no-progress", cwd=tmp_path)
     assert done.returncode == 0, done.stderr

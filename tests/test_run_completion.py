@@ -31,6 +31,8 @@ from test_run_command import (
     write_room_sequence,
 )
 
+pytestmark = pytest.mark.slow  # every case here is a long end-to-end run (make test-fast skips them)
+
 BACKEND_STAGES = ("submap_extraction", "completion", "submap_fusion", "crf")
 
 

@@ -136,6 +136,7 @@ class InterruptingReader(ScanNetReader):
             yield frame
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_run_exits_130_and_still_writes_complete_outputs(
     taichi_cpu, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -162,6 +163,7 @@ def _files(folder: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file() and not p.name.startswith(".")}
 
 
+@pytest.mark.slow
 def test_a_write_failure_leaves_the_previous_run_whole_and_is_one_line(
     taichi_cpu, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

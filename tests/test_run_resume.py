@@ -48,6 +48,7 @@ def assert_same_maps(expected: Path, got: Path) -> None:
                 np.testing.assert_array_equal(have[key], want[key], err_msg=f"{name}: {key}")
 
 
+@pytest.mark.slow
 def test_a_mapping_only_run_resumed_after_frames_equals_the_uninterrupted_run(
     taichi_cpu, room_sequence: Path, tmp_path: Path
 ) -> None:
@@ -68,6 +69,7 @@ def test_a_mapping_only_run_resumed_after_frames_equals_the_uninterrupted_run(
     assert "mapping only" in done.output
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_resumes_to_the_same_map(
     taichi_cpu, room_sequence: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -119,6 +121,7 @@ def run_in_process(source: Path, out: Path, options: ReaderOptions, resume: Path
                     resume=point).run()
 
 
+@pytest.mark.slow
 def test_a_run_with_synchronous_completion_resumed_equals_the_uninterrupted_run(
     taichi_cpu, room_sequence: Path, tmp_path: Path
 ) -> None:

@@ -11,6 +11,9 @@ from sim_sensor.primitives import Primitive
 from sim_sensor.scene import Scene, build_scene
 from sim_sensor.trajectory import Trajectory, default_frames, plan_trajectory
 
+# The rooms' scenes (the module fixture) take most of the time: the whole module is in `make test` only.
+pytestmark = pytest.mark.slow
+
 SEEDS = range(30)
 
 

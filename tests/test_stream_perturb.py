@@ -284,6 +284,7 @@ def test_the_stream_section_is_off_by_default_and_set_turns_it_on() -> None:
 
 
 # --- a run --------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_run_with_upstream_drops_counts_them_and_writes_stream_csv(tmp_path: Path) -> None:
     root = write_room_sequence(tmp_path / "scan")
     settings = StreamConfig(seed=1, drop_probability=0.3, pose_drift_m=0.002)

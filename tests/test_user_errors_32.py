@@ -71,6 +71,7 @@ def test_a_file_that_is_no_checkpoint_is_one_line_without_torch_s_advice(tmp_pat
     assert [str(w.message) for w in warned] == []
 
 
+@pytest.mark.slow
 def test_a_text_file_as_checkpoint_through_the_command_line(tmp_path: Path) -> None:
     notes = tmp_path / "notes.txt"
     notes.write_text("these are not weights\n")
@@ -102,6 +103,7 @@ def test_an_out_path_over_4096_bytes_is_one_line(tmp_path: Path) -> None:
     assert not (tmp_path / ("d" * 200)).exists()
 
 
+@pytest.mark.slow
 def test_a_long_out_through_the_command_line(tmp_path: Path) -> None:
     from test_run_command import write_room_sequence
 

@@ -90,6 +90,7 @@ def test_a_full_queue_drops_messages_instead_of_blocking_the_owner(tmp_path: Pat
     viewer.close()
 
 
+@pytest.mark.slow
 def test_a_run_with_rerun_save_records_every_frame_and_fused_submap(taichi_cpu, tmp_path: Path) -> None:
     from test_run_resume import BoxDependentCompleter
 

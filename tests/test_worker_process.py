@@ -74,6 +74,7 @@ def _heldout_inputs(count: int) -> list[np.ndarray]:
         return [np.stack([data["occupancy"][i], data["unknown"][i]]).astype(np.float32) for i in range(count)]
 
 
+@pytest.mark.slow
 def test_the_process_computes_exactly_what_the_thread_computes() -> None:
     completer = load_completer(NetworkConfig(engine="torch"))
     inputs = _heldout_inputs(2)
@@ -96,6 +97,7 @@ def test_the_process_computes_exactly_what_the_thread_computes() -> None:
         assert len(np.unique(process_outcome.labels)) >= 3  # a real prediction, not a constant
 
 
+@pytest.mark.slow
 def test_a_killed_worker_process_fails_the_jobs_out_and_later_ones() -> None:
     worker = _worker(ProcessCompletionWorker, PidFake(), size=16)  # its warm-up input asks for no sleep
     try:
@@ -117,6 +119,7 @@ def test_a_killed_worker_process_fails_the_jobs_out_and_later_ones() -> None:
         worker.close()
 
 
+@pytest.mark.slow
 def test_a_network_that_cannot_load_in_the_process_fails_each_job_in_one_line() -> None:
     class Broken:
         recipe = staticmethod(_broken_recipe)
@@ -133,6 +136,7 @@ def test_a_network_that_cannot_load_in_the_process_fails_each_job_in_one_line() 
         worker.close()
 
 
+@pytest.mark.slow
 def test_outcomes_come_back_in_order_and_close_waits_for_the_last_job() -> None:
     worker = _worker(ProcessCompletionWorker, SlowFake(seconds=0.2), size=16)
     submap = np.zeros((2, 16, 16, 16), np.float32)
@@ -165,6 +169,7 @@ def test_pipeline_worker_auto_is_a_process_for_the_configs_network_and_a_thread_
         _worker_class("process", Local())
 
 
+@pytest.mark.slow
 def test_a_synchronous_reconstruction_with_the_process_equals_one_with_the_thread(taichi_cpu) -> None:
     from scfusion_ti.config import replace
     from scfusion_ti.geometry import world_to_map_for_up
@@ -210,6 +215,7 @@ def _timed_submap(seconds: float) -> np.ndarray:
     return submap
 
 
+@pytest.mark.slow
 def test_a_pool_runs_jobs_in_different_processes_and_answers_in_submit_order() -> None:
     pool = _pool(PidFake(), 2)
     try:
@@ -227,6 +233,7 @@ def test_a_pool_runs_jobs_in_different_processes_and_answers_in_submit_order() -
         pool.close()
 
 
+@pytest.mark.slow
 def test_a_pool_with_a_dead_child_fails_its_jobs_and_gives_later_ones_to_the_other() -> None:
     pool = _pool(PidFake(), 2)
     try:
@@ -266,6 +273,7 @@ def test_box_overlap_by_hand() -> None:
     assert box_overlap((8, 8, 8), (8, 8, 8), 64) == 1.0
 
 
+@pytest.mark.slow
 def test_live_with_two_worker_processes_keeps_two_boxes_out_that_do_not_overlap(taichi_cpu) -> None:
     from scfusion_ti.backend.scheduler import box_overlap
     from scfusion_ti.geometry import world_to_map_for_up

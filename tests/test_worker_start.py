@@ -20,6 +20,8 @@ import pytest
 
 from test_python_api import readme_python_example
 
+pytestmark = pytest.mark.slow  # every case here starts worker processes or a script (make test-fast skips them)
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 # Picklable completers for the children, in a module of the caller's own folder (found in the

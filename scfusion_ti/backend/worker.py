@@ -159,7 +159,7 @@ class CompletionWorker:
 
     def _predict(self, network_input: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         if self._wants_softmax:
-            prediction = self.completer.complete(network_input, with_softmax=True)
+            prediction = self.completer.complete(network_input, with_softmax=True)  # type: ignore[call-arg]  # _takes_softmax
         else:
             prediction = self.completer.complete(network_input)
         shape = (self.submap_size,) * 3

@@ -72,7 +72,7 @@ class BlockData:
         local = self.blocks - low
         dense = {}
         for name, dtype in FIELD_DTYPES.items():
-            array = np.full(tuple(counts * size), UNALLOCATED_VALUES[name], dtype=dtype)
+            array: np.ndarray = np.full(tuple(counts * size), UNALLOCATED_VALUES[name], dtype=dtype)
             # A view indexed [block x, block y, block z, x, y, z] of the same memory.
             by_block = array.reshape(counts[0], size, counts[1], size, counts[2], size).transpose(0, 2, 4, 1, 3, 5)
             by_block[local[:, 0], local[:, 1], local[:, 2]] = self.fields[name]

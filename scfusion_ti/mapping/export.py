@@ -6,6 +6,7 @@ import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -55,7 +56,7 @@ def map_npz_arrays(
     low_block, dense = data.dense()
     log_odds, depth_weight = dense["log_odds"], dense["depth_weight"]
     crop_origin = layout.origin + (low_block * layout.block_size) * layout.voxel_size
-    arrays = {
+    arrays: dict[str, Any] = {  # arrays, and numpy scalars (voxel_size)
         "state": voxel_states(log_odds, depth_weight),
         "occupancy": occupancy_probability(log_odds, depth_weight),
         "log_odds": log_odds,
@@ -107,7 +108,7 @@ def write_map_state(
     """Every field of every allocated block, bit for bit, with the layout, and the colour layer's
     blocks where there are any (keys `colour_blocks`, `colour_mean`, `colour_weight`; a file
     without them is a map without colour)."""
-    arrays = dict(
+    arrays: dict[str, Any] = dict(
         format=np.array(STATE_FORMAT),
         version=np.int64(STATE_VERSION),
         origin=np.asarray(layout.origin, np.float64),

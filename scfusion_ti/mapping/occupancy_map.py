@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import taichi as ti
@@ -26,7 +27,7 @@ from scfusion_ti.mapping import memory
 from scfusion_ti.mapping.block_data import FIELD_DTYPES, UNALLOCATED_VALUES, BlockData, ColourBlocks
 from scfusion_ti.mapping.export import MapLayout, map_npz_arrays, read_map_state, write_map_state
 from scfusion_ti.mapping.placement import origin_around_camera
-from scfusion_ti.mapping.pool import POOL, STORAGE_FIELDS, VoxelLayout
+from scfusion_ti.mapping.pool import POOL, STORAGE_FIELDS, VoxelLayout, VoxelStorage
 
 
 class OutOfExtentWarning(UserWarning):
@@ -42,6 +43,11 @@ class OccupancyMap:
     Reading an unallocated voxel gives 0 in every field (completion_stamp too: check
     ``ti.is_active(m.blocks, b)``); kernels that write into unallocated space call
     ``kernels.mapping.ensure_block_active`` once per block first."""
+
+    # Set by the pool in __new__ (pool.py); __init__ copies its Taichi members (STORAGE_FIELDS) onto
+    # the map, of which these are read here.
+    _storage: VoxelStorage
+    counters: Any  # ti.field(ti.i32), the kernels' counters (kernels/mapping.py)
 
     def __new__(cls, settings: MapConfig, origin: np.ndarray, world_to_map: np.ndarray) -> "OccupancyMap":
         # The fields come from the process's pool (pool.py), and a released map of the same layout
@@ -167,7 +173,7 @@ class OccupancyMap:
         local = indices % self.block_size
         values = {}
         for name, array in data.fields.items():
-            out = np.full(len(indices), UNALLOCATED_VALUES[name], dtype=FIELD_DTYPES[name])
+            out: np.ndarray = np.full(len(indices), UNALLOCATED_VALUES[name], dtype=FIELD_DTYPES[name])
             hit = rows >= 0
             out[hit] = array[rows[hit], local[hit, 0], local[hit, 1], local[hit, 2]]
             values[name] = out
@@ -299,5 +305,6 @@ def expected_output_bytes(settings: MapConfig) -> int:
 
 def voxel_layout(settings: MapConfig) -> VoxelLayout:
     """The layout of the SNode tree of a map made with the `map` config section `settings`."""
-    return VoxelLayout(int(settings.block_size), tuple(int(n) for n in settings.grid_blocks))
+    gx, gy, gz = (int(n) for n in settings.grid_blocks)
+    return VoxelLayout(int(settings.block_size), (gx, gy, gz))
 

@@ -193,7 +193,7 @@ class MapPool:
 
     def _lease(self, slot: _Slot, occupancy_map: Map) -> Map:
         slot.user = weakref.ref(occupancy_map, functools.partial(self._collected, slot))
-        occupancy_map._storage = slot.storage
+        occupancy_map._storage = slot.storage  # type: ignore[attr-defined]  # Map: any map class; this sets it
         return occupancy_map
 
     def _collected(self, slot: _Slot, reference: weakref.ref) -> None:

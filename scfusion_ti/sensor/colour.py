@@ -47,7 +47,7 @@ def decode_rgb(path: Path | str, data: bytes) -> np.ndarray:
     if image is None or image.size == 0:
         raise ColourProblem(path, "colour image does not decode (not a JPEG or PNG, or damaged)")
     if image.dtype == np.uint16:  # a 16-bit PNG: keep the high byte
-        image = (image >> 8).astype(np.uint8)
+        image = np.right_shift(image, 8).astype(np.uint8)
     if image.dtype != np.uint8:
         raise ColourProblem(path, f"colour image of dtype {image.dtype}, expected 8 or 16 bits per channel")
     if image.ndim == 2:

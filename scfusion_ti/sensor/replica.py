@@ -108,7 +108,7 @@ class ReplicaReader(SequenceReader):
                      trajectory, len(poses), found[-1][0])
         entries = []
         for number, depth_path in found:
-            digits = _DEPTH_NAME.match(depth_path.name).group(1)  # frameNNNNNN has the depth image's digits
+            digits = _DEPTH_NAME.match(depth_path.name).group(1)  # type: ignore[union-attr]  # frameNNNNNN has the depth image's digits
             entry = Entry(index=number, timestamp=number / self.nominal_rate_hz, depth_path=depth_path,
                           colour_path=colours.get(number, depth_path.with_name(f"frame{digits}.jpg")))
             if number < len(poses):

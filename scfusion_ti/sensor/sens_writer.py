@@ -36,7 +36,7 @@ import math
 import struct
 import zlib
 from pathlib import Path
-from typing import BinaryIO, Iterable
+from typing import Any, BinaryIO, Iterable
 
 import cv2
 import numpy as np
@@ -188,7 +188,7 @@ def _colour_camera_of(frame: Frame) -> dict[str, object]:
             "depth_to_color": frame.colour.depth_to_colour}
 
 
-def write_sens(path: Path | str, frames: Iterable[Frame], intrinsics: np.ndarray, **options: object) -> int:
+def write_sens(path: Path | str, frames: Iterable[Frame], intrinsics: np.ndarray, **options: Any) -> int:
     """Write `frames` (all of one size) to a .sens file; returns how many. options: as SensWriter's;
     the colour camera, unless given, is the first frame's (frames read with colour keep it)."""
     writer: SensWriter | None = None

@@ -80,14 +80,14 @@ class SevenScenesReader(SequenceReader):
         if not found:
             sequences = sequence_folders(self.root)
             if sequences:
-                names = ", ".join(path.name for path in sequences)
-                raise UserError(f"{self.root}: a 7-Scenes scene folder holding {names}: "
+                listed = ", ".join(path.name for path in sequences)
+                raise UserError(f"{self.root}: a 7-Scenes scene folder holding {listed}: "
                                 f"pass one sequence folder, e.g. {sequences[0]}")
             return []
         names = {path.name for path in self.root.iterdir()}  # one listing, not a stat per frame
         entries = []
         for number, depth_path in found:
-            digits = _DEPTH_NAME.match(depth_path.name).group(1)
+            digits = _DEPTH_NAME.match(depth_path.name).group(1)  # type: ignore[union-attr]  # depth_files matched it
             pose_name = f"frame-{digits}.pose.txt"
             has_pose = pose_name in names
             entries.append(

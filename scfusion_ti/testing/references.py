@@ -39,7 +39,7 @@ class DenseRegion:
 
     def box(self, anchor: np.ndarray) -> tuple[tuple[slice, ...], dict[str, np.ndarray]]:
         """(slices of the box, field views of it)."""
-        slices = tuple(slice(int(a - l), int(a - l) + self.size) for a, l in zip(anchor, self.low))
+        slices = tuple(slice(int(a - low), int(a - low) + self.size) for a, low in zip(anchor, self.low))
         return slices, {name: array[slices] for name, array in self.fields.items()}
 
     def extraction(self, anchor: np.ndarray, observed_weight: float) -> np.ndarray:
