@@ -127,8 +127,12 @@ def check_command(words: list[str]) -> None:
 
 @pytest.mark.parametrize("path", PAGES, ids=_id)
 def test_python_examples_compile(path: Path) -> None:
-    for number, block in enumerate(code_blocks(path, "python")):
-        compile(block, f"{_id(path)}, python block {number + 1}", "exec")
+    blocks = code_blocks(path, "python")
+    # Every ```python fence is found (an unclosed one would hide its example from this check).
+    assert len(blocks) == path.read_text().count("```python\n")
+    for number, block in enumerate(blocks):
+        code = compile(block, f"{_id(path)}, python block {number + 1}", "exec")
+        assert code.co_filename.endswith(f"python block {number + 1}")
 
 
 @pytest.mark.parametrize("path", PAGES, ids=_id)

@@ -142,17 +142,17 @@ def cpu_count() -> int:
 
 def space_to_depth(x: torch.Tensor) -> torch.Tensor:
     """(B, C, X, Y, Z) -> (B, 8C, X/2, Y/2, Z/2): output channel c*8 + a*4 + b*2 + d at (i, j, k) is
-    input channel c at (2i + a, 2j + b, 2k + d)."""
-    b, c, sx, sy, sz = x.shape
-    x = x.reshape(b, c, sx // 2, 2, sy // 2, 2, sz // 2, 2)
-    return x.permute(0, 1, 3, 5, 7, 2, 4, 6).reshape(b, c * 8, sx // 2, sy // 2, sz // 2)
+    input channel c at (2i + a, 2j + b, 2k + d); the networks' own (completion/light.py)."""
+    from scfusion_ti.completion.light import space_to_depth3d
+
+    return space_to_depth3d(x)
 
 
 def depth_to_space(x: torch.Tensor) -> torch.Tensor:
     """The inverse of space_to_depth: (B, 8C, X, Y, Z) -> (B, C, 2X, 2Y, 2Z)."""
-    b, c8, sx, sy, sz = x.shape
-    x = x.reshape(b, c8 // 8, 2, 2, 2, sx, sy, sz)
-    return x.permute(0, 1, 5, 2, 6, 3, 7, 4).reshape(b, c8 // 8, sx * 2, sy * 2, sz * 2)
+    from scfusion_ti.completion.light import depth_to_space3d
+
+    return depth_to_space3d(x)
 
 
 def fold_batch_norm(conv: nn.Conv3d, norm: nn.BatchNorm3d) -> nn.Conv3d:

@@ -281,21 +281,13 @@ class DriftBench:
                                             "seed": seed})
 
     def _map_and_score(self, level: DriftLevel, seed: int | None, config: Config) -> DriftRun:
-        from scfusion_ti.api import reconstruction
         from scfusion_ti.evaluation.scene import map_prediction_from_arrays
-        from scfusion_ti.run.loop import run_frames
-        from scfusion_ti.sensor.perturb import stream_playback
 
         start = time.perf_counter()
         reader = self._open()  # a fresh reader per run: nothing a pass counts carries over
-        with reconstruction(config, reader, self.completer) as system:
-            playback, perturbation = stream_playback(reader, 0.0, config.pipeline.input_queue_size, config.stream)
-            loop = run_frames(system, playback, len(reader), progress=False)
-            if loop.interrupted:
-                raise KeyboardInterrupt
-            system.finish()
-            arrays = system.export()
-            integrated = system.frames_integrated
+        replayed = replay(config, reader, self.completer)
+        arrays, integrated, perturbation, loop = (replayed.arrays, replayed.frames_integrated,
+                                                  replayed.perturbation, replayed.loop)
         prediction = map_prediction_from_arrays(arrays, config.fusion.mode)
         final_m, final_deg, mean_m, mean_deg = _errors(perturbation)
         return DriftRun(
@@ -315,3 +307,29 @@ def results_document(results: Sequence[LevelResult], facts: dict[str, Any]) -> d
     drift, run once) its frames read and integrated, final and mean pose errors, surface_voxels,
     surface_within, surface_precision, "geometric" {IoU, Precision, Recall} and wall_s}."""
     return {**facts, "tolerance_voxels": TOLERANCE_VOXELS, "levels": [result.as_dict() for result in results]}
+
+
+@dataclass(frozen=True)
+class Replay:
+    """What one replay of a reader through a reconstruction leaves (`replay`)."""
+
+    arrays: dict
+    frames_integrated: int
+    perturbation: Any  # sensor.perturb's record of the stream, None when the stream is unperturbed
+    loop: Any  # run.loop's LoopResult
+
+
+def replay(config: Config, reader: Any, completer: Any = None) -> Replay:
+    """Every frame of `reader` through a reconstruction of `config` (the benchmarks' stream
+    playback, no rate), finished; a KeyboardInterrupt if the loop was interrupted."""
+    from scfusion_ti.api import reconstruction
+    from scfusion_ti.run.loop import run_frames
+    from scfusion_ti.sensor.perturb import stream_playback
+
+    with reconstruction(config, reader, completer) as system:
+        playback, perturbation = stream_playback(reader, 0.0, config.pipeline.input_queue_size, config.stream)
+        loop = run_frames(system, playback, len(reader), progress=False)
+        if loop.interrupted:
+            raise KeyboardInterrupt
+        system.finish()
+        return Replay(system.export(), system.frames_integrated, perturbation, loop)

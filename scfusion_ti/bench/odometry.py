@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
-from scfusion_ti.bench.drift import SurfacePrecision, geometric_all, ground_truth_of, surface_precision
+from scfusion_ti.bench.drift import SurfacePrecision, geometric_all, ground_truth_of, replay, surface_precision
 from scfusion_ti.config import Config, replace
 from scfusion_ti.errors import UserError
 from scfusion_ti.evaluation.trajectory import TrajectoryError, absolute_trajectory_error
@@ -123,24 +123,14 @@ class OdometryBench:
                           odometry_ms=1000.0 * odometry.seconds / max(odometry.registered, 1))
 
     def _map(self, reader, truth) -> MapScores:
-        from scfusion_ti.api import reconstruction
         from scfusion_ti.evaluation.scene import map_prediction_from_arrays
-        from scfusion_ti.run.loop import run_frames
-        from scfusion_ti.sensor.perturb import stream_playback
 
         config = self.config
         start = time.perf_counter()
-        with reconstruction(config, reader) as system:
-            playback, _ = stream_playback(reader, 0.0, config.pipeline.input_queue_size, config.stream)
-            loop = run_frames(system, playback, len(reader), progress=False)
-            if loop.interrupted:
-                raise KeyboardInterrupt
-            system.finish()
-            arrays = system.export()
-            integrated = system.frames_integrated
-        prediction = map_prediction_from_arrays(arrays, config.fusion.mode)
-        return MapScores(integrated, surface_precision(truth, prediction), geometric_all(truth, prediction),
-                         time.perf_counter() - start)
+        replayed = replay(config, reader)
+        prediction = map_prediction_from_arrays(replayed.arrays, config.fusion.mode)
+        return MapScores(replayed.frames_integrated, surface_precision(truth, prediction),
+                         geometric_all(truth, prediction), time.perf_counter() - start)
 
 
 def summary(results: Sequence[RoomResult]) -> dict[str, float | None]:
