@@ -156,20 +156,11 @@ def depth_to_space(x: torch.Tensor) -> torch.Tensor:
 
 
 def fold_batch_norm(conv: nn.Conv3d, norm: nn.BatchNorm3d) -> nn.Conv3d:
-    """A new convolution (with bias) computing norm(conv(x)) as in eval mode (running statistics)."""
-    import torch
+    """A new convolution (with bias) computing norm(conv(x)) as in eval mode (running statistics);
+    the networks' own folding (completion/light.py), so the block times what the product runs."""
+    from scfusion_ti.completion.light import fold_batch_norm as fold
 
-    scale = norm.weight / torch.sqrt(norm.running_var + norm.eps) if norm.affine \
-        else 1.0 / torch.sqrt(norm.running_var + norm.eps)
-    shift = norm.bias if norm.affine else torch.zeros_like(norm.running_mean)
-    folded = _module_classes()["Conv3d"](conv.in_channels, conv.out_channels, conv.kernel_size, stride=conv.stride,
-                                         padding=conv.padding, dilation=conv.dilation, groups=conv.groups,
-                                         bias=True)
-    with torch.no_grad():
-        folded.weight.copy_(conv.weight * scale.reshape((-1,) + (1,) * (conv.weight.dim() - 1)))
-        bias = conv.bias if conv.bias is not None else torch.zeros_like(norm.running_mean)
-        folded.bias.copy_((bias - norm.running_mean) * scale + shift)
-    return folded
+    return fold(conv, norm)
 
 
 _CLASSES: dict[str, type] = {}

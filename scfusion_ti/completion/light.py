@@ -227,21 +227,28 @@ class PlanUNet2D(_LightNet):
         return self.head(fine, x)
 
 
+def fold_batch_norm(conv: nn.Module, norm: nn.Module) -> nn.Module:
+    """A new convolution of conv's class (with bias) computing norm(conv(x)) as in eval mode: the
+    norm's running statistics (and affine parameters, if any) folded into weights and bias."""
+    scale = 1.0 / torch.sqrt(norm.running_var + norm.eps)
+    if norm.affine:
+        scale = norm.weight * scale
+    shift = norm.bias if norm.affine else torch.zeros_like(norm.running_mean)
+    folded = type(conv)(conv.in_channels, conv.out_channels, conv.kernel_size, stride=conv.stride,
+                        padding=conv.padding, dilation=conv.dilation, groups=conv.groups, bias=True)
+    with torch.no_grad():
+        folded.weight.copy_(conv.weight * scale.reshape((-1,) + (1,) * (conv.weight.dim() - 1)))
+        bias = conv.bias if conv.bias is not None else torch.zeros_like(norm.running_mean)
+        folded.bias.copy_((bias - norm.running_mean) * scale + shift)
+    return folded
+
+
 def fold_batch_norms(network: nn.Module) -> nn.Module:
     """Each conv -> batch norm pair of a ConvBN block replaced by one conv with the norm folded into
     its weights and bias (eval-mode arithmetic, up to float rounding); in place, returns `network`."""
     for module in network.modules():
         if isinstance(module, (ConvBN3d, ConvBN2d)) and isinstance(module[1], (nn.BatchNorm3d, nn.BatchNorm2d)):
-            conv, norm = module[0], module[1]
-            scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
-            shape = (-1,) + (1,) * (conv.weight.dim() - 1)
-            folded = type(conv)(conv.in_channels, conv.out_channels, conv.kernel_size, stride=conv.stride,
-                                padding=conv.padding, dilation=conv.dilation, bias=True)
-            with torch.no_grad():
-                folded.weight.copy_(conv.weight * scale.reshape(shape))
-                bias = conv.bias if conv.bias is not None else torch.zeros_like(norm.running_mean)
-                folded.bias.copy_((bias - norm.running_mean) * scale + norm.bias)
-            module[0] = folded
+            module[0] = fold_batch_norm(module[0], module[1])
             module[1] = nn.Identity()
     return network
 
