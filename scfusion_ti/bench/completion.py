@@ -186,26 +186,32 @@ def time_engines(network: CompletionNet, names: list[str], size: int, threads: i
             continue
         rows[name] = EngineRow(name, first_call_s=first, agreement=agreement)
         ready[name] = Completer(network, engine=engine)
-    for _ in range(warmup):
-        for completer in ready.values():
-            completer.complete(full[0])
-    wall: dict[str, list[float]] = {name: [] for name in ready}
-    cpu: dict[str, list[float]] = {name: [] for name in ready}
-    for _ in range(repeats):
-        for name, completer in ready.items():
-            start_wall, start_cpu = time.perf_counter(), time.process_time()
-            completer.complete(full[0])
-            wall[name].append((time.perf_counter() - start_wall) * 1000)
-            cpu[name].append((time.process_time() - start_cpu) * 1000)
+    timings = dict(zip(ready, time_round_robin(list(ready.values()), full[0], repeats, warmup)))
     out = []
     for name in names:
         row = rows[name]
         if name in ready:
-            row = EngineRow(name, timing=ForwardTiming(statistics.median(wall[name]), min(wall[name]),
-                                                       statistics.median(cpu[name])),
-                            first_call_s=row.first_call_s, agreement=row.agreement)
+            row = EngineRow(name, timing=timings[name], first_call_s=row.first_call_s, agreement=row.agreement)
         out.append(row)
     return out
+
+
+def time_round_robin(completers: list[Completer], submap: np.ndarray, repeats: int,
+                     warmup: int) -> list[ForwardTiming]:
+    """Each completer's Completer.complete on `submap`, one call of each per round, `repeats`
+    timed rounds after `warmup` untimed ones (a change in the machine's load reaches all alike)."""
+    for _ in range(warmup):
+        for completer in completers:
+            completer.complete(submap)
+    wall: list[list[float]] = [[] for _ in completers]
+    cpu: list[list[float]] = [[] for _ in completers]
+    for _ in range(repeats):
+        for index, completer in enumerate(completers):
+            start_wall, start_cpu = time.perf_counter(), time.process_time()
+            completer.complete(submap)
+            wall[index].append((time.perf_counter() - start_wall) * 1000)
+            cpu[index].append((time.process_time() - start_cpu) * 1000)
+    return [ForwardTiming(statistics.median(w), min(w), statistics.median(c)) for w, c in zip(wall, cpu)]
 
 
 def _full_input(x: np.ndarray) -> np.ndarray:
@@ -293,21 +299,9 @@ def time_archs(names: list[str], submap: np.ndarray, repeats: int, warmup: int) 
 
     networks = [inference_network(name, submap.shape[2]) for name in names]
     gflops = [forward_gflop(network, submap) for network in networks]
-    completers = [Completer(network) for network in networks]
-    for _ in range(warmup):
-        for completer in completers:
-            completer.complete(submap)
-    wall: list[list[float]] = [[] for _ in names]
-    cpu: list[list[float]] = [[] for _ in names]
-    for _ in range(repeats):
-        for index, completer in enumerate(completers):
-            start_wall, start_cpu = time.perf_counter(), time.process_time()
-            completer.complete(submap)
-            wall[index].append((time.perf_counter() - start_wall) * 1000)
-            cpu[index].append((time.process_time() - start_cpu) * 1000)
-    return [ArchTiming(name, network.width, gflop, count_parameters(network),
-                       ForwardTiming(statistics.median(w), min(w), statistics.median(c)))
-            for name, network, gflop, w, c in zip(names, networks, gflops, wall, cpu)]
+    timings = time_round_robin([Completer(network) for network in networks], submap, repeats, warmup)
+    return [ArchTiming(name, network.width, gflop, count_parameters(network), timing)
+            for name, network, gflop, timing in zip(names, networks, gflops, timings)]
 
 
 def arch_table(rows: list[ArchTiming]) -> list[str]:
