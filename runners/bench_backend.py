@@ -1,4 +1,4 @@
-"""`scfusion bench backend`: per-box timings of the back-end's map operations against references
+"""`scfusion speed backend`: per-box timings of the back-end's map operations against references
 measured in the same run (the cases and their timing: scfusion_ti/bench/backend.py)."""
 
 from __future__ import annotations
@@ -43,12 +43,12 @@ def backend(
 ) -> None:
     """Time the back-end operations per sub-map box against references measured in the same run.
 
-    Example: scfusion bench backend --threads 1 --runs 9
+    Example: scfusion speed backend --threads 1 --runs 9
     """
     config = resolve_config(config_file, overrides)
     thread_counts = _parse_threads(threads)
     cases = build_cases(config, seed)
-    typer.echo(f"bench backend: per {config.submap.size}^3 box, median of {runs} runs "
+    typer.echo(f"speed backend: per {config.submap.size}^3 box, median of {runs} runs "
                f"(references: {reference_runs}); targets in ms on this CPU")
     for title, rows in timing_tables(cases, config, thread_counts, runs, reference_runs):
         _print_table(title, rows)
@@ -57,5 +57,5 @@ def backend(
             typer.echo(case.note)
 
 
-def register(bench_app: typer.Typer) -> None:
-    bench_app.command("backend")(backend)
+def register(speed_app: typer.Typer) -> None:
+    speed_app.command("backend")(backend)

@@ -1,4 +1,4 @@
-"""`scfusion bench blocks`: CPU time of candidate network blocks (forward at the inference batch,
+"""`scfusion speed blocks`: CPU time of candidate network blocks (forward at the inference batch,
 forward + backward at the training batch) against the dense 3^3 convolution of the same size, measured
 in the same run, as a markdown table (the timing itself: scfusion_ti/bench/blocks.py)."""
 
@@ -63,9 +63,9 @@ def blocks(
 
     Prints a markdown table, one row per block and size, to paste into docs/RESULTS.md.
 
-    Examples: scfusion bench blocks --threads 2;
-    scfusion bench blocks --size 32 --block ddr-1d --block dw3-pw1 --repeats 9;
-    scfusion bench blocks --size 16 --channels 32 --batch 4 --json runs/blocks.json
+    Examples: scfusion speed blocks --threads 2;
+    scfusion speed blocks --size 32 --block ddr-1d --block dw3-pw1 --repeats 9;
+    scfusion speed blocks --size 16 --channels 32 --batch 4 --json runs/blocks.json
     """
     sizes = check_settings(size, channels, batch, train_batch, threads, repeats, warmup, block)
     check_threads(threads, "--threads", zero_means=None)
@@ -77,7 +77,7 @@ def blocks(
     names = blocks_to_time(block)
     torch_version, threads_in_effect = set_torch_threads(threads)
     onednn = onednn_available()
-    typer.echo(f"bench blocks: fp32, torch {torch_version}, {threads_in_effect} thread(s) of {cpu_count()} CPUs, "
+    typer.echo(f"speed blocks: fp32, torch {torch_version}, {threads_in_effect} thread(s) of {cpu_count()} CPUs, "
                f"oneDNN {'available' if onednn else 'not available'}; forward at batch {batch} under "
                f"inference_mode{' (channels-last inputs)' if channels_last else ''}, forward + backward at batch "
                f"{train_batch}; median of {repeats} round-robin rounds after {warmup} warm-up; MFLOP: one batch-1 "
@@ -103,5 +103,5 @@ def blocks(
         typer.echo(f"wrote {printable(json_path)}")
 
 
-def register(bench_app: typer.Typer) -> None:
-    bench_app.command("blocks")(blocks)
+def register(speed_app: typer.Typer) -> None:
+    speed_app.command("blocks")(blocks)

@@ -1,4 +1,4 @@
-"""`scfusion bench completion`: forward time of the completion network per 64^3 sub-map: the shipped
+"""`scfusion speed completion`: forward time of the completion network per 64^3 sub-map: the shipped
 weights run by each inference engine against torch eager fp32, and (with --width or --sweep) every
 width against width 1.0, each in the same run (the timing itself: scfusion_ti/bench/completion.py)."""
 
@@ -59,10 +59,10 @@ def completion(
 ) -> None:
     """Forward ms per sub-map (median of --repeats after --warmup): engines against torch, widths against 1.0.
 
-    Examples: scfusion bench completion --threads 2;
-    scfusion bench completion --engine onnxruntime --engine openvino;
-    scfusion bench completion --threads 2 --width 0.4 --width 0.375;
-    scfusion bench completion --threads 2 --archs
+    Examples: scfusion speed completion --threads 2;
+    scfusion speed completion --engine onnxruntime --engine openvino;
+    scfusion speed completion --threads 2 --width 0.4 --width 0.375;
+    scfusion speed completion --threads 2 --archs
     """
     check_settings(threads, repeats, warmup, size)
     check_threads(threads, "--threads", zero_means=None)
@@ -103,7 +103,7 @@ def _arch_table(names: list[str], size: int, threads: int, threads_in_effect: in
 
 def _engine_table(names: list[str], size: int, threads: int, threads_in_effect: int, torch_version: str,
                   repeats: int, warmup: int) -> None:
-    from scfusion_ti.completion.engines import MAX_SOFTMAX_DIFF, MIN_ARGMAX_AGREEMENT
+    from scfusion_ti.completion.engines import MAX_SOFTMAX_DIFF, MIN_ARGMAX_AGREEMENT  # torch loads only here
 
     network = shipped_network()
     typer.echo(f"completion engines, shipped weights ({network.variant}, width {network.width:g}), {size}^3 "
@@ -152,5 +152,5 @@ def _width_table(width: Optional[list[float]], variant: str, size: int, threads:
         typer.echo(f"no timed width within {budget_ms:g} ms at {threads} thread(s)")
 
 
-def register(bench_app: typer.Typer) -> None:
-    bench_app.command("completion")(completion)
+def register(speed_app: typer.Typer) -> None:
+    speed_app.command("completion")(completion)

@@ -1,4 +1,4 @@
-"""`scfusion bench drift SOURCE`: mapping accuracy under pose drift (what a real tracker's drift
+"""`scfusion speed drift SOURCE`: mapping accuracy under pose drift (what a real tracker's drift
 costs the map): the sequence mapped once per drift level and perturbation seed, each map scored
 against the room's ground truth (the benchmark itself: scfusion_ti/bench/drift.py)."""
 
@@ -99,9 +99,9 @@ def drift(
 
     Examples:
 
-      scfusion bench drift sim:0 --frames 300 --json runs/drift_sim0.json
+      scfusion speed drift sim:0 --frames 300 --json runs/drift_sim0.json
 
-      scfusion bench drift sim:3 --drift-m 0 --drift-m 0.01 --drift-deg 0.1 --seed 0 --seed 1 --seed 2
+      scfusion speed drift sim:3 --drift-m 0 --drift-m 0.01 --drift-deg 0.1 --seed 0 --seed 1 --seed 2
     """
     levels = drift_levels(drift_m, drift_deg)
     seeds = check_seeds(seed)
@@ -111,7 +111,7 @@ def drift(
     bench = DriftBench(source, reader_options(up, every, frames, None, None), config, report=_progress)
     # Logs and pipes get the whole table (rich would squeeze it into 80 columns); a terminal keeps its width.
     console = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else TABLE_WIDTH)
-    console.print(f"bench drift {printable(source)}: {frames} frames at --rate 0, "
+    console.print(f"speed drift {printable(source)}: {frames} frames at --rate 0, "
                   f"{'completion on (synchronous)' if completion else 'mapping only'}; {len(levels)} levels x seeds "
                   f"{', '.join(map(str, seeds))}; {os.cpu_count()} CPUs")
     start = time.perf_counter()
@@ -133,5 +133,5 @@ def drift(
         console.print(f"wrote {printable(json_path)}")
 
 
-def register(bench_app: typer.Typer) -> None:
-    bench_app.command("drift")(drift)
+def register(speed_app: typer.Typer) -> None:
+    speed_app.command("drift")(drift)

@@ -1,7 +1,7 @@
-"""`scfusion bench frontend SOURCE`: our input processing + mapping per frame against Open3D's
+"""`scfusion speed frontend SOURCE`: our input processing + mapping per frame against Open3D's
 VoxelBlockGrid TSDF integration (taking turns in runs of 10 frames) and OctoMap's OcTree (on every k-th of the
 same frames, after them; the benchmark itself: scfusion_ti/bench/frontend.py). Taichi's thread count is fixed per process, so `--threads 1` is a
-separate invocation; `scfusion bench frontend-suite` runs one such process per scan kind and thread
+separate invocation; `scfusion speed frontend-suite` runs one such process per scan kind and thread
 count (scfusion_ti/bench/frontend_suite.py) and prints one table.
 """
 
@@ -21,8 +21,16 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from runners.options import ConfigFile, Every, SetOverrides, UpAxis
-from runners.run_cmd import CameraSpeed, ScanPath, parse_camera_speed, parse_scan_path
+from runners.options import (
+    CameraSpeed,
+    ConfigFile,
+    Every,
+    ScanPath,
+    SetOverrides,
+    UpAxis,
+    parse_camera_speed,
+    parse_scan_path,
+)
 from scfusion_ti.bench.frontend import (
     AIM_RATIO,
     EXPECTED_SIZE,
@@ -190,11 +198,11 @@ def frontend(
 
     Examples:
 
-      scfusion bench frontend sim:0 --frames 150
+      scfusion speed frontend sim:0 --frames 150
 
-      scfusion bench frontend sim:0 --frames 150 --threads 1 --camera-speed 3
+      scfusion speed frontend sim:0 --frames 150 --threads 1 --camera-speed 3
 
-      scfusion bench frontend ../shared/data/redwood_livingroom_5frames --cycle --octomap-mode rays
+      scfusion speed frontend ../shared/data/redwood_livingroom_5frames --cycle --octomap-mode rays
     """
     check_mode(octomap_mode)
     _check_json_path(json_path)
@@ -241,7 +249,7 @@ def _describe(console: Console, source: str, loaded: list[Frame], recorded: int,
     size = (loaded[0].width, loaded[0].height)
     fed = f"{len(loaded)} frames" if recorded == len(loaded) else \
         f"{recorded} frames fed cyclically to {len(loaded)}"
-    console.print(f"bench frontend {printable(source)}: {fed} of {size[0]}x{size[1]} preloaded; "
+    console.print(f"speed frontend {printable(source)}: {fed} of {size[0]}x{size[1]} preloaded; "
                   f"{os.cpu_count()} CPUs, load average {_load_average()}")
     o3d_threads = threads if open3d_threads is None else open3d_threads
     console.print(f"ours: Taichi cpu, {threads or 'all'} threads, carving free space; Open3D {open3d_version} "
@@ -269,9 +277,9 @@ def _describe_octomap(console: Console, octomap: Optional[OctoMapIntegrator], mi
 
 
 def _run_once(kind: ScanKind, threads: int, options: SuiteOptions, folder: Path) -> SuiteRow:
-    """One `bench frontend` process; its row from the JSON it wrote, or why it failed (its last line)."""
+    """One `speed frontend` process; its row from the JSON it wrote, or why it failed (its last line)."""
     json_path = folder / f"{kind.name}_{threads}.json"
-    command = [sys.executable, "-m", "runners.cli", "bench", "frontend",
+    command = [sys.executable, "-m", "runners.cli", "speed", "frontend",
                *run_arguments(kind, threads, options, json_path)]
     done = subprocess.run(command, capture_output=True, text=True)
     if done.returncode != 0 or not json_path.is_file():
@@ -330,7 +338,7 @@ def _ratio_cell(value: Optional[float], met: bool, suffix: str = "") -> str:
 
 def suite_table(rows: list[SuiteRow]) -> Table:
     """Scan kind x threads x {ours, Open3D, OctoMap}, with the ratios, blocks per frame and memory."""
-    table = Table(title="bench frontend-suite: per frame, medians (ti.sync included)", title_justify="left")
+    table = Table(title="speed frontend-suite: per frame, medians (ti.sync included)", title_justify="left")
     for name in ("scan", "threads", "ours ms", "Open3D ms", "OctoMap ms", "ours/Open3D", "OctoMap/ours",
                  "blocks/frame ours", "blocks/frame Open3D", "bytes/voxel", "steal %", "note"):
         table.add_column(name, justify="left" if name in ("scan", "note") else "right")
@@ -354,7 +362,7 @@ def suite_table(rows: list[SuiteRow]) -> Table:
 
 def _notes(rows: list[SuiteRow], options: SuiteOptions) -> list[str]:
     measured = [row for row in rows if isinstance(row, RunRow) and row.octomap_ms is not None]
-    notes = [f"each run: its own process (`scfusion bench frontend`), {options.frames} preloaded frames, ours and "
+    notes = [f"each run: its own process (`scfusion speed frontend`), {options.frames} preloaded frames, ours and "
              "Open3D taking turns in runs of 10 frames, OctoMap after them on some of the same frames; Open3D on as many "
              "threads as ours; steal %: the CPU time the hypervisor took during the run"]
     if measured:
@@ -419,12 +427,12 @@ def frontend_suite(
     no_octomap: bool = typer.Option(False, "--no-octomap", help="Leave OctoMap out (it is slow)."),
     octomap_every: Optional[int] = typer.Option(None, "--octomap-every", min=1,
                                                 help="OctoMap integrates every K-th frame (default: about 30)."),
-    octomap_mode: str = typer.Option(DISCRETISED, "--octomap-mode", help="discretised or rays (see bench frontend)."),
+    octomap_mode: str = typer.Option(DISCRETISED, "--octomap-mode", help="discretised or rays (see speed frontend)."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the rows and verdicts as JSON here."),
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
 ) -> None:
-    """Run bench frontend on each scan kind at each thread count (one process each) and print one table.
+    """Run speed frontend on each scan kind at each thread count (one process each) and print one table.
 
     Prints scan kind x threads x {ours, Open3D, OctoMap}, the ratios, blocks per frame and bytes per voxel.
 
@@ -432,9 +440,9 @@ def frontend_suite(
 
     Examples:
 
-      scfusion bench frontend-suite
+      scfusion speed frontend-suite
 
-      scfusion bench frontend-suite --kinds walk,redwood --frames 60 --no-octomap
+      scfusion speed frontend-suite --kinds walk,redwood --frames 60 --no-octomap
     """
     check_mode(octomap_mode)
     _check_json_path(json_path)
@@ -442,7 +450,7 @@ def frontend_suite(
     threads = _parse_threads(threads_text)
     options = SuiteOptions(frames, not no_octomap, octomap_every, octomap_mode, config_file, tuple(overrides or ()))
     console = Console(highlight=False, soft_wrap=True)
-    console.print(f"bench frontend-suite: {len(kinds)} scan kinds x threads {', '.join(map(str, threads))}; "
+    console.print(f"speed frontend-suite: {len(kinds)} scan kinds x threads {', '.join(map(str, threads))}; "
                   f"{os.cpu_count()} CPUs, load average {_load_average()}")
     rows = run_suite(console, kinds, threads, options)
     print_suite(console, rows, options)
@@ -459,6 +467,6 @@ def frontend_suite(
         raise typer.Exit(1)
 
 
-def register(bench_app: typer.Typer) -> None:
-    bench_app.command("frontend")(frontend)
-    bench_app.command("frontend-suite")(frontend_suite)
+def register(speed_app: typer.Typer) -> None:
+    speed_app.command("frontend")(frontend)
+    speed_app.command("frontend-suite")(frontend_suite)

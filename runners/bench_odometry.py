@@ -1,4 +1,4 @@
-"""`scfusion bench odometry`: simulated rooms mapped with their true poses and with poses estimated
+"""`scfusion speed odometry`: simulated rooms mapped with their true poses and with poses estimated
 from the depth (`--odometry kiss-icp`): the trajectory error and both maps' accuracy (the benchmark
 itself: scfusion_ti/bench/odometry.py)."""
 
@@ -16,8 +16,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from runners.options import ConfigFile, Every, SetOverrides
-from runners.sim_cmd import PATH_CHOICES, check_path_option
+from runners.options import PATH_CHOICES, ConfigFile, Every, SetOverrides, check_path_option
 from scfusion_ti.bench.odometry import (
     DEFAULT_SEEDS,
     DEFAULT_SIM_FRAMES,
@@ -84,14 +83,14 @@ def odometry(
 ) -> None:
     """Map simulated rooms with their true poses and with poses from --odometry kiss-icp (mapping
     only, rate 0) and print per room: the absolute trajectory error (after aligning the first frame),
-    and both maps' surface precision and geometric IoU against the room's ground truth (as bench
+    and both maps' surface precision and geometric IoU against the room's ground truth (as speed
     drift scores them). The odometry's settings: --set odometry.KEY=VALUE.
 
     Examples:
 
-      scfusion bench odometry --seed 0 --seed 1 --seed 2 --sim-frames 150
+      scfusion speed odometry --seed 0 --seed 1 --seed 2 --sim-frames 150
 
-      scfusion bench odometry --set odometry.voxel_size=0.1 --json runs/odometry.json
+      scfusion speed odometry --set odometry.voxel_size=0.1 --json runs/odometry.json
     """
     seeds = list(seed) if seed else list(DEFAULT_SEEDS)
     if any(value < 0 for value in seeds):
@@ -107,7 +106,7 @@ def odometry(
     bench = OdometryBench(seeds, sim_frames, config, every=every, report=_progress, **scheme)
     console = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else TABLE_WIDTH)
     settings = bench.config.odometry
-    console.print(f"bench odometry: rooms {', '.join(f'sim:{value}' for value in bench.seeds)}, {sim_frames} frames "
+    console.print(f"speed odometry: rooms {', '.join(f'sim:{value}' for value in bench.seeds)}, {sim_frames} frames "
                   f"of the {path} each (every {every}), mapping only at --rate 0; kiss-icp voxel "
                   f"{settings.voxel_size:g} m, pixel stride {settings.pixel_stride}; {os.cpu_count()} CPUs")
     start = time.perf_counter()
@@ -130,5 +129,5 @@ def odometry(
         console.print(f"wrote {printable(json_path)}")
 
 
-def register(bench_app: typer.Typer) -> None:
-    bench_app.command("odometry")(odometry)
+def register(speed_app: typer.Typer) -> None:
+    speed_app.command("odometry")(odometry)

@@ -1,5 +1,5 @@
-"""`scfusion benchmark`: the paper's table 2 on held-out simulated rooms, resumable and parallel (the
-runs, scores and tables: scfusion_ti/bench/scene.py)."""
+"""`scfusion accuracy` (formerly `scfusion benchmark`): the paper's table 2 on held-out simulated rooms,
+resumable and parallel, and the regression gate (the runs, scores and tables: scfusion_ti/bench/scene.py)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,10 @@ import typer
 from runners.benchmark_gate import close_gate, open_gate
 from runners.options import ExecutorKind, RayAddress, SetOverrides
 from scfusion_ti.bench.scene import choose, held_out_seeds, render_recordings, run_jobs, update_results, write_tables
+from scfusion_ti.bench.scene_plan import plan_jobs, with_frames
 from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
+from scfusion_ti.executors import make_executor
 
 
 def _run_launcher() -> list[str]:
@@ -22,7 +24,7 @@ def _run_launcher() -> list[str]:
     return [sys.executable, "-m", "runners.cli"]
 
 
-def benchmark(
+def accuracy(
     out: Path = typer.Option(..., "--out", help="Folder for every run (resumable: finished runs are kept)."),
     rooms: Optional[int] = typer.Option(None, "--rooms", help="Rooms per protocol (default: 20 skip-frame, 5 stream)."),
     workers: int = typer.Option(2, "--workers", help="Runs in parallel (separate processes)."),
@@ -63,24 +65,20 @@ def benchmark(
 
     Examples:
 
-      scfusion benchmark --out runs/benchmark --workers 2 --results docs/RESULTS.md
+      scfusion accuracy --out runs/benchmark --workers 2 --results docs/RESULTS.md
 
-      scfusion benchmark --out /tmp/b --protocol skip --rooms 2 --method mapping --method ours
+      scfusion accuracy --out /tmp/b --protocol skip --rooms 2 --method mapping --method ours
 
-      scfusion benchmark --out runs/crf_w1 --protocol skip --method ours --set crf.weight=1
+      scfusion accuracy --out runs/crf_w1 --protocol skip --method ours --set crf.weight=1
 
-      scfusion benchmark --out /tmp/q --protocol stream --frames 20 --rooms 2 --method ours_no_crf --baseline b.json
+      scfusion accuracy --out /tmp/q --protocol stream --frames 20 --rooms 2 --method ours_no_crf --baseline b.json
 
     Each --set reaches every run alike; give such a study its own --out (finished runs are kept).
     """
-    from scfusion_ti.evaluation.benchmark import plan_jobs, with_frames
-
     chosen_protocols, chosen_methods = choose(protocol, methods)
     chosen_protocols = tuple(with_frames(chosen, frames) for chosen in chosen_protocols)
     if workers < 1:
         raise UserError(f"--workers must be at least 1 (got {workers})")
-    from scfusion_ti.executors import make_executor
-
     executor = make_executor(executor_kind, workers, ray_address)
     if checkpoint is not None and not checkpoint.is_file():
         raise UserError(f"{checkpoint}: checkpoint not found")
@@ -112,4 +110,4 @@ def benchmark(
 
 
 def register(app: typer.Typer) -> None:
-    app.command("benchmark")(benchmark)
+    app.command("accuracy")(accuracy)

@@ -1,4 +1,4 @@
-"""`scfusion benchmark --save-baseline / --baseline`: the command line's side of the regression gate
+"""`scfusion accuracy --save-baseline / --baseline`: the command line's side of the regression gate
 (the records and the comparison: scfusion_ti/bench/baseline.py). `open_gate` loads the baseline and
 checks the plan against it before any run (a wrong baseline costs seconds, not the runs);
 `close_gate`, after the runs, saves the record, prints the deltas and the verdict, and exits 1 when
@@ -17,12 +17,17 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from scfusion_ti import __version__
 from scfusion_ti.bench import baseline as gate_logic
+from scfusion_ti.bench.scene import machine_description
+from scfusion_ti.cli_support import resolve_config
+from scfusion_ti.config import config_to_dict
 from scfusion_ti.errors import UserError
+from scfusion_ti.evaluation.metrics import TABLE_COLUMNS
 from scfusion_ti.text import printable
 
 if TYPE_CHECKING:
-    from scfusion_ti.evaluation.benchmark import Job, Method, Protocol
+    from scfusion_ti.bench.scene_plan import Job, Method, Protocol
 
 TABLE_WIDTH = 200  # logs and pipes get the whole table; a terminal keeps its own width
 
@@ -99,11 +104,6 @@ def _compares_nothing(baseline: dict[str, Any], latency_tolerance: float) -> Opt
 
 
 def _identity(checkpoint: Optional[Path], settings: Sequence[str], command: str) -> dict[str, Any]:
-    from scfusion_ti import __version__
-    from scfusion_ti.bench.scene import machine_description
-    from scfusion_ti.cli_support import resolve_config
-    from scfusion_ti.config import config_to_dict
-
     config = resolve_config(None, list(settings))
     # The weights every completing run loads: --checkpoint, else network.checkpoint, else the shipped ones.
     chosen = checkpoint if checkpoint is not None else config.network.checkpoint
@@ -149,8 +149,6 @@ def close_gate(gate: Optional[Gate], finished: Sequence[tuple[Protocol, list[Job
 
 def _quality_table(key: str, entry: dict[str, Any], comparison: gate_logic.Comparison) -> Table:
     """The IoU deltas in table 2's layout: a row per method for -s and -f, a column per class."""
-    from scfusion_ti.evaluation.metrics import TABLE_COLUMNS
-
     table = Table(title=f"{key}: IoU change against the baseline, mean over rooms {_rooms(entry)} "
                         f"(red: dropped by more than {comparison.tolerance:g}; green: improved by more)")
     for column in ("Method", *TABLE_COLUMNS, "Mean", "Geo IoU", "Geo IoU unobs."):

@@ -10,6 +10,26 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # before anything imports pyr
 
 import typer
 
+from runners import (
+    bench_backend,
+    bench_blocks,
+    bench_completion,
+    bench_drift,
+    bench_frontend,
+    bench_odometry,
+    bench_sim,
+    benchmark_cmd,
+    config_cmd,
+    eval_scene_cmd,
+    eval_submaps_cmd,
+    gen_data_cmd,
+    inspect_cmd,
+    profile_cmd,
+    run_cmd,
+    sim_cmd,
+    sweep_cmd,
+    train_cmd,
+)
 from scfusion_ti import __version__
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.signals import (
@@ -25,6 +45,9 @@ from scfusion_ti.text import printable
 # others get the handlers they had before the `scfusion` command held them (Python's: Ctrl-C is a
 # KeyboardInterrupt where it lands, SIGTERM and SIGHUP end the process).
 HOLDS_STOP_SIGNALS = ("run",)
+# Commands renamed so that a newcomer tells them apart: the old names still work, hidden, for a release,
+# and say so in one line on stderr.
+RENAMED = {"bench": "speed", "benchmark": "accuracy"}
 
 app = typer.Typer(
     name="scfusion",
@@ -35,11 +58,17 @@ app = typer.Typer(
         "  scfusion config dump > my.yaml\n\n"
         "  scfusion run sim:0 --out runs/room0 --set submap.tau_t=60\n\n"
         "  scfusion profile sim:0 --rate 30\n\n"
-        "  scfusion benchmark --rooms 20 --out runs/benchmark --workers 2"
+        "  scfusion accuracy --rooms 20 --out runs/benchmark --workers 2\n\n"
+        "  scfusion speed frontend sim:0 --frames 150"
     ),
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+)
+speed_app = typer.Typer(
+    help="Speed benchmarks against references measured in the same run, and mapping accuracy under pose drift "
+    "and with odometry (not tests; the scene benchmark is `scfusion accuracy`).",
+    no_args_is_help=True,
 )
 
 
@@ -70,6 +99,9 @@ def _root(
     )
     # PyOpenGL announces at INFO that its optional accelerator is missing; nothing a user can act on.
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
+    if ctx.invoked_subcommand in RENAMED:
+        old, new = ctx.invoked_subcommand, RENAMED[ctx.invoked_subcommand]
+        typer.echo(f"note: `scfusion {old}` is now `scfusion {new}`; the old name goes in a later release", err=True)
     try:
         if ctx.invoked_subcommand not in HOLDS_STOP_SIGNALS:
             release_process_signals()
@@ -80,27 +112,18 @@ def _root(
 
 
 def _register() -> None:
-    # Explicit, in pipeline order; each module adds its own commands.
-    from runners import (
-        bench_cmd,
-        benchmark_cmd,
-        config_cmd,
-        eval_scene_cmd,
-        eval_submaps_cmd,
-        gen_data_cmd,
-        inspect_cmd,
-        profile_cmd,
-        run_cmd,
-        sim_cmd,
-        sweep_cmd,
-        train_cmd,
-    )
-
+    # Explicit, in pipeline order; each module adds its own commands (the speed benchmarks to their group).
     for module in (
         config_cmd, inspect_cmd, run_cmd, profile_cmd, sim_cmd, gen_data_cmd, train_cmd, eval_submaps_cmd,
-        eval_scene_cmd, benchmark_cmd, sweep_cmd, bench_cmd,
+        eval_scene_cmd, benchmark_cmd, sweep_cmd,
     ):
         module.register(app)
+    for module in (bench_sim, bench_backend, bench_frontend, bench_completion, bench_blocks, bench_drift, bench_odometry):
+        module.register(speed_app)
+    app.add_typer(speed_app, name="speed")
+    # The old names (RENAMED), hidden from --help.
+    app.add_typer(speed_app, name="bench", hidden=True)
+    app.command("benchmark", hidden=True)(benchmark_cmd.accuracy)
 
 
 _register()

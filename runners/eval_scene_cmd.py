@@ -4,17 +4,26 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Optional
+from typing import Optional
 
 import numpy as np
 import typer
 import yaml
 
 from scfusion_ti.errors import UserError
+from scfusion_ti.evaluation.scannet_mesh import scannet_ground_truth
+from scfusion_ti.evaluation.scene import (
+    MapPrediction,
+    VoxelGrid,
+    load_ground_truth,
+    load_map_prediction,
+    sample_on_grid,
+    scene_confusions,
+    scene_scores,
+    table2_markdown,
+)
+from scfusion_ti.evaluation.trust import object_trust, outside_room, trust_markdown
 from scfusion_ti.run.folder import require_complete_run
-
-if TYPE_CHECKING:
-    from scfusion_ti.evaluation.scene import MapPrediction, VoxelGrid
 
 
 def eval_scene(
@@ -48,14 +57,6 @@ def eval_scene(
 
       scfusion eval-scene runs/scene0000 --scannet-gt scans/scene0000_00/scene0000_00_vh_clean_2.labels.ply
     """
-    from scfusion_ti.evaluation.scene import (
-        load_ground_truth,
-        load_map_prediction,
-        scene_confusions,
-        scene_scores,
-        table2_markdown,
-    )
-
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: run folder not found")
     marker = require_complete_run(run_dir)
@@ -66,8 +67,6 @@ def eval_scene(
     fusion_mode = _fusion_mode(run_dir)
     prediction = load_map_prediction(run_dir / "map.npz", fusion_mode=fusion_mode)
     if scannet_gt is not None:
-        from scfusion_ti.evaluation.scannet_mesh import scannet_ground_truth
-
         truth = scannet_ground_truth(scannet_gt, prediction.voxel_size)
     else:
         truth = load_ground_truth(ground_truth or run_dir / "gt_voxels.npz")
@@ -85,17 +84,15 @@ def eval_scene(
     typer.echo(f"wrote {json_path} and {json_path.with_suffix('.md')}", err=True)
 
 
-def _label_trust(room: Optional[str], source: object, run_dir: Path, truth: "VoxelGrid",
-                 prediction: "MapPrediction", fusion_mode: str) -> Optional[tuple[dict, str]]:
+def _label_trust(room: Optional[str], source: object, run_dir: Path, truth: VoxelGrid,
+                 prediction: MapPrediction, fusion_mode: str) -> Optional[tuple[dict, str]]:
     """(JSON, markdown) of the label-trust metrics when the run's room is a simulated one (--room, else
     the run's source); None when it is not. The rebuilt room must voxelize exactly to the ground truth
     (a UserError with --room, else a note and no trust numbers)."""
     named = room if room is not None else source
     if not isinstance(named, str) or not named:
         return None
-    from scfusion_ti.evaluation.scene import load_map_prediction, sample_on_grid
-    from scfusion_ti.evaluation.trust import object_trust, outside_room, trust_markdown
-    from sim_sensor.room_truth import room_truth, scene_of_source
+    from sim_sensor.room_truth import room_truth, scene_of_source  # trimesh and scipy load only here
 
     found = scene_of_source(named)
     if found is None:

@@ -7,6 +7,12 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from tqdm import tqdm
+
+from scfusion_ti.completion.shards import iter_split, load_split, read_manifest
+from scfusion_ti.errors import UserError
+from scfusion_ti.evaluation.metrics import markdown_table
+from scfusion_ti.limits import check_threads
 
 _TITLES = {
     "all": "All voxels",
@@ -30,16 +36,12 @@ def eval_submaps(
 
     Example: scfusion eval-submaps runs/train_full/best.pt data/submaps --out runs/train_full
     """
-    from scfusion_ti.limits import check_threads
-
     check_threads(threads, "--threads", zero_means="torch's default")  # before torch loads (seconds)
+    # torch loads only for this command, not for `scfusion --help`
     import torch
-    from tqdm import tqdm
 
     from scfusion_ti.completion.evaluate import report, split_confusions
     from scfusion_ti.completion.predictor import Completer
-    from scfusion_ti.completion.shards import iter_split, load_split, read_manifest
-    from scfusion_ti.errors import UserError
 
     if threads:
         torch.set_num_threads(threads)
@@ -73,8 +75,6 @@ def eval_submaps(
 
 
 def _markdown(result: dict) -> str:
-    from scfusion_ti.evaluation.metrics import markdown_table
-
     lines = [
         f"Sub-map evaluation of `{result['checkpoint']}` ({result['variant']}, width {result['width']:g}, "
         f"step {result['step']}) on the {result['split']} split of `{result['data']}` "

@@ -4,15 +4,20 @@ from __future__ import annotations
 
 import logging
 import shlex
+import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional
 
+import numpy as np
 import typer
 
 from runners.options import ConfigFile, ExecutorKind, RayAddress, SetOverrides
 from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
+from scfusion_ti.executors import make_executor
+from scfusion_ti.labels import NAMES
 from scfusion_ti.limits import check_trajectory_frames
+from sim_sensor.families import FAMILY_NAMES
 
 if TYPE_CHECKING:
     from scfusion_ti.datagen import DatasetSummary
@@ -72,14 +77,12 @@ def gen_data(
 
     On a Ray cluster: scfusion gen-data --rooms 240 --out data/submaps_v1 --executor ray --ray-address HEAD:6379
     """
-    from scfusion_ti.executors import make_executor
-
     _check_arguments(rooms, workers, first_seed, every, frames, submaps_per_room, val_fraction, test_fraction)
     heldout = _heldout_family(generator, heldout_family)
     executor = make_executor(executor_kind, workers, ray_address)
     config = resolve_config(config_file, overrides)
     _prepare(out, overwrite)
-    from scfusion_ti.datagen import RoomSettings, generate_dataset
+    from scfusion_ti.datagen import RoomSettings, generate_dataset  # Taichi and pyrender load only for this command
 
     command = _command_line(rooms, first_seed, every, frames, submaps_per_room, val_fraction, test_fraction,
                             config_file, overrides, generator, heldout)
@@ -93,8 +96,7 @@ def gen_data(
 
 def _heldout_family(generator: str, heldout_family: Optional[str]) -> Optional[str]:
     """The held-out family to use: None for v1 rooms or 'none'; a UserError for an unknown name."""
-    from sim_sensor.families import FAMILY_NAMES
-    from sim_sensor.scene import GENERATORS
+    from sim_sensor.scene import GENERATORS  # trimesh and scipy load only here (no renderer)
 
     if generator not in GENERATORS:
         raise UserError(f"--generator: unknown '{generator}' (expected {', '.join(GENERATORS)})")
@@ -133,9 +135,7 @@ def _check_arguments(rooms: int, workers: int, first_seed: int, every: int, fram
 
 def _prepare(out: Path, overwrite: bool) -> None:
     """Make --out ready: refuse finished data without --overwrite, keep an interrupted generation's rooms."""
-    import shutil
-
-    from scfusion_ti.datagen import existing_data, resumable_rooms
+    from scfusion_ti.datagen import existing_data, resumable_rooms  # Taichi and pyrender load only for this command
 
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder")
@@ -176,10 +176,6 @@ def _command_line(rooms: int, first_seed: int, every: int, frames: Optional[int]
 
 
 def _report(summary: "DatasetSummary") -> None:
-    import numpy as np
-
-    from scfusion_ti.labels import NAMES
-
     seconds = summary.seconds_per_room
     typer.echo(f"wrote {summary.folder} in {summary.wall_seconds:.0f} s "
                f"(manifest sha256 {summary.manifest_sha256[:12]})")

@@ -3,28 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Iterable, Optional
+from typing import Iterable
 
 import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from runners.options import (
-    CameraInfoTopic,
-    DepthScale,
-    DepthTopic,
-    Every,
-    FormatName,
-    Frames,
-    Intrinsics,
-    Odometry,
-    PoseTopic,
-    Trajectory,
-    UpAxis,
-)
-from scfusion_ti.cli_support import odometry_overrides, reader_options, resolve_config
+from runners.options import ReaderFlags, with_reader_options
+from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.sensor.base import SequenceReader
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.sensor.odometry import odometry_stage
@@ -133,19 +120,10 @@ def summary_table(source: str, reader: SequenceReader, stats: DepthStats) -> Tab
     return table
 
 
+@with_reader_options
 def inspect(
     source: str = typer.Argument(..., help="A recorded sequence (ScanNet export or .sens, TUM, Redwood, 7-Scenes, Replica), or sim:SEED."),
-    up: Optional[str] = UpAxis,
-    every: int = Every,
-    frames: Optional[int] = Frames,
-    intrinsics: Optional[str] = Intrinsics,
-    trajectory: Optional[Path] = Trajectory,
-    depth_scale: Optional[float] = DepthScale,
-    format_name: Optional[str] = FormatName,
-    odometry: Optional[str] = Odometry,
-    depth_topic: Optional[str] = DepthTopic,
-    camera_info_topic: Optional[str] = CameraInfoTopic,
-    pose_topic: Optional[str] = PoseTopic,
+    reading: ReaderFlags = ReaderFlags(),  # --up ... --pose-topic (runners/options.py)
 ) -> None:
     """Summarise a recorded sequence: format, frames, intrinsics, depth, invalid frames, up axis.
 
@@ -163,11 +141,8 @@ def inspect(
 
       scfusion inspect recording.bag  (lists the bag's topics and the ones read)
     """
-    settings = resolve_config(None, odometry_overrides(odometry)).odometry
-    topics = {"depth_topic": depth_topic, "camera_info_topic": camera_info_topic, "pose_topic": pose_topic}
-    options = reader_options(up, every, frames, intrinsics, trajectory, depth_scale, format_name=format_name,
-                             poses=settings.method == "none", topics=topics)
-    reader = odometry_stage(open_source(source, options), settings)
+    settings = resolve_config(None, reading.odometry_overrides()).odometry
+    reader = odometry_stage(open_source(source, reading.reader_options(poses=settings.method == "none")), settings)
     stats = depth_stats(reader)  # a UserError if no frame is usable
     Console(highlight=False, soft_wrap=True).print(summary_table(source, reader, stats))
 

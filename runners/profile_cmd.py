@@ -12,14 +12,28 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from runners.options import ConfigFile, Every, SetOverrides, UpAxis
-from runners.run_cmd import (BackendFlags, CameraSpeed, CheckpointOption, CRFSwitch, ScanPath, SimSensor,
-                             parse_camera_speed, parse_scan_path, parse_sim_sensor)
-from sim_sensor.source import sim_seed
+from runners.options import (
+    BackendFlags,
+    CameraSpeed,
+    CheckpointOption,
+    ConfigFile,
+    CRFSwitch,
+    Every,
+    ScanPath,
+    SetOverrides,
+    SimSensor,
+    UpAxis,
+    parse_camera_speed,
+    parse_scan_path,
+    parse_sim_sensor,
+)
 from scfusion_ti.cli_support import reader_options, resolve_config
+from scfusion_ti.config import replace
 from scfusion_ti.errors import UserError
-from scfusion_ti.run.rate_sweep import parse_size, parse_sweep
+from scfusion_ti.run.max_rate import find_max_rate
+from scfusion_ti.run.rate_sweep import parse_size, parse_sweep, write_sweep_plot
 from scfusion_ti.sensor.registry import open_source
+from sim_sensor.source import sim_seed
 
 DEFAULT_SIZES = ("320x240", "640x480")
 DEFAULT_VOXELS = (0.05, 0.08)
@@ -90,9 +104,10 @@ def profile(
 
       scfusion profile sim:0 --find-max-rate --sweep sensor=kinect_v1,realsense_d435 --sweep speed=1,2,3 --plot rates.png
     """
+    # Taichi and torch load only for this command (run.profile, run.session), not for `scfusion --help`
     from scfusion_ti import runtime
     from scfusion_ti.run.profile import limiting_stage, profile_rows
-    from scfusion_ti.run.run_pipeline import load_network
+    from scfusion_ti.run.session import load_network
 
     sizes = [parse_size(text) for text in (size or (("640x480",) if find_max_rate else DEFAULT_SIZES))]
     voxels = list(voxel or ((0.05,) if find_max_rate else DEFAULT_VOXELS))
@@ -172,7 +187,7 @@ class _SearchOptions:
     @property
     def _judging_s(self) -> float:
         """The shortest stream that can judge completion's lag (ProfileRow.long_enough)."""
-        from scfusion_ti.run.profile import LAG_BOUNDS_PER_RUN
+        from scfusion_ti.run.profile import LAG_BOUNDS_PER_RUN  # Taichi loads with run.profile
 
         return LAG_BOUNDS_PER_RUN * self.max_lag_s
 
@@ -189,8 +204,7 @@ class _SearchOptions:
 
 def _check_maps_fit(config, voxels: list[float]) -> None:
     """Every --voxel's map fits here (a one-line error before the first setting runs, not after the others)."""
-    from scfusion_ti.config import replace
-    from scfusion_ti.mapping.occupancy_map import check_map_fits
+    from scfusion_ti.mapping.occupancy_map import check_map_fits  # Taichi loads only for this command
 
     for voxel_size in voxels:
         check_map_fits(replace(config, map={"voxel_size": float(voxel_size)}).map)
@@ -198,8 +212,7 @@ def _check_maps_fit(config, voxels: list[float]) -> None:
 
 def _find_max_rates(console: Console, reader, config, completer, sizes: list[tuple[int, int]], voxels: list[float],
                     search: _SearchOptions) -> list[dict]:
-    from scfusion_ti.run.max_rate import find_max_rate
-    from scfusion_ti.run.profile import DecodedFrames, profile_setting
+    from scfusion_ti.run.profile import DecodedFrames, profile_setting  # Taichi loads only for this command
 
     max_lag_s, verify, repeats = search.max_lag_s, search.verify, search.repeats
     document = []
@@ -259,8 +272,6 @@ def _write_outputs(console: Console, document: list[dict], json_out: Optional[Pa
         json_out.write_text(json.dumps(document, indent=2) + "\n")
         console.print(f"wrote {json_out}")
     if plot is not None:
-        from scfusion_ti.run.rate_sweep import write_sweep_plot
-
         write_sweep_plot(plot, document)
         console.print(f"wrote {plot}")
 
@@ -289,8 +300,7 @@ class _SweepBase:
 
 def _sweep(console: Console, base: _SweepBase, axes, search: _SearchOptions) -> list[dict]:
     """--find-max-rate once per value of each swept axis, the other settings at the base's."""
-    from scfusion_ti.config import replace
-    from scfusion_ti.run.run_pipeline import load_network
+    from scfusion_ti.run.session import load_network  # Taichi and torch load only for this command
 
     entries = []
     for axis in axes:
@@ -361,7 +371,7 @@ CRITERION_STAGES = {"front_end": ("front-end", "input queue", "reader"), "comple
 
 
 def _criterion_limit(criterion: str, row, max_lag_s: float):
-    from scfusion_ti.run.profile import stage_loads
+    from scfusion_ti.run.profile import stage_loads  # Taichi loads with run.profile
 
     return next(load for load in stage_loads(row, max_lag_s) if load.stage in CRITERION_STAGES[criterion])
 
@@ -377,7 +387,7 @@ def _failure_cause(criterion: str, row, max_lag_s: float) -> str:
 
 
 def _row_document(row, max_lag_s: float) -> dict:
-    from scfusion_ti.run.profile import stage_loads
+    from scfusion_ti.run.profile import stage_loads  # Taichi loads with run.profile
 
     loads = stage_loads(row, max_lag_s)
     return {**asdict(row), "holds_rate": row.holds_rate, "limited_by": loads[0].stage,
@@ -412,7 +422,7 @@ def _table(rate: float) -> Table:
 
 
 def _add_row(table: Table, row, max_lag_s: float) -> None:
-    from scfusion_ti.run.profile import limiting_stage
+    from scfusion_ti.run.profile import limiting_stage  # Taichi loads with run.profile
 
     limit = limiting_stage(row, max_lag_s)
     table.add_row(

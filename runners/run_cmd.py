@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import signal
-from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Optional
@@ -13,26 +11,28 @@ import typer
 from rich.console import Console
 
 from runners.options import (
-    CameraInfoTopic,
+    BackendFlags,
+    CameraSpeed,
+    CheckpointOption,
     ConfigFile,
-    DepthScale,
-    DepthTopic,
-    Odometry,
-    PoseTopic,
-    Every,
-    FormatName,
-    Frames,
-    Intrinsics,
+    Covering,
+    CRFSwitch,
+    Fusion,
+    ReaderFlags,
+    ScanPath,
     SetOverrides,
-    Trajectory,
-    UpAxis,
+    SimSensor,
+    parse_camera_speed,
+    parse_scan_path,
+    parse_sim_sensor,
+    with_reader_options,
 )
-from runners.sim_cmd import PATH_CHOICES, SENSOR_CHOICES, check_camera_speed, check_path_option, check_sensor_option
-from scfusion_ti.cli_support import odometry_overrides, reader_options, resolve_config
+from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.folder import RunFolderLock, discard_failed_run, prepare_run_folder
 from scfusion_ti.run.resume import ResumePoint, check_resume_target, read_resume_point
 from scfusion_ti.run.input_warnings import collect_input_warnings
+from scfusion_ti.run.report import completion_line, frames_line, mode_text, rate_text, runtime_table, stop_text
 from scfusion_ti.run.signals import RunStopped, StopSignals, process_signals, stop_exit_code
 from scfusion_ti.sensor.odometry import OdometryReader, odometry_stage
 from scfusion_ti.sensor.registry import open_source
@@ -41,17 +41,12 @@ from sim_sensor.source import SIM_DEFAULT_FRAMES, sim_seed
 
 # Taichi loads only when a run starts: the CLI imports every command at start-up.
 if TYPE_CHECKING:
-    from scfusion_ti.run.run_pipeline import RunResult
+    from scfusion_ti.run.session import RunResult
 
 
 class Arch(str, Enum):
     cpu = "cpu"
     cuda = "cuda"
-
-
-class Fusion(str, Enum):
-    gated = "gated"
-    naive = "naive"
 
 
 class Viewer(str, Enum):
@@ -63,42 +58,12 @@ class Colour(str, Enum):
     rgb = "rgb"
 
 
-class Covering(str, Enum):
-    frustum = "frustum"
-    grid = "grid"
-    lattice = "lattice"
-
-
 INTERRUPTED_EXIT = 130  # the shell's status for Ctrl-C; the outputs are complete all the same
 # SIGTERM gives 143 and SIGHUP 129 (128 + the signal's number), outputs complete too.
 # A run that went to its end but failed (no frame integrated, or semantic completion failed: every
 # sub-map, or the worker's processes): its outputs are written, one line on stderr says why.
 # (A user's mistake found before any work is exit 2: runners/cli.py.)
 RUN_FAILED_EXIT = 1
-
-
-@dataclass(frozen=True)
-class BackendFlags:
-    """The back-end flags of `scfusion run` (and `scfusion profile`)."""
-
-    no_completion: bool = False
-    crf: Optional[bool] = None  # None: the config's crf.enabled
-    sync_completion: bool = False
-    fusion: Optional[Fusion] = None
-    covering: Optional[Covering] = None
-    checkpoint: Optional[Path] = None
-
-    def overrides(self) -> list[str]:
-        more = ["pipeline.completion=false"] if self.no_completion else []
-        more += [f"crf.enabled={str(self.crf).lower()}"] if self.crf is not None else []
-        more += ["pipeline.sync_completion=true"] if self.sync_completion else []
-        more += [f"fusion.mode={self.fusion.value}"] if self.fusion is not None else []
-        more += [f"submap.covering={self.covering.value}"] if self.covering is not None else []
-        if self.checkpoint is not None:
-            if not self.checkpoint.is_file():
-                raise UserError(f"{self.checkpoint}: --checkpoint file not found")
-            more.append(f"network.checkpoint={json.dumps(str(self.checkpoint.resolve()))}")
-        return more
 
 
 def _flag_overrides(backend: BackendFlags, arch: Optional[Arch], threads: Optional[int],
@@ -127,52 +92,11 @@ def parse_sim_frames(text: Optional[str], source: str) -> Optional[int]:
     return int(text)
 
 
-def parse_sim_sensor(name: Optional[str], source: str) -> dict[str, str]:
-    """--sensor: the sim: recording's sensor model, as open_source's scheme options ({} when not given)."""
-    if name is None:
-        return {}
-    if sim_seed(source) is None:
-        raise UserError("--sensor applies to sim: sources only")
-    check_sensor_option(name)
-    return {"sensor": name}
-
-
-def parse_camera_speed(speed: Optional[float], source: str) -> dict[str, float]:
-    """--camera-speed: the sim: recording's camera that many times faster along the same walk, as
-    open_source's scheme options ({} when not given)."""
-    if speed is None:
-        return {}
-    if sim_seed(source) is None:
-        raise UserError("--camera-speed applies to sim: sources only (a recording's speed is its own)")
-    speed = check_camera_speed(speed)
-    return {} if speed == 1.0 else {"speed": speed}
-
-
-def parse_scan_path(name: Optional[str], source: str) -> dict[str, str]:
-    """--path: the sim: recording's scan path, as open_source's scheme options ({} when not given
-    or the default walk, so that the walk's recording is asked for as before)."""
-    if name is None:
-        return {}
-    if sim_seed(source) is None:
-        raise UserError("--path applies to sim: sources only (a recording's path is its own)")
-    return {} if check_path_option(name) == "walk" else {"path": name}
-
-
 SimFrames = typer.Option(
     None, "--sim-frames", help=f"sim:SEED only: trajectory length in frames at 30 Hz (default {SIM_DEFAULT_FRAMES}), "
     "or 'full' for a whole scan of the room; rendered once into the cache."
 )
-SimSensor = typer.Option(None, "--sensor", help="sim:SEED only: the depth sensor " + SENSOR_CHOICES)
-CameraSpeed = typer.Option(
-    None, "--camera-speed", help="sim:SEED only: the camera this many times faster along the same path, still at "
-    "30 Hz (e.g. 2: twice the distance between frames); rendered once into the cache."
-)
-ScanPath = typer.Option(None, "--path", help="sim:SEED only: the scan path: " + PATH_CHOICES)
 NoCompletion = typer.Option(False, "--no-completion", help="Mapping only: no semantic completion.")
-CRFSwitch = typer.Option(
-    None, "--crf/--no-crf", help="Regularise completed sub-maps with the dense CRF, or not (default: crf.enabled, off: "
-    "on 30 Hz streams it lowers the mean IoU, see docs/RESULTS.md; it helps on sparse, skip-frame input)."
-)
 SyncCompletion = typer.Option(
     False, "--sync-completion", help="Complete every due sub-map before the next frame: deterministic, "
     "not real time (tests and benchmark tables)."
@@ -182,11 +106,9 @@ CoveringOption = typer.Option(
     None, "--covering", help="Sub-map covering: frustum (default), grid, or lattice (a global grid whose boxes "
     "overlap by submap.lattice_overlap voxels)."
 )
-CheckpointOption = typer.Option(
-    None, "--checkpoint", help="Completion weights (default: network.checkpoint, else the shipped weights)."
-)
 
 
+@with_reader_options
 def run(
     source: str = typer.Argument(..., help="A recorded sequence (ScanNet export or .sens, TUM, Redwood, 7-Scenes, Replica), or sim:SEED (a simulated room)."),
     out: Optional[Path] = typer.Option(
@@ -216,17 +138,7 @@ def run(
     sensor: Optional[str] = SimSensor,
     camera_speed: Optional[float] = CameraSpeed,
     path: Optional[str] = ScanPath,
-    up: Optional[str] = UpAxis,
-    every: int = Every,
-    frames: Optional[int] = Frames,
-    intrinsics: Optional[str] = Intrinsics,
-    trajectory: Optional[Path] = Trajectory,
-    depth_scale: Optional[float] = DepthScale,
-    format_name: Optional[str] = FormatName,
-    odometry: Optional[str] = Odometry,
-    depth_topic: Optional[str] = DepthTopic,
-    camera_info_topic: Optional[str] = CameraInfoTopic,
-    pose_topic: Optional[str] = PoseTopic,
+    reading: ReaderFlags = ReaderFlags(),  # --up ... --pose-topic (runners/options.py)
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
@@ -273,24 +185,20 @@ def run(
     signals = process_signals() or StopSignals()
     try:
         with signals.deferred():
-            from scfusion_ti.run.report import mode_text, rate_text
-            from scfusion_ti.run.run_pipeline import RunPipeline, ViewerSettings  # Taichi (and torch) load here
+            from scfusion_ti.run.session import RunSession, ViewerSettings  # Taichi (and torch) load here
         signals.raise_if_stopped()
         backend = BackendFlags(no_completion, crf, sync_completion, fusion, covering, checkpoint)
         point = _resume_point(resume, config_file, out)
         config = resolve_config(point.config if point else config_file, overrides,
-                                *_flag_overrides(backend, arch, threads, colour), *odometry_overrides(odometry))
+                                *_flag_overrides(backend, arch, threads, colour), *reading.odometry_overrides())
         if point is not None and config.odometry.method != "none":
             raise UserError("--resume cannot continue a run with odometry (the tracker's state is not saved): "
                             "run the recording again from its start")
         length = parse_sim_frames(sim_frames, source)
         seen_by = {**parse_sim_sensor(sensor, source), **parse_camera_speed(camera_speed, source),
                    **parse_scan_path(path, source)}
-        options = reader_options(up, every, frames, intrinsics, trajectory, depth_scale,
-                                 start_after=point.last_frame if point else None, format_name=format_name,
-                                 colour=config.output.colour == "rgb", poses=config.odometry.method == "none",
-                                 topics={"depth_topic": depth_topic, "camera_info_topic": camera_info_topic,
-                                         "pose_topic": pose_topic})
+        options = reading.reader_options(start_after=point.last_frame if point else None,
+                                         colour=config.output.colour == "rgb", poses=config.odometry.method == "none")
         with collect_input_warnings() as opening, signals.interruptible():
             # Rendering a sim: recording into its cache may take minutes: a signal stops it at once
             # (the cache renames a recording into place only when it is complete).
@@ -310,7 +218,7 @@ def run(
             if isinstance(reader, OdometryReader):
                 console.print(reader.describe())
             view = ViewerSettings(spawn=viewer is Viewer.rerun, save=rerun_save)
-            result = RunPipeline(reader, config, folder, source, rate, progress, resume=point, viewer=view,
+            result = RunSession(reader, config, folder, source, rate, progress, resume=point, viewer=view,
                                  input_warnings=opening.messages).run()
     except KeyboardInterrupt as stop:  # a stop signal before the first frame: nothing was written
         discard_failed_run(folder, created)
@@ -334,8 +242,6 @@ def _resume_point(resume: Optional[Path], config_file: Optional[Path], out: Opti
 
 
 def _print_result(console: Console, result: RunResult, signals: StopSignals) -> None:
-    from scfusion_ti.run.report import completion_line, frames_line, runtime_table, stop_text
-
     console.print(runtime_table(result.timings, result.stages_off))
     console.print(f"frames: {frames_line(result.timings['frames'], result.facts.skip_reasons)}")
     if not result.facts.mapping_only:

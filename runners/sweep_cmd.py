@@ -1,5 +1,5 @@
 """`scfusion sweep`: choose back-end settings (CRF, fusion) on validation rooms, every variant of a room
-in one process (scfusion_ti/evaluation/sweep.py), resumable and parallel over rooms."""
+in one process (scfusion_ti/bench/sweep.py), resumable and parallel over rooms."""
 
 from __future__ import annotations
 
@@ -13,11 +13,18 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from tqdm import tqdm
 
 from runners.options import SetOverrides
+from scfusion_ti.bench.scene_plan import PROTOCOLS_BY_KEY, load_confusions, save_confusions, total_confusions
 from scfusion_ti.cli_support import resolve_config
+from scfusion_ti.config import replace
 from scfusion_ti.errors import UserError
+from scfusion_ti.evaluation.scene import scene_scores
 from scfusion_ti.limits import check_workers
+from scfusion_ti.sensor.base import ReaderOptions
+from scfusion_ti.sensor.registry import open_source
+from sim_sensor.recording_spec import RecordingSpec
 
 # Held-out rooms the reported tables use; a sweep never runs on them.
 REPORTED_SEEDS = range(0, 20)
@@ -26,7 +33,7 @@ REPORTED_SEEDS = range(0, 20)
 def sweep(
     variants_file: Path = typer.Option(..., "--variants", help="Variants, one per line: 'NAME: section.key=value ...'."),
     out: Path = typer.Option(..., "--out", help="Folder for the per-room scores (resumable)."),
-    protocol: str = typer.Option("skip", "--protocol", help="skip or stream (as in scfusion benchmark)."),
+    protocol: str = typer.Option("skip", "--protocol", help="skip or stream (as in scfusion accuracy)."),
     first_seed: int = typer.Option(900, "--first-seed", help="First validation room (never 0..19, never >= 1000)."),
     rooms: int = typer.Option(40, "--rooms", help="Validation rooms from --first-seed."),
     workers: int = typer.Option(2, "--workers", help="Rooms in parallel (separate processes)."),
@@ -43,8 +50,7 @@ def sweep(
 
       scfusion sweep --variants docs/crf_variants.txt --out runs/crf_sweep --first-seed 900 --rooms 40
     """
-    from scfusion_ti.evaluation.benchmark import PROTOCOLS_BY_KEY
-    from scfusion_ti.evaluation.sweep import parse_variants
+    from scfusion_ti.bench.sweep import parse_variants  # Taichi and torch load only for this command
 
     if not variants_file.is_file():
         raise UserError(f"{variants_file}: variants file not found")
@@ -64,10 +70,10 @@ def sweep(
     if only_room is not None:
         _sweep_one_room(only_room, chosen, variants, out, checkpoint, settings, workers)
         return
-    from sim_sensor.cache import recording_for
+    from sim_sensor.cache import recording_for  # pyrender loads only here
 
     for seed in seeds:  # rendered once, before the parallel rooms, so they never race on the cache
-        recording_for(seed, chosen.trajectory_frames, True, every=chosen.every)
+        recording_for(RecordingSpec(seed, chosen.trajectory_frames, True, every=chosen.every))
     failed = _run_rooms(seeds, variants, out / chosen.key, sys.argv[1:], workers)
     table = _table(seeds, variants, out / chosen.key, reference or variants[0].name)
     header = (f"Sweep: {chosen.label}; validation rooms {seeds[0]}..{seeds[-1]}; "
@@ -83,8 +89,6 @@ def _room_folder(out: Path, seed: int) -> Path:
 
 
 def _run_rooms(seeds: list[int], variants: list, out: Path, argv: list[str], workers: int) -> list[Path]:
-    from tqdm import tqdm
-
     def done(seed: int) -> bool:
         return all((_room_folder(out, seed) / f"{v.name}.npz").is_file() for v in variants)
 
@@ -110,12 +114,9 @@ def _run_rooms(seeds: list[int], variants: list, out: Path, argv: list[str], wor
 
 def _sweep_one_room(seed: int, protocol, variants: list, out: Path, checkpoint: Optional[Path],
                     settings: list[str], workers: int) -> None:
+    # Taichi and torch load only for this command
+    from scfusion_ti.bench.sweep import sweep_room
     from scfusion_ti.completion.predictor import load_completer
-    from scfusion_ti.config import replace
-    from scfusion_ti.evaluation.benchmark import save_confusions
-    from scfusion_ti.evaluation.sweep import sweep_room
-    from scfusion_ti.sensor.base import ReaderOptions
-    from scfusion_ti.sensor.registry import open_source
 
     base = resolve_config(None, settings, "pipeline.sync_completion=true")
     if workers > 1 and base.pipeline.taichi_threads == 0:
@@ -137,9 +138,6 @@ def _sweep_one_room(seed: int, protocol, variants: list, out: Path, checkpoint: 
 
 
 def _table(seeds: list[int], variants: list, out: Path, reference: str) -> str:
-    from scfusion_ti.evaluation.benchmark import load_confusions, total_confusions
-    from scfusion_ti.evaluation.scene import scene_scores
-
     names = [v.name for v in variants]
     if reference not in names:
         raise UserError(f"--reference: no variant named '{reference}'")

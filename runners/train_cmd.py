@@ -9,6 +9,8 @@ import typer
 
 from runners.options import ConfigFile, SetOverrides
 from scfusion_ti.cli_support import resolve_config
+from scfusion_ti.config import config_to_dict
+from scfusion_ti.limits import check_threads
 
 
 def train(
@@ -65,14 +67,12 @@ def train(
 
     On several processes: torchrun --nproc-per-node 2 -m runners.cli train ... (docs/TRAINING.md).
     """
-    from scfusion_ti.limits import check_threads
-
     check_threads(threads, "--threads", zero_means="torch's default")  # before torch loads (seconds)
+    # torch loads only for this command, not for `scfusion --help`
     import torch
 
     from scfusion_ti.completion.distributed import group_from_env
     from scfusion_ti.completion.train import Budget, train_model
-    from scfusion_ti.config import config_to_dict
 
     if threads:
         torch.set_num_threads(threads)

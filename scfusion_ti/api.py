@@ -37,10 +37,22 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from scfusion_ti.config import Config
-from scfusion_ti.errors import SystemClosedError, UserError
-from scfusion_ti.geometry import UP_CHOICES, auto_up_axis, intrinsics_matrix, intrinsics_problem, pose_problem
+from scfusion_ti.backend.stats import CompletionStatus
+from scfusion_ti.config import Config, load_config
+from scfusion_ti.errors import SystemClosedError, UserError, missing_extra
+from scfusion_ti.geometry import (
+    UP_CHOICES,
+    auto_up_axis,
+    intrinsics_matrix,
+    intrinsics_problem,
+    pose_problem,
+    world_to_map_for_up,
+)
+from scfusion_ti.map_states import STATE_OCCUPIED
 from scfusion_ti.sensor.base import ReaderOptions, SequenceReader
+from scfusion_ti.sensor.frame import Frame
+from scfusion_ti.sensor.registry import open_source
+from sim_sensor.source import register, sim_seed
 
 if TYPE_CHECKING:
     import trimesh
@@ -71,9 +83,6 @@ def open_sequence(
     colour, for a config with output.colour = rgb.
     Iterate it for `Frame`s; a bad frame is skipped (`reader.skipped`), a source that cannot be read
     at all raises `UserError`."""
-    from scfusion_ti.sensor.registry import open_source
-    from sim_sensor.source import register, sim_seed
-
     register()
     options = ReaderOptions(up=up, every=every, frames=frames, intrinsics=intrinsics, depth_scale=depth_scale,
                             format=format, colour=colour)
@@ -97,6 +106,8 @@ def prepare_system(config: Config, completer: Completes | None = None) -> Comple
     """What a system needs before its map is placed, each step a one-line error where it fails: the
     map's size checked against this machine, the network of config.network loaded (completion on and
     no `completer` handed in), Taichi started. Returns the completer (None: mapping only)."""
+    # Taichi, torch and the map load here and below, not at the top: `import scfusion_ti` and its
+    # public names load neither (module docstring).
     from scfusion_ti import runtime
     from scfusion_ti.mapping.occupancy_map import check_map_fits
 
@@ -202,8 +213,6 @@ class DepthReconstruction:
         completer: Completes | None = None,
     ) -> None:
         if config is None:
-            from scfusion_ti.config import load_config
-
             config = load_config()
         self.config = config
         self.intrinsics = _camera_matrix(intrinsics)
@@ -236,13 +245,9 @@ class DepthReconstruction:
         depth_m = _depth_in_metres(depth, self.depth_scale, (self.height, self.width))
         camera = self.intrinsics if intrinsics is None else _camera_matrix(intrinsics)
         pose = _rigid_pose(camera_to_world)
-        from scfusion_ti.sensor.frame import Frame
-
         index = self._calls
         frame = Frame(index, index / NOMINAL_RATE_HZ, depth_m, camera, pose, source="integrate()")
         if self._system is None:
-            from scfusion_ti.geometry import world_to_map_for_up
-
             axis = auto_up_axis(pose) if self.up == "auto" else self.up
             self._system = start_system(self.config, world_to_map_for_up(axis), pose, self.floor_height,
                                         self._completer)
@@ -269,7 +274,6 @@ class DepthReconstruction:
         if self._system is None:
             return OccupiedVoxels(np.zeros((0, 3)), np.zeros(0, np.uint8), np.zeros(0, np.float32),
                                   np.zeros(0, np.float32), np.zeros(0, bool))
-        from scfusion_ti.mapping.export import STATE_OCCUPIED
         from scfusion_ti.mapping.mesh import in_frame
 
         arrays = self._system.export()
@@ -308,10 +312,8 @@ class DepthReconstruction:
         `mesh().labels`, in the same vertex order. Needs open3d (the `bench` extra)."""
         self._check_open("to_open3d")
         try:
-            import open3d
+            import open3d  # optional: the bench extra
         except ImportError as missing:
-            from scfusion_ti.errors import missing_extra
-
             raise missing_extra("DepthReconstruction.to_open3d", "open3d", "bench", missing) from None
         mesh = self.mesh()
         result = open3d.geometry.TriangleMesh(open3d.utility.Vector3dVector(mesh.vertices),
@@ -347,8 +349,6 @@ class DepthReconstruction:
         line why completion is not working, None while it works; readable after `close()` too."""
         if self._system is not None:
             return self._system.completion_status
-        from scfusion_ti.backend.stats import CompletionStatus
-
         return CompletionStatus(enabled=self.config.pipeline.completion)
 
     def _scfusion(self, what: str) -> SCFusion:

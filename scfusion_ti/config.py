@@ -253,7 +253,7 @@ class NetworkConfig(_Section):
     checkpoint: str | None = Field(None, description="null: the shipped weights")
     engine: EngineName = Field(
         "auto", description="inference engine: auto (the fastest engine accepted against torch on the held-out "
-        "sub-maps, if installed: completion/engines.py, `scfusion bench completion`) or one by name",
+        "sub-maps, if installed: completion/engines.py, `scfusion speed completion`) or one by name",
     )
 
 

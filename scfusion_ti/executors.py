@@ -10,6 +10,7 @@ and only when asked for. Base layer: nothing from the rest of the package but er
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import socket
 import uuid
@@ -98,7 +99,7 @@ def map_unordered(task: Callable[[Item], Result], items: Sequence[Item], executo
 def import_ray() -> "ModuleType":
     """The ray module, or the one-line UserError that says how to install it."""
     try:
-        import ray
+        import ray  # optional (the ray extra): imported only when --executor ray asks for it
     except ImportError:
         raise UserError(RAY_MISSING) from None
     return ray
@@ -114,8 +115,6 @@ def _call_indexed(task: Callable[[Item], Result], job: tuple[int, Item]) -> tupl
 
 def _process_map(task: Callable[[Item], Result], items: Sequence[Item], workers: int,
                  setup: WorkerSetup | None) -> Iterator[tuple[int, Result]]:
-    import multiprocessing
-
     # spawn, not fork: a forked child would inherit this process's Taichi and OpenGL state.
     context = multiprocessing.get_context("spawn")
     initializer, initargs = (setup.function, setup.args) if setup is not None else (None, ())

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import taichi as ti
 
+from scfusion_ti.backend.floor import FloorTracker
 from scfusion_ti.backend.stats import BackendStats, CompletionCounts, CompletionStatus
 from scfusion_ti.config import Config
 from scfusion_ti.errors import SystemClosedError
@@ -38,6 +39,7 @@ from scfusion_ti.stages import (  # noqa: F401 - re-exported: the stage names' h
     SUBMAP_EXTRACTION,
     SUBMAP_FUSION,
 )
+from scfusion_ti.submap import DueBox
 from scfusion_ti.timing import Samples, StageTimer
 
 # The back-end (and torch with it) loads only when completion is on: mapping-only runs start faster.
@@ -108,6 +110,7 @@ class PoseSample:
 def _worker_class(kind: str, completer: Completes) -> type:
     """pipeline.worker resolved: auto is a process for a completer that can be rebuilt from the
     config (load_completer's), a thread for one handed in by code; process asks for one."""
+    # The back-end loads torch: imported with completion on only, here and in _start_backend.
     from scfusion_ti.backend.worker import CompletionWorker
     from scfusion_ti.backend.worker_process import ProcessCompletionWorker, can_pickle
 
@@ -165,8 +168,7 @@ class SCFusion:
         self._mapping_only = self._scheduler is None
 
     def _start_backend(self, completer: Completes, floor_height: float | None) -> CompletionScheduler:
-        from scfusion_ti.backend.floor import FloorTracker
-        from scfusion_ti.backend.scheduler import CompletionScheduler
+        from scfusion_ti.backend.scheduler import CompletionScheduler  # torch: completion on only
         from scfusion_ti.backend.worker import CompletionWorker
         from scfusion_ti.backend.worker_process import ProcessWorkerPool
 
@@ -259,8 +261,6 @@ class SCFusion:
             self._scheduler.floor.restore(floor)
         queued = state.get("queued")
         if self._scheduler is not None and isinstance(queued, list) and queued:
-            from scfusion_ti.submap import DueBox
-
             self._scheduler.put_back([DueBox((int(box["anchor"][0]), int(box["anchor"][1]), int(box["anchor"][2])),
                                              float(box["priority"]), int(box["queued_frame"]),
                                              int(box["measured_frame"])) for box in queued])

@@ -1,4 +1,4 @@
-"""Families of v2 rooms: named styles that fix how a room is shaped and furnished.
+"""Families of the family rooms (generator v2): named styles that fix how a room is shaped and furnished.
 
 A family sets the footprints and sizes a room may take, its ceiling heights and windows, how
 full it gets, and which variants of each piece it prefers (legs, table tops, chairs, sofas, beds,

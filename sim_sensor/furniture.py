@@ -48,11 +48,11 @@ def facing_yaw(direction: np.ndarray) -> float:
     return math.atan2(-float(direction[0]), float(direction[1]))
 
 
-def _box(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float, label: int) -> Primitive:
+def box(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float, label: int) -> Primitive:
     return box_from_bounds((x0, y0, z0), (x1, y1, z1), label)
 
 
-def _cyl(x: float, y: float, z0: float, z1: float, radius: float, label: int) -> Primitive:
+def cyl(x: float, y: float, z0: float, z1: float, radius: float, label: int) -> Primitive:
     return Cylinder(center_xy=(x, y), z_min=z0, z_max=z1, radius=radius, label=label)
 
 
@@ -69,14 +69,14 @@ def leg_set(kind: str, x0: float, x1: float, y0: float, y1: float, z1: float, la
     size, or (`panel`) two solid side panels `size` thick along its depth."""
     assert kind in LEG_KINDS, f"unknown leg kind {kind!r}"
     if kind == "panel":
-        return [_box(x0, x0 + size, y0, y1, 0.0, z1, label), _box(x1 - size, x1, y0, y1, 0.0, z1, label)]
+        return [box(x0, x0 + size, y0, y1, 0.0, z1, label), box(x1 - size, x1, y0, y1, 0.0, z1, label)]
     legs: list[Primitive] = []
     for x in (x0 + size, x1 - size):
         for y in (y0 + size, y1 - size):
             if kind == "round":
-                legs.append(_cyl(x, y, 0.0, z1, 0.6 * size, label))
+                legs.append(cyl(x, y, 0.0, z1, 0.6 * size, label))
             else:
-                legs.append(_box(x - 0.5 * size, x + 0.5 * size, y - 0.5 * size, y + 0.5 * size, 0.0, z1, label))
+                legs.append(box(x - 0.5 * size, x + 0.5 * size, y - 0.5 * size, y + 0.5 * size, 0.0, z1, label))
     return legs
 
 
@@ -127,9 +127,9 @@ def items_on(
             continue
         placed.append(rect)
         if kind in ("cup", "vase", "bowl", "bottle"):
-            items.append(_cyl(cx, cy, z, z + height, width / 2, labels.OBJECTS))
+            items.append(cyl(cx, cy, z, z + height, width / 2, labels.OBJECTS))
         else:
-            items.append(_box(rect[0], rect[2], rect[1], rect[3], z, z + height, labels.OBJECTS))
+            items.append(box(rect[0], rect[2], rect[1], rect[3], z, z + height, labels.OBJECTS))
     return items
 
 
@@ -148,10 +148,10 @@ def chair(rng: Rng, kind: str = "dining") -> Piece:
         arm, back_t = rng.uniform(0.08, 0.15), rng.uniform(0.12, 0.2)
         top = seat + rng.uniform(0.35, 0.5)
         parts = [
-            _box(-width / 2, width / 2, 0, depth, 0.1, seat, c),
-            _box(-width / 2, width / 2, 0, back_t, seat, top, c),
-            _box(-width / 2, -width / 2 + arm, back_t, depth, seat, seat + 0.2, c),
-            _box(width / 2 - arm, width / 2, back_t, depth, seat, seat + 0.2, c),
+            box(-width / 2, width / 2, 0, depth, 0.1, seat, c),
+            box(-width / 2, width / 2, 0, back_t, seat, top, c),
+            box(-width / 2, -width / 2 + arm, back_t, depth, seat, seat + 0.2, c),
+            box(width / 2 - arm, width / 2, back_t, depth, seat, seat + 0.2, c),
             *_legs(rng, -width / 2, width / 2, 0, depth, 0.1, c, 0.05),
         ]
         return Piece("armchair", tuple(parts))
@@ -159,13 +159,13 @@ def chair(rng: Rng, kind: str = "dining") -> Piece:
     seat, thick = rng.uniform(0.43, 0.48), 0.05
     back_top = seat + rng.uniform(0.35, 0.5)
     parts = [
-        _box(-width / 2, width / 2, 0, depth, seat - thick, seat, c),
-        _box(-width / 2, width / 2, 0, 0.05, seat, back_top, c),
+        box(-width / 2, width / 2, 0, depth, seat - thick, seat, c),
+        box(-width / 2, width / 2, 0, 0.05, seat, back_top, c),
     ]
     if kind == "office":
         parts += [
-            _cyl(0.0, depth / 2, 0.0, 0.06, 0.28, c),
-            _cyl(0.0, depth / 2, 0.06, seat - thick, 0.03, c),
+            cyl(0.0, depth / 2, 0.0, 0.06, 0.28, c),
+            cyl(0.0, depth / 2, 0.06, seat - thick, 0.03, c),
         ]
     else:
         parts += _legs(rng, -width / 2, width / 2, 0, depth, seat - thick, c, 0.04)
@@ -183,17 +183,17 @@ def table(rng: Rng, kind: str = "dining", lamp: bool = False) -> Piece:
     }[kind]
     width, depth, height = (float(rng.uniform(*r)) for r in sizes)
     top = float(rng.uniform(0.03, 0.05))
-    parts: list[Primitive] = [_box(-width / 2, width / 2, 0, depth, height - top, height, t)]
+    parts: list[Primitive] = [box(-width / 2, width / 2, 0, depth, height - top, height, t)]
     if kind == "desk" and rng.random() < 0.5:  # side panels and a drawer unit instead of legs
         parts += [
-            _box(-width / 2, -width / 2 + 0.03, 0.02, depth - 0.02, 0, height - top, t),
-            _box(width / 2 - 0.03, width / 2, 0.02, depth - 0.02, 0, height - top, t),
-            _box(width / 2 - 0.45, width / 2 - 0.03, 0.02, depth - 0.05, height - top - 0.45, height - top, t),
+            box(-width / 2, -width / 2 + 0.03, 0.02, depth - 0.02, 0, height - top, t),
+            box(width / 2 - 0.03, width / 2, 0.02, depth - 0.02, 0, height - top, t),
+            box(width / 2 - 0.45, width / 2 - 0.03, 0.02, depth - 0.05, height - top - 0.45, height - top, t),
         ]
     else:
         parts += _legs(rng, -width / 2, width / 2, 0, depth, height - top, t, float(rng.uniform(0.04, 0.07)))
     if kind == "coffee" and rng.random() < 0.5:  # a lower shelf
-        parts.append(_box(-width / 2 + 0.05, width / 2 - 0.05, 0.05, depth - 0.05, 0.1, 0.13, t))
+        parts.append(box(-width / 2 + 0.05, width / 2 - 0.05, 0.05, depth - 0.05, 0.1, 0.13, t))
     occupied: list[tuple[float, float, float, float]] = []
     if lamp:  # on the back right corner
         x, y = width / 2 - 0.17, 0.17
@@ -209,9 +209,9 @@ def round_table(rng: Rng) -> tuple[Piece, float]:
     t = labels.TABLE
     radius, height = float(rng.uniform(0.45, 0.6)), float(rng.uniform(0.72, 0.76))
     parts = [
-        _cyl(0, 0, height - 0.04, height, radius, t),
-        _cyl(0, 0, 0.03, height - 0.04, 0.05, t),
-        _cyl(0, 0, 0.0, 0.03, 0.3, t),
+        cyl(0, 0, height - 0.04, height, radius, t),
+        cyl(0, 0, 0.03, height - 0.04, 0.05, t),
+        cyl(0, 0, 0.0, 0.03, 0.3, t),
     ]
     half = radius / math.sqrt(2.0)
     parts += items_on(rng, -half, half, -half, half, height, int(rng.integers(1, 4)))
@@ -229,21 +229,21 @@ def bed(rng: Rng) -> Piece:
     head_t, head_h = float(rng.uniform(0.05, 0.1)), float(rng.uniform(0.9, 1.2))
     mattress_top = frame_top + float(rng.uniform(0.18, 0.25))
     parts: list[Primitive] = [
-        _box(-width / 2 - 0.02, width / 2 + 0.02, 0, head_t, 0, head_h, b),
-        _box(-width / 2, width / 2, head_t, length, 0, frame_top, b),
-        _box(-width / 2 + 0.02, width / 2 - 0.02, head_t + 0.02, length - 0.02, frame_top, mattress_top, b),
+        box(-width / 2 - 0.02, width / 2 + 0.02, 0, head_t, 0, head_h, b),
+        box(-width / 2, width / 2, head_t, length, 0, frame_top, b),
+        box(-width / 2 + 0.02, width / 2 - 0.02, head_t + 0.02, length - 0.02, frame_top, mattress_top, b),
     ]
     if rng.random() < 0.4:
-        parts.append(_box(-width / 2 - 0.02, width / 2 + 0.02, length, length + 0.05, 0, frame_top + 0.25, b))
+        parts.append(box(-width / 2 - 0.02, width / 2 + 0.02, length, length + 0.05, 0, frame_top + 0.25, b))
     if rng.random() < 0.6:  # a blanket over the lower part of the mattress
-        parts.append(_box(-width / 2 + 0.02, width / 2 - 0.02, length * 0.4, length - 0.02, mattress_top, mattress_top + 0.04, b))
+        parts.append(box(-width / 2 + 0.02, width / 2 - 0.02, length * 0.4, length - 0.02, mattress_top, mattress_top + 0.04, b))
     n_pillows = 1 if width < 1.2 else 2
     pillow_w = min(0.6, (width - 0.1) / n_pillows - 0.05)
     for i in range(n_pillows):
         cx = -width / 2 + (i + 0.5) * width / n_pillows
         y0 = head_t + 0.06
         parts.append(
-            _box(cx - pillow_w / 2, cx + pillow_w / 2, y0, y0 + float(rng.uniform(0.3, 0.4)),
+            box(cx - pillow_w / 2, cx + pillow_w / 2, y0, y0 + float(rng.uniform(0.3, 0.4)),
                  mattress_top, mattress_top + float(rng.uniform(0.1, 0.15)), labels.OBJECTS)
         )
     return Piece("bed", tuple(parts))
@@ -258,10 +258,10 @@ def sofa(rng: Rng, seats: int | None = None) -> Piece:
     back_t, back_top = float(rng.uniform(0.15, 0.25)), float(rng.uniform(0.75, 0.9))
     arm_w, arm_top = float(rng.uniform(0.1, 0.2)), float(rng.uniform(0.55, 0.65))
     parts: list[Primitive] = [
-        _box(-width / 2, width / 2, 0, depth, 0.08, seat, s),
-        _box(-width / 2, width / 2, 0, back_t, seat, back_top, s),
-        _box(-width / 2, -width / 2 + arm_w, back_t, depth, seat, arm_top, s),
-        _box(width / 2 - arm_w, width / 2, back_t, depth, seat, arm_top, s),
+        box(-width / 2, width / 2, 0, depth, 0.08, seat, s),
+        box(-width / 2, width / 2, 0, back_t, seat, back_top, s),
+        box(-width / 2, -width / 2 + arm_w, back_t, depth, seat, arm_top, s),
+        box(width / 2 - arm_w, width / 2, back_t, depth, seat, arm_top, s),
         *_legs(rng, -width / 2, width / 2, 0, depth, 0.08, s, 0.05),
     ]
     inner = width - 2 * arm_w
@@ -269,7 +269,7 @@ def sofa(rng: Rng, seats: int | None = None) -> Piece:
     for i in range(n_cushions):
         cx = -inner / 2 + (i + 0.5) * inner / n_cushions
         half = min(0.2, inner / n_cushions / 2 - 0.03)
-        parts.append(_box(cx - half, cx + half, back_t, back_t + 0.13, seat, seat + 0.36, labels.OBJECTS))
+        parts.append(box(cx - half, cx + half, back_t, back_t + 0.13, seat, seat + 0.36, labels.OBJECTS))
     return Piece("sofa", tuple(parts))
 
 
@@ -286,9 +286,9 @@ def cabinet(rng: Rng, kind: str = "cabinet") -> Piece:
     }[kind]
     width, depth, height = (float(rng.uniform(*r)) for r in sizes)
     parts: list[Primitive] = [
-        _box(-width / 2 + 0.02, width / 2 - 0.02, 0, depth - 0.04, 0, 0.08, f),
-        _box(-width / 2, width / 2, 0, depth, 0.08, height - 0.03, f),
-        _box(-width / 2 - 0.01, width / 2 + 0.01, 0, depth + 0.02, height - 0.03, height, f),
+        box(-width / 2 + 0.02, width / 2 - 0.02, 0, depth - 0.04, 0, 0.08, f),
+        box(-width / 2, width / 2, 0, depth, 0.08, height - 0.03, f),
+        box(-width / 2 - 0.01, width / 2 + 0.01, 0, depth + 0.02, height - 0.03, height, f),
     ]
     if kind == "night stand":
         parts += table_lamp(rng, 0.0, depth / 2, height)
@@ -302,11 +302,11 @@ def wardrobe(rng: Rng, max_height: float) -> Piece:
     width, depth = float(rng.uniform(0.9, 2.0)), float(rng.uniform(0.55, 0.65))
     height = float(min(rng.uniform(1.9, 2.2), max_height))
     parts = [
-        _box(-width / 2 + 0.02, width / 2 - 0.02, 0, depth - 0.04, 0, 0.08, f),
-        _box(-width / 2, width / 2, 0, depth, 0.08, height, f),
+        box(-width / 2 + 0.02, width / 2 - 0.02, 0, depth - 0.04, 0, 0.08, f),
+        box(-width / 2, width / 2, 0, depth, 0.08, height, f),
     ]
     for x in np.linspace(-width / 2, width / 2, int(math.ceil(width / 0.5)) + 1)[1:-1]:  # door handles
-        parts.append(_box(x - 0.03, x - 0.01, depth, depth + 0.025, height * 0.45, height * 0.55, f))
+        parts.append(box(x - 0.03, x - 0.01, depth, depth + 0.025, height * 0.45, height * 0.55, f))
     return Piece("wardrobe", tuple(parts))
 
 
@@ -317,22 +317,22 @@ def bookshelf(rng: Rng, max_height: float) -> Piece:
     height = float(min(rng.uniform(1.2, 2.0), max_height))
     board = 0.025
     parts: list[Primitive] = [
-        _box(-width / 2, -width / 2 + board, 0, depth, 0, height, f),
-        _box(width / 2 - board, width / 2, 0, depth, 0, height, f),
-        _box(-width / 2 + board, width / 2 - board, 0, 0.015, 0, height, f),
-        _box(-width / 2 + board, width / 2 - board, 0, depth, 0, 0.06, f),
-        _box(-width / 2 + board, width / 2 - board, 0, depth, height - board, height, f),
+        box(-width / 2, -width / 2 + board, 0, depth, 0, height, f),
+        box(width / 2 - board, width / 2, 0, depth, 0, height, f),
+        box(-width / 2 + board, width / 2 - board, 0, 0.015, 0, height, f),
+        box(-width / 2 + board, width / 2 - board, 0, depth, 0, 0.06, f),
+        box(-width / 2 + board, width / 2 - board, 0, depth, height - board, height, f),
     ]
     n_gaps = max(2, int(round((height - 0.06) / 0.36)))
     levels = np.linspace(0.06, height - board, n_gaps + 1)
     for z in levels[1:-1]:
-        parts.append(_box(-width / 2 + board, width / 2 - board, 0.015, depth, z - board, z, f))
+        parts.append(box(-width / 2 + board, width / 2 - board, 0.015, depth, z - board, z, f))
     for z0, z1 in zip(levels[:-1], levels[1:]):
-        parts += _book_rows(rng, -width / 2 + board, width / 2 - board, 0.015, depth, z0, z1 - board - z0 - 0.02)
+        parts += book_rows(rng, -width / 2 + board, width / 2 - board, 0.015, depth, z0, z1 - board - z0 - 0.02)
     return Piece("bookshelf", tuple(parts))
 
 
-def _book_rows(rng: Rng, x0: float, x1: float, y0: float, y1: float, z: float, clear: float) -> list[Primitive]:
+def book_rows(rng: Rng, x0: float, x1: float, y0: float, y1: float, z: float, clear: float) -> list[Primitive]:
     """Blocks of upright books along a shelf, with gaps between them."""
     rows: list[Primitive] = []
     x = x0 + float(rng.uniform(0.0, 0.1))
@@ -341,7 +341,7 @@ def _book_rows(rng: Rng, x0: float, x1: float, y0: float, y1: float, z: float, c
         if rng.random() < 0.75 and clear > 0.1:
             height = float(min(rng.uniform(0.16, 0.3), clear))
             depth = float(min(rng.uniform(0.15, 0.25), y1 - y0 - 0.01))
-            rows.append(_box(x, x + length, y0 + 0.005, y0 + 0.005 + depth, z, z + height, labels.OBJECTS))
+            rows.append(box(x, x + length, y0 + 0.005, y0 + 0.005 + depth, z, z + height, labels.OBJECTS))
         x += length + float(rng.uniform(0.02, 0.15))
     return rows
 
@@ -352,17 +352,17 @@ def kitchen_counter(rng: Rng, max_width: float, max_height: float) -> Piece:
     width = float(min(rng.uniform(1.5, 3.0), max_width))
     top, depth = 0.9, 0.6
     parts: list[Primitive] = [
-        _box(-width / 2, width / 2, 0, depth - 0.06, 0, 0.1, f),
-        _box(-width / 2, width / 2, 0, depth, 0.1, top - 0.04, f),
-        _box(-width / 2, width / 2, 0, depth + 0.02, top - 0.04, top, f),
+        box(-width / 2, width / 2, 0, depth - 0.06, 0, 0.1, f),
+        box(-width / 2, width / 2, 0, depth, 0.1, top - 0.04, f),
+        box(-width / 2, width / 2, 0, depth + 0.02, top - 0.04, top, f),
     ]
     upper_top = min(1.45 + float(rng.uniform(0.6, 0.75)), max_height - 0.05)
     if upper_top > 1.9:
-        parts.append(_box(-width / 2, width / 2, 0, 0.35, 1.45, upper_top, f))
+        parts.append(box(-width / 2, width / 2, 0, 0.35, 1.45, upper_top, f))
     parts += items_on(rng, -width / 2, width / 2, 0.38, depth, top, int(rng.integers(1, 4)), max_height=0.45)
     if rng.random() < 0.5 and width + 0.75 <= max_width:
         fridge_h = min(float(rng.uniform(1.7, 1.95)), max_height - 0.05)
-        parts.append(_box(width / 2 + 0.03, width / 2 + 0.73, 0, 0.66, 0, fridge_h, f))
+        parts.append(box(width / 2 + 0.03, width / 2 + 0.73, 0, 0.66, 0, fridge_h, f))
     return Piece("kitchen counter", tuple(parts))
 
 
@@ -381,22 +381,22 @@ def tv_unit(rng: Rng) -> Piece:
         cab_w = float(max(screen_w + 0.1, rng.uniform(1.2, 1.8)))
         cab_d, cab_top = float(rng.uniform(0.4, 0.5)), float(rng.uniform(0.4, 0.6))
         parts += [
-            _box(-cab_w / 2, cab_w / 2, 0, cab_d, 0.05, cab_top, f),
+            box(-cab_w / 2, cab_w / 2, 0, cab_d, 0.05, cab_top, f),
             *_legs(rng, -cab_w / 2, cab_w / 2, 0, cab_d, 0.05, f, 0.04),
         ]
     if style == "stand":
         y = 0.5 * cab_d
         bottom = cab_top + 0.1
         parts += [
-            _box(-0.18, 0.18, y - 0.12, y + 0.12, cab_top, cab_top + 0.02, tv),
-            _box(-0.04, 0.04, y - 0.02, y + 0.02, cab_top + 0.02, bottom, tv),
-            _box(-screen_w / 2, screen_w / 2, y - screen_d / 2, y + screen_d / 2, bottom, bottom + screen_h, tv),
+            box(-0.18, 0.18, y - 0.12, y + 0.12, cab_top, cab_top + 0.02, tv),
+            box(-0.04, 0.04, y - 0.02, y + 0.02, cab_top + 0.02, bottom, tv),
+            box(-screen_w / 2, screen_w / 2, y - screen_d / 2, y + screen_d / 2, bottom, bottom + screen_h, tv),
         ]
         free = cab_w / 2 - 0.2
         parts += items_on(rng, screen_w / 2 + 0.02, cab_w / 2, 0, cab_d, cab_top, 1) if free > screen_w / 2 else []
     else:
         bottom = max(cab_top + 0.2, float(rng.uniform(0.9, 1.2)))
-        parts.append(_box(-screen_w / 2, screen_w / 2, 0.02, 0.02 + screen_d, bottom, bottom + screen_h, tv))
+        parts.append(box(-screen_w / 2, screen_w / 2, 0.02, 0.02 + screen_d, bottom, bottom + screen_h, tv))
     return Piece("tv", tuple(parts))
 
 
@@ -405,9 +405,9 @@ def table_lamp(rng: Rng, x: float, y: float, z: float) -> list[Primitive]:
     stem = z + float(rng.uniform(0.2, 0.3))
     shade_r = float(rng.uniform(0.1, 0.14))
     return [
-        _cyl(x, y, z, z + 0.03, 0.07, o),
-        _cyl(x, y, z + 0.03, stem, 0.012, o),
-        _cyl(x, y, stem, stem + float(rng.uniform(0.15, 0.2)), shade_r, o),
+        cyl(x, y, z, z + 0.03, 0.07, o),
+        cyl(x, y, z + 0.03, stem, 0.012, o),
+        cyl(x, y, stem, stem + float(rng.uniform(0.15, 0.2)), shade_r, o),
     ]
 
 
@@ -416,9 +416,9 @@ def floor_lamp(rng: Rng) -> Piece:
     shade_r = float(rng.uniform(0.15, 0.25))
     pole_top = float(rng.uniform(1.3, 1.55))
     parts = (
-        _cyl(0, shade_r, 0.0, 0.03, 0.15, o),
-        _cyl(0, shade_r, 0.03, pole_top, 0.015, o),
-        _cyl(0, shade_r, pole_top, pole_top + float(rng.uniform(0.25, 0.35)), shade_r, o),
+        cyl(0, shade_r, 0.0, 0.03, 0.15, o),
+        cyl(0, shade_r, 0.03, pole_top, 0.015, o),
+        cyl(0, shade_r, pole_top, pole_top + float(rng.uniform(0.25, 0.35)), shade_r, o),
     )
     return Piece("floor lamp", parts)
 
@@ -428,8 +428,8 @@ def plant(rng: Rng) -> Piece:
     pot_r, pot_h = float(rng.uniform(0.12, 0.2)), float(rng.uniform(0.25, 0.4))
     leaves_r = pot_r * float(rng.uniform(1.3, 1.8))
     parts = (
-        _cyl(0, leaves_r, 0.0, pot_h, pot_r, o),
-        _cyl(0, leaves_r, pot_h, pot_h + float(rng.uniform(0.4, 0.8)), leaves_r, o),
+        cyl(0, leaves_r, 0.0, pot_h, pot_r, o),
+        cyl(0, leaves_r, pot_h, pot_h + float(rng.uniform(0.4, 0.8)), leaves_r, o),
     )
     return Piece("plant", parts)
 
@@ -441,7 +441,7 @@ def box_stack(rng: Rng) -> Piece:
     width, depth, z = float(rng.uniform(0.35, 0.6)), float(rng.uniform(0.3, 0.5)), 0.0
     for _ in range(int(rng.integers(1, 4))):
         height = float(rng.uniform(0.2, 0.45))
-        parts.append(_box(-width / 2, width / 2, 0, depth, z, z + height, o))
+        parts.append(box(-width / 2, width / 2, 0, depth, z, z + height, o))
         z += height
         width, depth = width * float(rng.uniform(0.7, 0.95)), depth * float(rng.uniform(0.7, 0.95))
     return Piece("boxes", tuple(parts))
@@ -449,7 +449,7 @@ def box_stack(rng: Rng) -> Piece:
 
 def trash_bin(rng: Rng) -> Piece:
     radius = float(rng.uniform(0.12, 0.18))
-    return Piece("bin", (_cyl(0, radius, 0.0, float(rng.uniform(0.3, 0.45)), radius, labels.OBJECTS),))
+    return Piece("bin", (cyl(0, radius, 0.0, float(rng.uniform(0.3, 0.45)), radius, labels.OBJECTS),))
 
 
 # --- groups --------------------------------------------------------------------------------------
@@ -500,7 +500,7 @@ def dining_group(rng: Rng) -> Piece:
         for k in range(n_chairs):
             angle = start + 2 * math.pi * k / n_chairs
             outward = np.array([math.cos(angle), math.sin(angle)])
-            placed.append(_chair_facing(rng, outward * radius, -outward))
+            placed.append(chair_facing(rng, outward * radius, -outward))
     else:
         top = table(rng, "dining")
         lo, hi = top.bounds()[0], top.bounds()[1]
@@ -511,14 +511,14 @@ def dining_group(rng: Rng) -> Piece:
             for k in range(per_side):
                 if rng.random() < 0.85:
                     x = -width / 2 + (k + 0.5) * width / per_side
-                    placed.append(_chair_facing(rng, np.array([x, side * depth / 2]), np.array([0.0, -side])))
+                    placed.append(chair_facing(rng, np.array([x, side * depth / 2]), np.array([0.0, -side])))
         for side in (-1, 1):
             if rng.random() < 0.3 and depth > 0.8:
-                placed.append(_chair_facing(rng, np.array([side * width / 2, 0.0]), np.array([-side, 0.0])))
+                placed.append(chair_facing(rng, np.array([side * width / 2, 0.0]), np.array([-side, 0.0])))
     return combine("dining table", placed, against_wall=False)
 
 
-def _chair_facing(
+def chair_facing(
     rng: Rng, edge_point: np.ndarray, towards: np.ndarray, make: Callable[[Rng], Piece] | None = None
 ) -> tuple[Piece, float, float, float]:
     """A chair (a dining chair, or what `make` builds) pulled out a little from the table edge at

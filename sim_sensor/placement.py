@@ -1,9 +1,10 @@
-"""Furnishing a room: pick a room type, then place its pieces, biggest first.
+"""Furnishing a basic room (generator v1): pick a room type, then place its pieces, biggest first.
 
 Pieces go mostly against walls (back to the wall, a small gap), some in the open. A piece is
 accepted only if it lies inside the footprint, its box does not touch any other piece's box,
 it keeps doors clear, nothing tall stands in front of a window, and the room stays walkable
-(one connected free area, reachable from the door, big enough to walk a loop in).
+(one connected free area, reachable from the door, big enough to walk a loop in). `Placer` does the
+fitting and the walkability test; the family rooms' placer (placement_family.py) builds on it.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ class PlacedPiece:
     name: str
     group: int
     box: tuple[tuple[float, float, float], tuple[float, float, float]]  # world AABB (min, max)
-    yaw: float | None = None  # v2: how the piece is turned (its own +y towards world (-sin, cos)); v1: not kept
+    yaw: float | None = None  # family rooms: how the piece is turned (its own +y towards world (-sin, cos)); basic: not kept
 
     @property
     def bounds(self) -> np.ndarray:
@@ -126,10 +127,10 @@ def choose_room_type(room: Room, rng: np.random.Generator) -> str:
     return room_type
 
 
-def furnish(room: Room, rng: np.random.Generator) -> tuple[str, list[Primitive], list[PlacedPiece]]:
+def furnish_basic_room(room: Room, rng: np.random.Generator) -> tuple[str, list[Primitive], list[PlacedPiece]]:
     """The room type, the furniture's primitives (group ids from 0) and what was placed where."""
     room_type = choose_room_type(room, rng)
-    placer = _Placer(room)
+    placer = Placer(room)
     planned, fillers = _catalogue(room_type, room)
     for probability, make in planned:
         if rng.random() < probability:
@@ -146,7 +147,9 @@ def furnish(room: Room, rng: np.random.Generator) -> tuple[str, list[Primitive],
     return room_type, placer.primitives, placer.placed
 
 
-class _Placer:
+class Placer:
+    """Pieces placed one at a time in a room, each kept only where it fits and the room stays walkable."""
+
     def __init__(self, room: Room) -> None:
         self.room = room
         self.primitives: list[Primitive] = []

@@ -18,11 +18,11 @@ from tqdm import tqdm
 
 from scfusion_ti.config import MapConfig
 from scfusion_ti.sensor.scannet_writer import ScanNetWriter, write_png
-from sim_sensor.sequence import SimulatedSequence, simulated_sequence
 from sim_sensor.preview import top_view
+from sim_sensor.recording_spec import RecordingSpec
 from sim_sensor.scene import Scene, scene_mesh
-from sim_sensor.sensors import DEFAULT_SENSOR
-from sim_sensor.trajectory import FPS, yaw_of
+from sim_sensor.sequence import SimulatedSequence, simulated_sequence
+from sim_sensor.trajectory_base import FPS, yaw_of
 from sim_sensor.voxelize import voxelize_room
 
 SIMULATOR_VERSION = 1  # bump when rooms, trajectories or rendering change; it keys the cache
@@ -40,36 +40,28 @@ class RecordingSummary:
 
 
 def record(
-    seed: int,
+    spec: RecordingSpec,
     out_dir: Path | str,
-    frames: int | None = 900,
-    noise: bool = True,
-    width: int | None = None,
-    height: int | None = None,
     progress: bool = True,
     voxel_size: float | None = None,
-    every: int = 1,
-    generator: str = "v1",
-    sensor: str = DEFAULT_SENSOR,
-    speed: float = 1.0,
-    path: str = "walk",
 ) -> RecordingSummary:
-    """Render room `seed` of `generator` (v1, v2) along a trajectory of `frames` frames (None: a
-    full scan) into `out_dir`, seen by `sensor` (sim_sensor.sensors.SENSORS) at width x height
-    (each not given: the sensor's default resolution), with its noise unless noise is False;
-    with `every` > 1 only one frame in `every` is rendered (a skip-frame recording; files keep the
-    trajectory's frame numbers); speed: the camera that many times faster along the same path;
-    path: the hand-held walk or a standing spin (sim_sensor.source.SCAN_PATHS)."""
+    """Render the recording `spec` into `out_dir`: room `spec.seed` of its generator along a
+    trajectory of `spec.frames` frames (None: a full scan) on its scan path, seen by its sensor
+    (sim_sensor.sensors.SENSORS) at its width x height (each not given: the sensor's default
+    resolution), with the sensor's noise unless `spec.noise` is False; with `spec.every` > 1 only
+    one frame in `every` is rendered (a skip-frame recording; files keep the trajectory's frame
+    numbers). The ground truth's voxels are `voxel_size` (default: the map's)."""
     out_dir = Path(out_dir)
     voxel_size = voxel_size or MapConfig().voxel_size
-    sequence = simulated_sequence(seed, frames, every=every, noise=noise, width=width, height=height,
-                                  generator=generator, sensor=sensor, speed=speed, path=path)
+    sequence = simulated_sequence(spec.seed, spec.frames, every=spec.every, noise=spec.noise, width=spec.width,
+                                  height=spec.height, generator=spec.generator, sensor=spec.sensor, speed=spec.speed,
+                                  path=spec.path)
     try:
         seconds = _write_frames(sequence, out_dir, progress)
     finally:
         sequence.camera.close()
     write_ground_truth(sequence.scene, out_dir, voxel_size, sequence)
-    _write_room_json(sequence, out_dir, noise, voxel_size, sensor, speed, path)
+    _write_room_json(sequence, out_dir, spec, voxel_size)
     return RecordingSummary(out_dir=out_dir, frames=len(sequence), render_seconds=seconds)
 
 
@@ -98,8 +90,7 @@ def write_ground_truth(scene: Scene, out_dir: Path, voxel_size: float, sequence:
     write_png(out_dir / "preview.png", np.ascontiguousarray(image[..., ::-1]))
 
 
-def _write_room_json(sequence: SimulatedSequence, out_dir: Path, noise: bool, voxel_size: float, sensor: str,
-                     speed: float = 1.0, path: str = "walk") -> None:
+def _write_room_json(sequence: SimulatedSequence, out_dir: Path, spec: RecordingSpec, voxel_size: float) -> None:
     trajectory = sequence.trajectory
     steps = np.linalg.norm(np.diff(trajectory.positions, axis=0), axis=1)
     info = {
@@ -107,10 +98,10 @@ def _write_room_json(sequence: SimulatedSequence, out_dir: Path, noise: bool, vo
         "seed": sequence.scene.seed,
         "frames": len(sequence),
         "fps": FPS,
-        "noise": noise,
-        "sensor": sensor,
-        "camera_speed": speed,
-        "scan_path": path,
+        "noise": spec.noise,
+        "sensor": spec.sensor,
+        "camera_speed": spec.speed,
+        "scan_path": spec.path,
         "width": sequence.camera.width,
         "height": sequence.camera.height,
         "intrinsics": sequence.intrinsics.tolist(),

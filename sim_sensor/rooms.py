@@ -1,5 +1,6 @@
-"""Room shells from a seed: a rectangular, L- or (v2 only) U-shaped footprint, solid floor, ceiling
-and walls, windows (recessed pane and frame) and doors (a recessed or protruding panel with a casing).
+"""Room shells from a seed: a rectangular, L- or (family rooms only) U-shaped footprint, solid floor,
+ceiling and walls, windows (recessed pane and frame) and doors (a recessed or protruding panel with a
+casing). Basic rooms (generator v1): `make_basic_room`; family rooms (v2, families.py): `make_family_room`.
 
 World frame: z up, floor surface at z = 0, the interior footprint's bounding box starts at (0, 0).
 """
@@ -16,7 +17,7 @@ from sim_sensor.families import Family, pick
 from sim_sensor.primitives import Box, Primitive, box_from_bounds
 
 CORNER_MARGIN = 0.3  # openings keep this far (plus the wall thickness) from a wall's ends
-DOUBLE_DOOR = 1.1  # doors wider than this (v2 only) have two leaves, split by a stile
+DOUBLE_DOOR = 1.1  # doors wider than this (family rooms only) have two leaves, split by a stile
 
 
 @dataclass(frozen=True)
@@ -114,8 +115,8 @@ class Room:
         }
 
 
-def make_room(rng: np.random.Generator) -> Room:
-    """A random room shell: footprint, height, thicknesses, a door or two, one to three windows."""
+def make_basic_room(rng: np.random.Generator) -> Room:
+    """A random basic (v1) room shell: footprint, height, thicknesses, a door or two, one to three windows."""
     polygon, rects = _footprint(rng)
     height = float(rng.uniform(2.4, 3.0))
     wall = float(rng.uniform(0.1, 0.3))
@@ -171,7 +172,7 @@ def _door_template(
     frames: tuple[float, float] = (0.05, 0.09),
     headroom: float = 0.2,
 ) -> Opening:
-    """A door not yet on a wall (the defaults are v1's ranges)."""
+    """A door not yet on a wall (the defaults are the basic rooms' ranges)."""
     width = float(rng.uniform(*widths))
     recessed = rng.random() < 0.6
     return Opening(
@@ -195,7 +196,7 @@ def _window_template(
     tall: tuple[float, float] = (0.8, 1.6),
     headroom: float = 0.2,
 ) -> Opening:
-    """A window not yet on a wall (the defaults are v1's ranges); the sill stays low enough to
+    """A window not yet on a wall (the defaults are the basic rooms' ranges); the sill stays low enough to
     leave a window at least 0.35 m tall under a low ceiling."""
     width = float(rng.uniform(0.5, 0.9) if narrow else rng.uniform(*widths))
     sill = float(min(rng.uniform(*sills), room.height - headroom - 0.35))
@@ -234,15 +235,15 @@ def _too_close(a: Opening, b: Opening) -> bool:
     return a.edge == b.edge and a.u0 < b.u1 + gap and b.u0 < a.u1 + gap
 
 
-# --- v2 shells (v1's above are left exactly as they were) -------------------------------------
+# --- family shells (generator v2; the basic ones above are left exactly as they were) ----------
 
-MIN_ARM = 2.0  # the arms of v2's L- and U-shaped rooms are at least this wide, to walk through
+MIN_ARM = 2.0  # the arms of family rooms' L- and U-shaped footprints are at least this wide, to walk through
 
 
-def make_room_v2(rng: np.random.Generator, family: Family) -> Room:
-    """A random v2 shell in `family`'s style: a rectangular, L- or U-shaped footprint, a ceiling
+def make_family_room(rng: np.random.Generator, family: Family) -> Room:
+    """A random family (v2) shell in `family`'s style: a rectangular, L- or U-shaped footprint, a ceiling
     2.2-3.5 m high, one to three doors (some double), windows of varied width and sill height."""
-    polygon, rects = _footprint_v2(rng, family)
+    polygon, rects = _family_footprint(rng, family)
     room = Room(
         polygon=polygon,
         rects=rects,
@@ -274,7 +275,7 @@ def make_room_v2(rng: np.random.Generator, family: Family) -> Room:
     return Room(**{**vars(room), "openings": tuple(openings)})
 
 
-def _footprint_v2(rng: np.random.Generator, family: Family) -> tuple[tuple[tuple[float, float], ...], tuple]:
+def _family_footprint(rng: np.random.Generator, family: Family) -> tuple[tuple[tuple[float, float], ...], tuple]:
     """A rectangle, an L (one corner cut away) or a U (a notch cut into one side), turned and
     mirrored at random; every arm at least MIN_ARM wide."""
     shape = pick(rng, family.footprints)
@@ -350,7 +351,7 @@ def _wall_box(room: Room, edge: int, u: tuple[float, float], w: tuple[float, flo
     )
 
 
-def _is_convex(room: Room, vertex: int) -> bool:
+def is_convex(room: Room, vertex: int) -> bool:
     n = len(room.polygon)
     a, b, c = (np.asarray(room.polygon[(vertex + k) % n]) for k in (-1, 0, 1))
     return float(np.cross(b - a, c - b)) > 0
@@ -361,8 +362,8 @@ def _wall(room: Room, edge: int) -> list[Primitive]:
     n = len(room.polygon)
     # Grow the wall by its thickness at convex corners so they close; never at the L's
     # inner corner, where growing would cut into the room.
-    u_start = -t if _is_convex(room, edge) else 0.0
-    u_end = length + t if _is_convex(room, (edge + 1) % n) else length
+    u_start = -t if is_convex(room, edge) else 0.0
+    u_end = length + t if is_convex(room, (edge + 1) % n) else length
     openings = sorted((o for o in room.openings if o.edge == edge), key=lambda o: o.u0)
     solids: list[Primitive] = []
     cursor = u_start
@@ -399,7 +400,7 @@ def _window_solids(room: Room, o: Opening) -> list[Primitive]:
 
 def _door_solids(room: Room, o: Opening) -> list[Primitive]:
     """A closed door: a panel filling the opening from `o.depth` to the wall's outer face, and a
-    casing; a double door (wider than DOUBLE_DOOR, v2 only) also has a stile between its leaves."""
+    casing; a double door (wider than DOUBLE_DOOR, family rooms only) also has a stile between its leaves."""
     e, t, f, wall = o.edge, room.wall_thickness, o.frame, labels.WALL
     casing = (-0.015, 0.0)
     parts = [

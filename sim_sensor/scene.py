@@ -1,8 +1,11 @@
 """A procedural room from a seed: the labelled solids, and their labelled triangle mesh.
 
-Two generators make rooms: "v1" (the default, frozen: the benchmark rooms and the shipped
-training data depend on it) and "v2" (more varied: U-shapes, many more kinds of furniture at any
-yaw, named families). The same seed and generator always give the same room.
+Two generators make rooms: "v1", the basic rooms (the default, frozen: the benchmark rooms and the
+shipped training data depend on it; rooms.make_basic_room, placement.furnish_basic_room), and "v2",
+the family rooms (more varied: U-shapes, many more kinds of furniture at any yaw, in the named
+families of families.py; rooms.make_family_room, placement_family.furnish_family_room). The names
+"v1" and "v2" are stored (room.json, cache keys, manifests) and typed (--generator), so they stay.
+The same seed and generator always give the same room.
 """
 
 from __future__ import annotations
@@ -14,10 +17,10 @@ import trimesh
 
 from scfusion_ti import labels
 from sim_sensor.families import FAMILIES, FAMILY_NAMES
-from sim_sensor.placement import PlacedPiece, furnish
-from sim_sensor.placement_v2 import furnish_v2
+from sim_sensor.placement import PlacedPiece, furnish_basic_room
+from sim_sensor.placement_family import furnish_family_room
 from sim_sensor.primitives import Primitive, bounds_of
-from sim_sensor.rooms import Room, make_room, make_room_v2, shell_primitives
+from sim_sensor.rooms import Room, make_basic_room, make_family_room, shell_primitives
 
 # Independent random streams per stage, so that changing one stage leaves the others as they were.
 ROOM_STREAM, FURNITURE_STREAM, TRAJECTORY_STREAM, NOISE_STREAM, FAMILY_STREAM = 1, 2, 3, 4, 5
@@ -75,13 +78,14 @@ def build_scene(seed: int, generator: str = "v1") -> Scene:
         raise ValueError(f"room seed must be >= 0 (got {seed})")
     check_generator(generator)
     if generator == "v1":
-        room = make_room(stream(seed, ROOM_STREAM))
-        room_type, furniture, pieces = furnish(room, stream(seed, FURNITURE_STREAM))
+        room = make_basic_room(stream(seed, ROOM_STREAM))
+        room_type, furniture, pieces = furnish_basic_room(room, stream(seed, FURNITURE_STREAM))
         family = None
     else:
         family = family_of(seed)
-        room = make_room_v2(stream(seed, ROOM_STREAM, generator), FAMILIES[family])
-        room_type, furniture, pieces = furnish_v2(room, stream(seed, FURNITURE_STREAM, generator), FAMILIES[family])
+        room = make_family_room(stream(seed, ROOM_STREAM, generator), FAMILIES[family])
+        room_type, furniture, pieces = furnish_family_room(room, stream(seed, FURNITURE_STREAM, generator),
+                                                           FAMILIES[family])
     return Scene(
         seed=seed,
         room=room,

@@ -8,10 +8,11 @@ import numpy as np
 
 from scfusion_ti.sensor.frame import Frame
 from sim_sensor.camera import DepthCamera
+from sim_sensor.recording_spec import SCAN_PATHS
 from sim_sensor.scene import NOISE_STREAM, Scene, build_scene
 from sim_sensor.sensors import DEFAULT_SENSOR, sensor_model
-from sim_sensor.source import SCAN_PATHS
-from sim_sensor.trajectory import Trajectory, plan_trajectory
+from sim_sensor.trajectory import plan_trajectory
+from sim_sensor.trajectory_base import Trajectory
 from sim_sensor.trajectory_spin import plan_spin
 
 
@@ -106,7 +107,7 @@ def simulated_sequence(
 
 
 def plan_path(scene: Scene, frames: int | None, speed: float = 1.0, path: str = "walk") -> Trajectory:
-    """The poses of scan path `path` (sim_sensor.source.SCAN_PATHS) through the room."""
+    """The poses of scan path `path` (sim_sensor.recording_spec.SCAN_PATHS) through the room."""
     if path == "walk":
         return plan_trajectory(scene, frames, speed)
     if path == "spin":

@@ -14,15 +14,12 @@ from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.base import ReaderOptions, SequenceReader
 from scfusion_ti.sensor.registry import register_scheme
 from scfusion_ti.sensor.scannet import ScanNetReader
+from sim_sensor.recording_spec import RecordingSpec, check_scan_path
 from sim_sensor.sensors import DEFAULT_SENSOR, sensor_model
 
 SIM_SCHEME = "sim"
 SIM_PREFIX = SIM_SCHEME + ":"
 SIM_DEFAULT_FRAMES = 900  # 30 s at 30 Hz
-# The camera's path through the room: the hand-held walk (trajectory.py, the default) or a standing
-# spin (trajectory_spin.py). Named here, not there, so that the command line checks a name without
-# loading the planners.
-SCAN_PATHS = ("walk", "spin")
 
 
 def sim_seed(source: str | Path) -> int | None:
@@ -35,21 +32,14 @@ def sim_seed(source: str | Path) -> int | None:
     return int(text)
 
 
-def check_scan_path(name: str) -> str:
-    """A scan path's name (SCAN_PATHS), or a one-line UserError naming the known ones."""
-    if name not in SCAN_PATHS:
-        raise UserError(f"unknown scan path {name!r} (choose from {', '.join(SCAN_PATHS)})")
-    return name
-
-
 def open_sim(source: str, options: ReaderOptions, *, frames: int | None = SIM_DEFAULT_FRAMES,
              noise: bool = True, sensor: str = DEFAULT_SENSOR, speed: float = 1.0,
              path: str = "walk") -> SequenceReader:
     """The reader of `sim:SEED`. frames, noise: the trajectory length (None: a full scan) and the
     depth noise of the recording (not --frames, which selects from it); sensor: the depth sensor
     model (sim_sensor.sensors.SENSORS) at its default resolution; speed: the camera that many times
-    faster along the same path (trajectory.sped_up); path: the scan path (SCAN_PATHS). Only the
-    frames that options.every selects are rendered."""
+    faster along the same path (trajectory.sped_up); path: the scan path (recording_spec.SCAN_PATHS).
+    Only the frames that options.every selects are rendered."""
     seed = sim_seed(source)
     assert seed is not None, "open_sim is called for sim: sources only"
     try:
@@ -57,13 +47,10 @@ def open_sim(source: str, options: ReaderOptions, *, frames: int | None = SIM_DE
         check_scan_path(path)
     except UserError as error:
         raise UserError(f"{source}: {error}") from None
-    from sim_sensor.cache import recording_for  # the renderer (pyrender) loads only when asked for
+    from sim_sensor.cache import recording_for  # deferred: it loads the renderer (pyrender), only when asked for
 
-    # The default recording is asked for exactly as before sensors, speeds and paths existed.
-    seen_by = {} if sensor == DEFAULT_SENSOR else {"sensor": sensor}
-    faster = {} if speed == 1.0 else {"speed": speed}
-    along = {} if path == "walk" else {"path": path}
-    folder = recording_for(seed, frames, noise, every=options.every, **seen_by, **faster, **along)
+    spec = RecordingSpec(seed, frames, noise, every=options.every, sensor=sensor, speed=speed, path=path)
+    folder = recording_for(spec)
     return ScanNetReader(Path(folder), dataclasses.replace(options, every=1))
 
 

@@ -8,7 +8,7 @@ position never changes; poses follow the walk's conventions (camera-to-world, Op
 z up). Everything but the spot (eye height, starting heading) is drawn from the room's own
 random stream, so the same room and length give the same poses, and a longer spin begins with
 the shorter one. At 60 deg/s it turns twice as fast as the walk's yaw-rate bound and does not
-walk at all, so the walk's limits (trajectory.trajectory_problems) do not apply; the spot's own
+walk at all, so the walk's limits (trajectory_base.trajectory_problems) do not apply; the spot's own
 checks do (standing_spot, _check_spot).
 """
 
@@ -20,17 +20,17 @@ import numpy as np
 
 from sim_sensor.primitives import distance_to_primitives
 from sim_sensor.scene import GENERATORS, TRAJECTORY_STREAM, Scene
-from sim_sensor.trajectory import FPS, MIN_CLEARANCE, PATH_CLEARANCE, Trajectory, camera_poses, plan_field
+from sim_sensor.trajectory_base import FPS, MIN_CLEARANCE, PATH_CLEARANCE, Trajectory, camera_poses, plan_field
 
 SPIN_PERIOD = 6.0  # s per full turn: 60 deg/s, 180 frames at 30 Hz
 SPIN_PITCH = math.radians(-10.0)  # the mean pitch: slightly down, so the floor and furniture tops are seen
 SPIN_NOD = math.radians(10.0)  # the pitch swings this far either side, once per turn
-SPIN_HEIGHT = (1.33, 1.55)  # m: the walk's eye heights (trajectory._poses)
-SPOT_CLEARANCE = PATH_CLEARANCE  # m: the least clearance a standing spot may have, as for v2's spins
+SPIN_HEIGHT = (1.33, 1.55)  # m: the walk's eye heights (trajectory_survey._poses)
+SPOT_CLEARANCE = PATH_CLEARANCE  # m: the least clearance a standing spot may have, as for the varied scans' spins
 ROOMY = 1.0  # m: clearance beyond this counts no more, so the spot nearest the centre wins among roomy ones
 SPOT_TIE = 0.05  # m: clearances this close to the best count as equal, so raster noise never pulls the spot aside
 FULL_SCAN_TURNS = 2
-SPIN_STREAM = 10  # a sub-stream of the trajectory stream, apart from v2's (1-3)
+SPIN_STREAM = 10  # a sub-stream of the trajectory stream, apart from the varied scans' (1-3)
 
 
 def frames_per_turn() -> int:

@@ -1,4 +1,4 @@
-"""`scfusion bench blocks`: the blocks' FLOP and parameter counts against hand computations, the
+"""`scfusion speed blocks`: the blocks' FLOP and parameter counts against hand computations, the
 space-to-depth index mapping on a hand example and its inverse, batch-norm folding against the unfolded
 convolution + batch norm in eval mode, the settings' checks, the reference row's ratios, and the command
 end to end on tiny sizes (its table, its JSON, a bad block as a one-line error). No timings are judged."""
@@ -197,7 +197,7 @@ def _table(output: str) -> list[list[str]]:
 
 def test_bench_blocks_prints_every_block(restore_torch_threads: None, tmp_path: Path) -> None:
     out = tmp_path / "blocks.json"
-    result = CliRunner().invoke(app, ["bench", "blocks", "--size", "4", "--channels", "2", "--repeats", "1",
+    result = CliRunner().invoke(app, ["speed", "blocks", "--size", "4", "--channels", "2", "--repeats", "1",
                                       "--warmup", "0", "--threads", "1", "--json", str(out)])
     assert result.exit_code == 0, f"{result.output}\n{result.exception!r}"
     first = result.output.splitlines()[0]
@@ -214,7 +214,7 @@ def test_bench_blocks_prints_every_block(restore_torch_threads: None, tmp_path: 
 
 
 def test_bench_blocks_times_the_requested_blocks_at_every_size(restore_torch_threads: None) -> None:
-    result = CliRunner().invoke(app, ["bench", "blocks", "--size", "4", "--size", "6", "--channels", "3",
+    result = CliRunner().invoke(app, ["speed", "blocks", "--size", "4", "--size", "6", "--channels", "3",
                                       "--block", "conv3-bn-folded", "--block", "ddr-1d", "--repeats", "1",
                                       "--warmup", "0", "--threads", "1", "--batch", "2", "--train-batch", "1",
                                       "--channels-last"])
@@ -227,16 +227,16 @@ def test_bench_blocks_times_the_requested_blocks_at_every_size(restore_torch_thr
 
 
 def test_an_unknown_block_is_a_one_line_error() -> None:
-    result = CliRunner().invoke(app, ["bench", "blocks", "--block", "bogus"])
+    result = CliRunner().invoke(app, ["speed", "blocks", "--block", "bogus"])
     assert result.exit_code != 0
     assert isinstance(result.exception, UserError) and "unknown block 'bogus'" in str(result.exception)
     # the console script: exit status 2, one line on stderr, no traceback
-    done = subprocess.run([sys.executable, "-m", "runners.cli", "bench", "blocks", "--block", "bogus"],
+    done = subprocess.run([sys.executable, "-m", "runners.cli", "speed", "blocks", "--block", "bogus"],
                           cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and done.stdout == ""
-    assert done.stderr.startswith("error: bench blocks: unknown block 'bogus'") and done.stderr.count("\n") == 1
+    assert done.stderr.startswith("error: speed blocks: unknown block 'bogus'") and done.stderr.count("\n") == 1
 
 
 def test_a_missing_json_folder_is_a_one_line_error(tmp_path: Path) -> None:
-    result = CliRunner().invoke(app, ["bench", "blocks", "--size", "8", "--json", str(tmp_path / "no" / "x.json")])
+    result = CliRunner().invoke(app, ["speed", "blocks", "--size", "8", "--json", str(tmp_path / "no" / "x.json")])
     assert isinstance(result.exception, UserError) and "--json folder" in str(result.exception)

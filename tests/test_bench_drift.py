@@ -1,4 +1,4 @@
-"""`scfusion bench drift`: the surface precision helper on hand-made grids, the drift levels, the
+"""`scfusion speed drift`: the surface precision helper on hand-made grids, the drift levels, the
 benchmark end to end on a tiny analytic-room sequence with its ground truth (zero drift scores what a
 plain run's eval-scene scores; a large drift lowers the surface precision; a drifted level is what
 `scfusion run` with the same stream settings makes), and bad input as one-line errors."""
@@ -141,7 +141,7 @@ def test_zero_drift_scores_a_plain_run_and_large_drift_lowers_surface_precision(
     taichi_cpu, room_with_truth: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "drift.json"
-    result = _invoke("bench", "drift", room_with_truth, "--frames", FRAMES, "--drift-m", 0, "--drift-m", LARGE_DRIFT,
+    result = _invoke("speed", "drift", room_with_truth, "--frames", FRAMES, "--drift-m", 0, "--drift-m", LARGE_DRIFT,
                      "--seed", 0, "--json", out)
     assert result.exit_code == 0, result.output
     assert "surface" in result.output and "wrote" in result.output
@@ -181,7 +181,7 @@ def _one_line_error(result) -> str:
 
 def test_a_folder_without_ground_truth_is_a_one_line_error(tmp_path: Path) -> None:
     source = _write_sequence(tmp_path / "scan")
-    message = _one_line_error(_invoke("bench", "drift", source, "--frames", 2))
+    message = _one_line_error(_invoke("speed", "drift", source, "--frames", 2))
     assert "gt_voxels.npz" in message and "no ground truth" in message, message
 
 
@@ -194,5 +194,5 @@ def test_a_folder_without_ground_truth_is_a_one_line_error(tmp_path: Path) -> No
 ])
 def test_bad_drift_settings_are_one_line_errors(room_with_truth: Path, args: tuple[str, ...],
                                                 words: tuple[str, ...]) -> None:
-    message = _one_line_error(_invoke("bench", "drift", room_with_truth, "--frames", 2, *args))
+    message = _one_line_error(_invoke("speed", "drift", room_with_truth, "--frames", 2, *args))
     assert all(word in message for word in words), message

@@ -1,4 +1,4 @@
-"""`scfusion bench frontend-suite` and its OctoMap reference: OctoMap marks what a synthetic scan
+"""`scfusion speed frontend-suite` and its OctoMap reference: OctoMap marks what a synthetic scan
 saw (the surface occupied, the air in front of it free), the suite's table and targets on hand-made
 results, and one small suite end to end (no timing is asserted: the targets are the benchmark's)."""
 
@@ -152,7 +152,7 @@ def test_octomap_frames_cover_a_short_cycle() -> None:
 
 @pytest.mark.slow
 def test_a_missing_sample_is_reported_not_failed(tmp_path: Path) -> None:
-    done = scfusion_process("bench", "frontend-suite", "--kinds", "redwood", "--redwood", str(tmp_path / "absent"))
+    done = scfusion_process("speed", "frontend-suite", "--kinds", "redwood", "--redwood", str(tmp_path / "absent"))
     assert done.returncode == 0, done.stderr
     assert "unavailable" in done.stdout and "not measured" in done.stdout
 
@@ -162,7 +162,7 @@ def test_frontend_suite_smoke_run(tmp_path: Path) -> None:
     pytest.importorskip("open3d")
     sequence = write_room_sequence(tmp_path / "scan", frames=3)
     out = tmp_path / "suite.json"
-    done = scfusion_process("bench", "frontend-suite", "--kinds", "redwood", "--redwood", str(sequence),
+    done = scfusion_process("speed", "frontend-suite", "--kinds", "redwood", "--redwood", str(sequence),
                             "--frames", "6", "--threads", "1,2", "--json", str(out))
     assert done.returncode == 0, done.stdout + done.stderr
     for text in ("ours/Open3D", "OctoMap/ours", "bytes/voxel", "fed cyclically",

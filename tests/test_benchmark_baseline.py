@@ -13,7 +13,7 @@ import pytest
 
 from scfusion_ti.bench import baseline as gate
 from scfusion_ti.errors import UserError
-from scfusion_ti.evaluation.benchmark import METHODS_BY_KEY, PROTOCOLS_BY_KEY, with_frames
+from scfusion_ti.bench.scene_plan import METHODS_BY_KEY, PROTOCOLS_BY_KEY, with_frames
 from scfusion_ti.evaluation.scene import SceneConfusions, scene_scores
 
 QUICK = with_frames(PROTOCOLS_BY_KEY["stream"], 20)

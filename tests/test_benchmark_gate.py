@@ -3,7 +3,7 @@ stream, ours w/o CRF with the shipped weights) against the committed baseline, o
 gate passes) and once with completion switched off (it fails), both runs started together and each
 reused by several tests. The committed baseline was made by the command in its identity.command:
 
-    scfusion benchmark --out runs/quick_baseline --protocol stream --frames 20 --rooms 1 \\
+    scfusion accuracy --out runs/quick_baseline --protocol stream --frames 20 --rooms 1 \\
         --method ours_no_crf --workers 1 --save-baseline tests/data/benchmark_quick_baseline.json
 
 Latency is reported but not gated here (--latency-tolerance 0): the baseline's timings are the 2-core
@@ -34,7 +34,7 @@ DEGRADED = ("--set", "pipeline.completion=false")  # mapping only: no label, no 
 
 def _benchmark(out: Path, *more: str) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "runners.cli", "benchmark", "--out", str(out), *QUICK_SUITE, "--workers", "1",
+        [sys.executable, "-m", "runners.cli", "accuracy", "--out", str(out), *QUICK_SUITE, "--workers", "1",
          "--baseline", str(COMMITTED), "--latency-tolerance", "0", "--save-baseline", str(out / "saved.json"), *more],
         cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "COLUMNS": "200"},
@@ -138,7 +138,7 @@ def test_a_degraded_config_fails_the_gate_with_one_line(suites) -> None:
 @pytest.mark.slow
 def test_a_mismatched_baseline_fails_in_one_line_before_any_run(tmp_path: Path) -> None:
     out = tmp_path / "runs"
-    done = subprocess.run([sys.executable, "-m", "runners.cli", "benchmark", "--out", str(out), "--protocol", "stream",
+    done = subprocess.run([sys.executable, "-m", "runners.cli", "accuracy", "--out", str(out), "--protocol", "stream",
                            "--frames", "10", "--rooms", "2", "--method", "ours_no_crf", "--baseline", str(COMMITTED)],
                           cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
@@ -155,7 +155,7 @@ def test_a_missing_baseline_is_refused_before_any_run(tmp_path: Path) -> None:
 
     out = tmp_path / "runs"
     missing = tmp_path / "no.json"
-    result = CliRunner().invoke(app, ["benchmark", "--out", str(out), *QUICK_SUITE, "--baseline", str(missing)])
+    result = CliRunner().invoke(app, ["accuracy", "--out", str(out), *QUICK_SUITE, "--baseline", str(missing)])
     assert isinstance(result.exception, UserError) and str(result.exception) == f"{missing}: baseline file not found"
     assert not out.exists()
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from scfusion_ti.bench.scene import update_results
-from scfusion_ti.evaluation.benchmark import (
+from scfusion_ti.bench.scene_plan import (
     METHODS,
     PROTOCOLS_BY_KEY,
     load_confusions,
@@ -75,7 +75,7 @@ def test_results_section_is_replaced_not_duplicated(tmp_path: Path) -> None:
 
 def test_the_lattice_schedule_is_a_method_on_request_only(tmp_path: Path) -> None:
     from scfusion_ti.cli_support import resolve_config
-    from scfusion_ti.evaluation.benchmark import METHODS_BY_KEY
+    from scfusion_ti.bench.scene_plan import METHODS_BY_KEY
 
     assert "ours_lattice" not in {method.key for method in METHODS}  # not in the default table
     lattice = METHODS_BY_KEY["ours_lattice"]

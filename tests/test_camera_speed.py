@@ -59,14 +59,15 @@ def test_a_speed_must_be_a_positive_factor(scene, speed: float) -> None:
 
 def test_the_cache_keeps_each_speed_apart_and_speed_one_as_before() -> None:
     from sim_sensor import cache
+    from sim_sensor.recording_spec import RecordingSpec
 
-    assert cache.recording_key(3, 20, True, 640, 480, speed=1.0) == "v1_room3_20f_noisy_640x480"
-    assert cache.recording_key(3, 20, True, 640, 480, speed=2.0) == "v1_room3_20f_speed2x_noisy_640x480"
-    assert cache.recording_key(3, 20, True, 640, 480, speed=1.5) == "v1_room3_20f_speed1.5x_noisy_640x480"
+    assert cache.recording_key(RecordingSpec(3, 20, True, 640, 480, speed=1.0)) == "v1_room3_20f_noisy_640x480"
+    assert cache.recording_key(RecordingSpec(3, 20, True, 640, 480, speed=2.0)) == "v1_room3_20f_speed2x_noisy_640x480"
+    assert cache.recording_key(RecordingSpec(3, 20, True, 640, 480, speed=1.5)) == "v1_room3_20f_speed1.5x_noisy_640x480"
 
 
 def test_camera_speed_option_is_checked_before_anything_renders() -> None:
-    from runners.run_cmd import parse_camera_speed
+    from runners.options import parse_camera_speed
 
     assert parse_camera_speed(None, "sim:0") == {}
     assert parse_camera_speed(1.0, "sim:0") == {}  # the default recording, not a copy of it

@@ -1,4 +1,5 @@
-"""The `scfusion` console script: --version, config dump, inspect, and one-line fatal errors."""
+"""The `scfusion` console script: --version, config dump, inspect, one-line fatal errors, and the old
+command names (bench, benchmark) that still work for a release."""
 
 from __future__ import annotations
 
@@ -108,3 +109,29 @@ def test_bad_option_value_is_one_line(redwood_sample: Path) -> None:
     result = scfusion("inspect", str(redwood_sample), "--intrinsics", "525,525")
     assert result.returncode == 2
     assert result.stderr.splitlines() == ["error: --intrinsics: expected four numbers fx,fy,cx,cy (got '525,525')"]
+
+
+def _renamed(old: str, new: str) -> str:
+    return f"note: `scfusion {old}` is now `scfusion {new}`; the old name goes in a later release"
+
+
+def test_the_old_name_bench_still_runs_scfusion_speed_and_says_so() -> None:
+    args = ("blocks", "--block", "bogus")  # reaches the command and fails at once, nothing timed
+    new, old = scfusion("speed", *args), scfusion("bench", *args)
+    assert new.returncode == old.returncode == 2 and new.stderr.startswith("error: ")
+    assert old.stderr.splitlines() == [_renamed("bench", "speed"), *new.stderr.splitlines()]
+    assert _renamed("bench", "speed") not in new.stderr
+
+
+def test_the_old_name_benchmark_still_runs_scfusion_accuracy_and_says_so(tmp_path: Path) -> None:
+    args = ("--out", str(tmp_path / "out"), "--workers", "0")  # refused before any run
+    new, old = scfusion("accuracy", *args), scfusion("benchmark", *args)
+    assert new.returncode == old.returncode == 2
+    assert new.stderr.splitlines() == ["error: --workers must be at least 1 (got 0)"]
+    assert old.stderr.splitlines() == [_renamed("benchmark", "accuracy"), *new.stderr.splitlines()]
+
+
+def test_the_old_names_are_hidden_from_help() -> None:
+    listed = {line.split()[1] for line in CliRunner().invoke(app, ["--help"], env=WIDE).stdout.splitlines()
+              if line.startswith("│ ") and not line.startswith("│  ")}  # a command's first line: its name
+    assert {"speed", "accuracy"} <= listed and not {"bench", "benchmark"} & listed

@@ -1,6 +1,6 @@
 """Inference engines (scfusion_ti/completion/engines.py): every installed engine agrees with torch on
 crops of the fixed held-out sub-maps, an engine that is missing or fails says why in one line, the
-config names an engine or `auto`, and `scfusion bench completion` prints its table. No timings."""
+config names an engine or `auto`, and `scfusion speed completion` prints its table. No timings."""
 
 from __future__ import annotations
 
@@ -182,7 +182,7 @@ def test_engines_with_their_own_threads_take_the_callers_torch_threads(network, 
 
 
 def test_bench_completion_prints_the_engine_table() -> None:
-    result = CliRunner().invoke(app, ["bench", "completion", "--size", "64", "--repeats", "1", "--warmup", "0",
+    result = CliRunner().invoke(app, ["speed", "completion", "--size", "64", "--repeats", "1", "--warmup", "0",
                                       "--threads", "1", "--engine", "torch-plain", "--engine", "torch-int8-dynamic"])
     assert result.exit_code == 0, f"{result.output}\n{result.exception!r}"
     rows = [line for line in result.output.splitlines() if line.startswith("| ")]
@@ -194,7 +194,7 @@ def test_bench_completion_prints_the_engine_table() -> None:
 
 
 def test_bench_completion_refuses_an_unknown_engine() -> None:
-    result = CliRunner().invoke(app, ["bench", "completion", "--engine", "bogus"])
+    result = CliRunner().invoke(app, ["speed", "completion", "--engine", "bogus"])
     assert isinstance(result.exception, UserError) and "unknown engine 'bogus'" in str(result.exception)
 
 

@@ -222,7 +222,7 @@ def test_bench_completion_prints_the_arch_table_with_counted_flops() -> None:
     from runners.cli import app
     from scfusion_ti.bench.completion import archs_to_time
 
-    result = CliRunner().invoke(app, ["bench", "completion", "--archs", "--size", "16", "--repeats", "1",
+    result = CliRunner().invoke(app, ["speed", "completion", "--archs", "--size", "16", "--repeats", "1",
                                       "--warmup", "0", "--threads", "1"])
     assert result.exit_code == 0, f"{result.output}\n{result.exception!r}"
     rows = [line.split("|")[1:-1] for line in result.output.splitlines() if line.startswith("| ")]

@@ -24,10 +24,10 @@ import numpy as np
 import pytest
 from scfusion_ti.config import load_config
 from scfusion_ti.errors import UserError
-from scfusion_ti.run import run_pipeline
+from scfusion_ti.run import session
 from scfusion_ti.run.folder import MARKER_FORMAT, RunFolderLock, prepare_run_folder
 from scfusion_ti.run.resume import read_resume_point
-from scfusion_ti.run.run_pipeline import RunPipeline
+from scfusion_ti.run.session import RunSession
 from scfusion_ti.sensor.base import ReaderOptions
 from scfusion_ti.sensor.scannet import ScanNetReader
 from scfusion_ti.submap import DueBox, DueQueue
@@ -70,7 +70,7 @@ def run_in_process(source: Path, out: Path, completer: BoxDependentCompleter, mo
     point = read_resume_point(resume) if resume is not None else None
     config = load_config(point.config if point else None, [] if point else ASYNC)
     options = ReaderOptions(start_after=point.last_frame if point else None)
-    real_run_frames = run_pipeline.run_frames
+    real_run_frames = session.run_frames
 
     def frames_then_release(*args, **kwargs):
         loop = real_run_frames(*args, **kwargs)
@@ -80,8 +80,8 @@ def run_in_process(source: Path, out: Path, completer: BoxDependentCompleter, mo
 
     folder, _ = prepare_run_folder(out, overwrite=False)
     with monkeypatch.context() as patched, RunFolderLock(folder):
-        patched.setattr(run_pipeline, "run_frames", frames_then_release)
-        return RunPipeline(ScanNetReader(source, options), config, folder, str(source), progress=False,
+        patched.setattr(session, "run_frames", frames_then_release)
+        return RunSession(ScanNetReader(source, options), config, folder, str(source), progress=False,
                            completer=completer, resume=point).run()
 
 

@@ -22,7 +22,7 @@ ray = pytest.importorskip("ray", reason="Ray is not installed (the ray extra: pi
 from runners.cli import app  # noqa: E402
 from scfusion_ti.datagen.room_cache import ROOM_CACHE, RoomCache  # noqa: E402
 from scfusion_ti.errors import UserError  # noqa: E402
-from scfusion_ti.evaluation.benchmark import CONFUSIONS_FILE, load_confusions  # noqa: E402
+from scfusion_ti.bench.scene_plan import CONFUSIONS_FILE, load_confusions  # noqa: E402
 from scfusion_ti.executors import RAY_MISSING, make_executor  # noqa: E402
 
 # Two v1 rooms of two fused frames each, 32^3 sub-maps (as tests/test_datagen.py); with these
@@ -122,7 +122,7 @@ def test_resuming_with_other_settings_is_refused(local_data: tuple[Path, Path], 
 @pytest.fixture(scope="module")
 def local_benchmark(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("bench_local")
-    _ok(_invoke("benchmark", "--out", out, *ONE_JOB))
+    _ok(_invoke("accuracy", "--out", out, *ONE_JOB))
     return out
 
 
@@ -130,7 +130,7 @@ def local_benchmark(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_a_ray_benchmark_job_scores_like_a_local_one_and_is_not_run_again(
         ray_cluster: None, local_benchmark: Path, tmp_path: Path) -> None:
     out = tmp_path / "bench"
-    _ok(_invoke("benchmark", "--out", out, "--executor", "ray", *ONE_JOB))
+    _ok(_invoke("accuracy", "--out", out, "--executor", "ray", *ONE_JOB))
     local, shipped = local_benchmark / RUN_FOLDER, out / RUN_FOLDER
     # The driver wrote the run folder the worker sent back: the same files as a local run.
     assert sorted(p.name for p in shipped.iterdir()) == sorted(p.name for p in local.iterdir())
@@ -141,11 +141,11 @@ def test_a_ray_benchmark_job_scores_like_a_local_one_and_is_not_run_again(
     assert "Mapping only 1" in (out / "skip_table.md").read_text()
     # Resuming: the finished run is kept as it is.
     stamp = (shipped / CONFUSIONS_FILE).stat().st_mtime_ns
-    _ok(_invoke("benchmark", "--out", out, "--executor", "ray", *ONE_JOB))
+    _ok(_invoke("accuracy", "--out", out, "--executor", "ray", *ONE_JOB))
     assert (shipped / CONFUSIONS_FILE).stat().st_mtime_ns == stamp
 
 
-@pytest.mark.parametrize("command", ["gen-data", "benchmark"])
+@pytest.mark.parametrize("command", ["gen-data", "accuracy"])
 @pytest.mark.parametrize("options, message", [
     (["--executor", "dask"], "--executor: unknown 'dask' (expected local or ray)"),
     (["--ray-address", "127.0.0.1:6379"], "--ray-address needs --executor ray"),

@@ -1,4 +1,4 @@
-"""Issue 32, item 4: no false green. `scfusion benchmark --baseline B` refuses, in one line with exit
+"""Issue 32, item 4: no false green. `scfusion accuracy --baseline B` refuses, in one line with exit
 status 2 and before any run, a baseline that would compare nothing: no runs, no quality metric, a
 front-end latency of 0 (which used to drop that metric silently), a network latency of 0 although
 sub-maps were completed. A stage that did not run (0 ms, count 0) stays a valid baseline."""
@@ -17,7 +17,7 @@ import pytest
 from runners import benchmark_gate
 from scfusion_ti.bench import baseline as gate
 from scfusion_ti.errors import UserError
-from scfusion_ti.evaluation.benchmark import METHODS_BY_KEY, PROTOCOLS_BY_KEY, with_frames
+from scfusion_ti.bench.scene_plan import METHODS_BY_KEY, PROTOCOLS_BY_KEY, with_frames
 from scfusion_ti.evaluation.scene import SceneConfusions, scene_scores
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -120,7 +120,7 @@ def test_the_command_refuses_it_with_exit_2_before_any_run(tmp_path: Path, recor
     gate.save_baseline(path, _emptied(record, "no runs"))
     out = tmp_path / "runs"
     done = subprocess.run(
-        [sys.executable, "-m", "runners.cli", "benchmark", "--out", str(out), "--protocol", "stream", "--frames", "20",
+        [sys.executable, "-m", "runners.cli", "accuracy", "--out", str(out), "--protocol", "stream", "--frames", "20",
          "--rooms", "1", "--method", "mapping", "--method", "ours_no_crf", "--baseline", str(path)],
         cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 2, done.stderr

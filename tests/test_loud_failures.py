@@ -125,7 +125,7 @@ def test_a_run_whose_completion_worker_fails_exits_non_zero_with_one_line(
     from test_run_command import write_room_sequence
 
     sequence = write_room_sequence(tmp_path / "scan")
-    monkeypatch.setattr("scfusion_ti.run.run_pipeline.load_network",
+    monkeypatch.setattr("scfusion_ti.run.session.load_network",
                         lambda config: (RecipeOnly(recipe), config, "a network that fails in its worker"))
     out = tmp_path / "run"
     result = CliRunner().invoke(app, ["run", str(sequence), "--sync-completion", "--out", str(out), "--no-progress"])

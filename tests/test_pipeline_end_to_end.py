@@ -33,9 +33,10 @@ COMPLETION_LOG_ODDS = math.log2(0.51 / 0.49)
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from sim_sensor.record import record
+    from sim_sensor.recording_spec import RecordingSpec
 
     out = tmp_path_factory.mktemp("room") / f"room{SEED}"
-    record(SEED, out, frames=TRAJECTORY_FRAMES, noise=True, width=160, height=120, progress=False, every=EVERY)
+    record(RecordingSpec(SEED, TRAJECTORY_FRAMES, noise=True, width=160, height=120, every=EVERY), out, progress=False)
     return out
 
 

@@ -15,7 +15,7 @@ from scfusion_ti.completion.predictor import SHIPPED_CHECKPOINT, load_completer
 from scfusion_ti.config import Config, NetworkConfig, config_to_dict, load_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.labels import NAMES
-from scfusion_ti.run.run_pipeline import load_network
+from scfusion_ti.run.session import load_network
 
 
 @pytest.fixture(scope="module")

@@ -360,7 +360,7 @@ def test_a_seven_scenes_folder_maps_bit_identically_to_the_scannet_export(
     taichi_cpu, room_in_three_formats, tmp_path: Path
 ) -> None:
     from scfusion_ti.run.folder import RunFolderLock
-    from scfusion_ti.run.run_pipeline import RunPipeline
+    from scfusion_ti.run.session import RunSession
 
     config = replace(Config(), pipeline={"completion": False})
     states = {}
@@ -369,7 +369,7 @@ def test_a_seven_scenes_folder_maps_bit_identically_to_the_scannet_export(
         out = tmp_path / name
         out.mkdir()
         with RunFolderLock(out):
-            result = RunPipeline(reader, config, out, str(room_in_three_formats[name]), progress=False).run()
+            result = RunSession(reader, config, out, str(room_in_three_formats[name]), progress=False).run()
         assert result.timings["frames"]["integrated"] == ROOM_FRAMES
         with np.load(out / "map_state.npz") as arrays:
             states[name] = {key: arrays[key] for key in arrays.files}

@@ -191,8 +191,8 @@ def test_sim_source_opens_the_cached_recording_as_scannet(tmp_path: Path, monkey
     build_scannet(tmp_path / "recording")
     calls = []
 
-    def recording_for(seed: int, frames: int | None, noise: bool, every: int) -> Path:
-        calls.append((seed, frames, noise, every))
+    def recording_for(spec) -> Path:
+        calls.append((spec.seed, spec.frames, spec.noise, spec.every))
         return tmp_path / "recording"
 
     monkeypatch.setitem(sys.modules, "sim_sensor.cache", types.SimpleNamespace(recording_for=recording_for))

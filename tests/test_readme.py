@@ -1,7 +1,7 @@
 """The README and docs/ stay true to the code without running anything heavy: every ```python block
 compiles (tests/test_python_api.py runs the README's two), every ```sh command starts with a tool we
-ship or name (`scfusion SUB` a subcommand that exists, with options it has; `make X` a Makefile
-target), and every relative link, with its #anchor, leads to a file and heading that exist."""
+ship or name (`scfusion SUB` a subcommand that exists, by its current name, with options it has; `make X`
+a Makefile target), and every relative link, with its #anchor, leads to a file and heading that exist."""
 
 from __future__ import annotations
 
@@ -100,6 +100,7 @@ def check_scfusion(words: list[str]) -> None:
         name = rest.pop(0)
         assert name in command.commands, f"`scfusion ... {name}`: no such subcommand in {sorted(command.commands)}"
         command = command.commands[name]
+        assert not command.hidden, f"`scfusion ... {name}`: an old name, hidden from --help; the docs use the new one"
     assert not hasattr(command, "commands"), f"`scfusion {' '.join(words)}` names no subcommand"
     known = option_names(command)
     for word in rest:
@@ -148,7 +149,9 @@ def test_the_checks_catch_a_wrong_example() -> None:
     with pytest.raises(AssertionError, match="no option --rat"):
         check_command([".venv/bin/scfusion", "run", "sim:0", "--rat", "30"])
     with pytest.raises(AssertionError, match="no such subcommand"):
-        check_command(["scfusion", "bench", "frontends"])
+        check_command(["scfusion", "speed", "frontends"])
+    with pytest.raises(AssertionError, match="an old name"):
+        check_command(["scfusion", "bench", "frontend"])
     with pytest.raises(AssertionError, match="not a tool"):
         check_command(["scfusionn", "run"])
     with pytest.raises(AssertionError, match="no target"):

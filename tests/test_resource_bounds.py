@@ -84,18 +84,18 @@ def test_run_threads_100000_is_refused_before_any_work(tmp_path: Path) -> None:
         (("gen-data", "--rooms", 1, "--out", "{tmp}/d", "--workers", HUGE), "--workers must be at most"),
         (("gen-data", "--rooms", 10**12, "--out", "{tmp}/d"), "--rooms must be at most"),
         (("gen-data", "--rooms", 1, "--out", "{tmp}/d", "--frames", 10**9), "--frames must be at most"),
-        (("benchmark", "--out", "{tmp}/b", "--workers", HUGE), "--workers must be at most"),
-        (("benchmark", "--out", "{tmp}/b", "--frames", 10**9), "--frames must be at most"),
+        (("accuracy", "--out", "{tmp}/b", "--workers", HUGE), "--workers must be at most"),
+        (("accuracy", "--out", "{tmp}/b", "--frames", 10**9), "--frames must be at most"),
         (("sweep", "--variants", "{tmp}/variants.txt", "--out", "{tmp}/s", "--workers", HUGE), "--workers must be at most"),
         (("sweep", "--variants", "{tmp}/variants.txt", "--out", "{tmp}/s", "--rooms", 10**12), "--first-seed/--rooms"),
         (("train", "{tmp}/data", "--out", "{tmp}/t", "--threads", HUGE), "--threads must be at most"),
         (("eval-submaps", "{tmp}/c.pt", "{tmp}/data", "--threads", HUGE), "--threads must be at most"),
         (("sim", 0, "--out", "{tmp}/r", "--frames", 10**9), "--frames must be at most"),
         (("sim", 0, "--out", "{tmp}/r", "--width", HUGE, "--height", 480), "at most 8192 pixels"),
-        (("bench", "completion", "--threads", HUGE), "--threads must be at most"),
-        (("bench", "completion", "--size", 4096), "--size must be at most"),
-        (("bench", "blocks", "--threads", HUGE), "--threads must be at most"),
-        (("bench", "blocks", "--size", 4096, "--channels", 8), "--size must be at most"),
+        (("speed", "completion", "--threads", HUGE), "--threads must be at most"),
+        (("speed", "completion", "--size", 4096), "--size must be at most"),
+        (("speed", "blocks", "--threads", HUGE), "--threads must be at most"),
+        (("speed", "blocks", "--size", 4096, "--channels", 8), "--size must be at most"),
     ],
 )
 def test_command_flags_are_bounded(tmp_path: Path, args: tuple, says: str) -> None:
@@ -107,9 +107,10 @@ def test_command_flags_are_bounded(tmp_path: Path, args: tuple, says: str) -> No
 
 def test_a_simulated_recording_is_bounded_wherever_it_is_asked_for() -> None:
     from sim_sensor.cache import recording_for
+    from sim_sensor.recording_spec import RecordingSpec
 
     with pytest.raises(UserError) as caught:
-        recording_for(0, frames=10**9)  # run --sim-frames, benchmark --frames: before anything renders
+        recording_for(RecordingSpec(0, frames=10**9))  # run --sim-frames, benchmark --frames: before anything renders
     assert "at most 1,000,000 frames" in _one_line(caught.value)
 
 

@@ -1,4 +1,4 @@
-"""`scfusion bench frontend`: the install hints when Open3D or pyoctomap is missing, its one-line
+"""`scfusion speed frontend`: the install hints when Open3D or pyoctomap is missing, its one-line
 errors, and a smoke run on a tiny sequence (the speed targets are the benchmark's business, not a
 test's)."""
 
@@ -37,9 +37,9 @@ def test_missing_pyoctomap_is_a_one_line_hint_and_leaves_the_column_out(monkeypa
 @pytest.mark.slow
 def test_user_mistakes_are_one_line_errors(tmp_path: Path) -> None:
     for arguments, expected in (
-        (["bench", "frontend", str(tmp_path), "--octomap-mode", "all"], "--octomap-mode: expected discretised or rays"),
-        (["bench", "frontend", str(tmp_path), "--path", "spin"], "--path applies to sim: sources only"),
-        (["bench", "frontend-suite", "--kinds", "walk,orbit"], "--kinds: unknown scan kind 'orbit'"),
+        (["speed", "frontend", str(tmp_path), "--octomap-mode", "all"], "--octomap-mode: expected discretised or rays"),
+        (["speed", "frontend", str(tmp_path), "--path", "spin"], "--path applies to sim: sources only"),
+        (["speed", "frontend-suite", "--kinds", "walk,orbit"], "--kinds: unknown scan kind 'orbit'"),
     ):
         done = scfusion_process(*arguments)
         assert done.returncode != 0 and expected in done.stderr and "Traceback" not in done.stderr, done.stderr
@@ -49,7 +49,7 @@ def test_frontend_benchmark_smoke_run(tmp_path: Path) -> None:
     pytest.importorskip("open3d")
     sequence = write_room_sequence(tmp_path / "scan", frames=4)
     out = tmp_path / "frontend.json"
-    done = scfusion_process("bench", "frontend", str(sequence), "--frames", "4", "--json", str(out))
+    done = scfusion_process("speed", "frontend", str(sequence), "--frames", "4", "--json", str(out))
     assert done.returncode == 0, done.stderr
     for text in ("ours: input + mapping", "Open3D TSDF", "OctoMap", "ratio ours / Open3D", "bytes per allocated voxel"):
         assert text in done.stdout

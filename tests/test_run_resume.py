@@ -22,7 +22,7 @@ from scfusion_ti.config import load_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.run.folder import RunFolderLock, prepare_run_folder
 from scfusion_ti.run.resume import read_resume_point
-from scfusion_ti.run.run_pipeline import RunPipeline
+from scfusion_ti.run.session import RunSession
 from scfusion_ti.sensor.base import ReaderOptions
 from scfusion_ti.sensor.scannet import ScanNetReader
 from test_run_command import FRAMES, check_timings_schema, write_room_sequence
@@ -117,7 +117,7 @@ def run_in_process(source: Path, out: Path, options: ReaderOptions, resume: Path
     reader = NoFloorReader(source, options)
     folder, _ = prepare_run_folder(out, overwrite=False)
     with RunFolderLock(folder):
-        RunPipeline(reader, config, folder, str(source), progress=False, completer=BoxDependentCompleter(),
+        RunSession(reader, config, folder, str(source), progress=False, completer=BoxDependentCompleter(),
                     resume=point).run()
 
 

@@ -29,7 +29,7 @@ from typer.testing import CliRunner
 
 from runners.cli import app
 from scfusion_ti.run import folder as run_folder
-from scfusion_ti.run import run_pipeline, signals
+from scfusion_ti.run import session, signals
 from scfusion_ti.run.resume import read_resume_point
 from scfusion_ti.run.signals import RunStopped, is_scfusion_command
 from test_run_command import FRAMES, REPO_ROOT, RUN_FILES, write_room_sequence
@@ -178,7 +178,7 @@ def test_a_signal_while_writing_finishes_the_write_marks_the_run_stopped_and_res
     assert CliRunner().invoke(app, ["run", str(room), "--no-completion", "--out", str(whole),
                                     "--no-progress"]).exit_code == 0
     with monkeypatch.context() as patched:
-        _signal_when_called(patched, run_pipeline, "write_views", signal.SIGTERM)
+        _signal_when_called(patched, session, "write_views", signal.SIGTERM)
         done = CliRunner().invoke(app, ["run", str(room), "--no-completion", "--out", str(out), "--no-progress"])
     assert done.exit_code == 143, done.output
     for file_name in RUN_FILES:  # every output written whole

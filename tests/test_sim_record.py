@@ -17,6 +17,7 @@ from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.scannet import ScanNetReader
 from sim_sensor import cache, record
 from sim_sensor.camera import scannet_intrinsics
+from sim_sensor.recording_spec import RecordingSpec
 from sim_sensor.scene import build_scene, family_of
 from sim_sensor.source import register as register_sim_source
 from sim_sensor.trajectory import plan_trajectory
@@ -30,7 +31,7 @@ SEED, FRAMES, WIDTH, HEIGHT = 4, 5, 160, 120
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("room")
-    record.record(SEED, out, frames=FRAMES, noise=False, width=WIDTH, height=HEIGHT, progress=False)
+    record.record(RecordingSpec(SEED, FRAMES, noise=False, width=WIDTH, height=HEIGHT), out, progress=False)
     return out
 
 
@@ -70,47 +71,61 @@ def test_cache_renders_once_and_atomically(tmp_path: Path, monkeypatch: pytest.M
     monkeypatch.setenv("SCFUSION_CACHE", str(tmp_path))
     calls: list[Path] = []
 
-    def fake_record(seed: int, out: Path, **options) -> None:
+    def fake_record(spec: RecordingSpec, out: Path, **options) -> None:
         calls.append(Path(out))
         (Path(out) / "depth").mkdir()
-        if options["frames"] == 13:
+        if spec.frames == 13:
             raise KeyboardInterrupt  # interrupted half way
         (Path(out) / "room.json").write_text("{}")
 
     monkeypatch.setattr(cache, "record", fake_record)
-    first = cache.recording_for(3, 20, noise=False, width=WIDTH, height=HEIGHT)
-    again = cache.recording_for(3, 20, noise=False, width=WIDTH, height=HEIGHT)
+    first = cache.recording_for(RecordingSpec(3, 20, noise=False, width=WIDTH, height=HEIGHT))
+    again = cache.recording_for(RecordingSpec(3, 20, noise=False, width=WIDTH, height=HEIGHT))
     assert first == again and len(calls) == 1
     assert first.parent == tmp_path / "sim" and (first / "room.json").is_file()
-    assert cache.recording_for(3, 21, noise=False, width=WIDTH, height=HEIGHT) != first  # keyed by length
+    assert cache.recording_for(RecordingSpec(3, 21, noise=False, width=WIDTH, height=HEIGHT)) != first  # keyed by length
     with pytest.raises(KeyboardInterrupt):
-        cache.recording_for(3, 13, noise=False, width=WIDTH, height=HEIGHT)
-    assert sorted(p.name for p in (tmp_path / "sim").iterdir()) == sorted([first.name, cache.recording_key(3, 21, False, WIDTH, HEIGHT)])
+        cache.recording_for(RecordingSpec(3, 13, noise=False, width=WIDTH, height=HEIGHT))
+    assert sorted(p.name for p in (tmp_path / "sim").iterdir()) == sorted([first.name, cache.recording_key(RecordingSpec(3, 21, False, WIDTH, HEIGHT))])
     with pytest.raises(UserError):
-        cache.recording_for(-1)
+        cache.recording_for(RecordingSpec(-1))
 
 
 def test_cache_keys_keep_v1_names_and_tell_v2_rooms_apart(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # The names v1 recordings had before v2 existed: caches made then stay valid.
-    assert cache.recording_key(3, 20, False, 160, 120) == "v1_room3_20f_clean_160x120"
-    assert cache.recording_key(3, None, True, 640, 480, 200, "v1") == "v1_room3_full_every200_noisy_640x480"
-    assert cache.recording_key(3, 20, False, 160, 120, generator="v2") == "v1_v2rooms_room3_20f_clean_160x120"
+    assert cache.recording_key(RecordingSpec(3, 20, False, 160, 120)) == "v1_room3_20f_clean_160x120"
+    assert cache.recording_key(RecordingSpec(3, None, True, 640, 480, 200, "v1")) == "v1_room3_full_every200_noisy_640x480"
+    assert cache.recording_key(RecordingSpec(3, 20, False, 160, 120, generator="v2")) == "v1_v2rooms_room3_20f_clean_160x120"
     monkeypatch.setenv("SCFUSION_CACHE", str(tmp_path))
     generators: list[str] = []
 
-    def fake_record(seed: int, out: Path, **options) -> None:
-        generators.append(options["generator"])
+    def fake_record(spec: RecordingSpec, out: Path, **options) -> None:
+        generators.append(spec.generator)
         (Path(out) / "room.json").write_text("{}")
 
     monkeypatch.setattr(cache, "record", fake_record)
-    v1, v2 = (cache.recording_for(3, 20, noise=False, width=WIDTH, height=HEIGHT, generator=g) for g in ("v1", "v2"))
+    v1, v2 = (cache.recording_for(RecordingSpec(3, 20, noise=False, width=WIDTH, height=HEIGHT, generator=g))
+              for g in ("v1", "v2"))
     assert v1 != v2 and generators == ["v1", "v2"]
     with pytest.raises(UserError, match="generator"):
-        cache.recording_for(3, 20, generator="v3")
+        cache.recording_for(RecordingSpec(3, 20, generator="v3"))
+
+
+def test_every_field_of_a_recording_spec_keys_the_cache_as_before_the_spec_existed() -> None:
+    # Keys computed from the keyword arguments that recording_key took before RecordingSpec: cached
+    # recordings keep their folders.
+    spin = RecordingSpec(7, None, False, 848, 480, 200, "v2", "realsense_d435", 1.5, "spin")
+    assert cache.recording_key(spin) == "v1_v2rooms_realsense_d435_room7_full_every200_speed1.5x_spin_clean_848x480"
+    walk = RecordingSpec(7, 30, True, 320, 240, every=3, generator="v2", sensor="azure_kinect_nfov", speed=0.5)
+    assert cache.recording_key(walk) == "v1_v2rooms_azure_kinect_nfov_room7_30f_every3_speed0.5x_noisy_320x240"
+    # Without a size the key names the sensor's default resolution, as recording_for always passed it.
+    assert cache.recording_key(RecordingSpec(3, 20)) == "v1_room3_20f_noisy_640x480"
+    assert cache.recording_key(RecordingSpec(3, 20, sensor="realsense_d435")) == cache.recording_key(
+        RecordingSpec(3, 20, width=848, height=480, sensor="realsense_d435"))
 
 
 def test_a_v2_recording_names_its_generator_and_family(tmp_path: Path) -> None:
-    record.record(2, tmp_path, frames=3, noise=False, width=WIDTH, height=HEIGHT, progress=False, generator="v2")
+    record.record(RecordingSpec(2, 3, noise=False, width=WIDTH, height=HEIGHT, generator="v2"), tmp_path, progress=False)
     room = json.loads((tmp_path / "room.json").read_text())
     assert room["generator"] == "v2" and room["family"] == family_of(2) and room["frames"] == 3
     with np.load(tmp_path / "gt_voxels.npz") as saved:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from scfusion_ti import labels
-from sim_sensor import furniture_v2 as fv
+from sim_sensor import furniture_family as fv
 from sim_sensor.families import FAMILIES, FAMILY_NAMES
 from sim_sensor.freespace import clearance, floor_raster, in_band, obstacle_mask
 from sim_sensor.primitives import Box, Cylinder, Oval, Primitive

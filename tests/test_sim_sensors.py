@@ -19,6 +19,7 @@ from scfusion_ti.sensor.base import ReaderOptions
 from scfusion_ti.sensor.registry import open_source
 from sim_sensor import cache
 from sim_sensor.noise import KinectNoise
+from sim_sensor.recording_spec import RecordingSpec
 from sim_sensor.sensors import DEFAULT_SENSOR, SENSORS, RealSenseD435, sensor_model
 from sim_sensor.source import register as register_sim_source
 
@@ -160,7 +161,7 @@ def test_an_unknown_sensor_is_a_one_line_error_naming_the_known_ones(tmp_path: P
     with pytest.raises(UserError, match="^sim:1: unknown sensor"):
         open_source("sim:1", ReaderOptions(), frames=2, sensor="kinect_v3")
     with pytest.raises(UserError, match="^sim:1: unknown sensor"):
-        cache.recording_for(1, 2, sensor="kinect_v3")
+        cache.recording_for(RecordingSpec(1, 2, sensor="kinect_v3"))
     result = subprocess.run(
         [sys.executable, "-m", "runners.cli", "sim", "1", "--out", str(tmp_path / "x"), "--sensor", "kinect_v3"],
         cwd=REPO_ROOT, capture_output=True, text=True, timeout=120,
@@ -195,15 +196,17 @@ def test_run_takes_sensor_for_sim_sources_only(tmp_path: Path, monkeypatch: pyte
 
 
 def test_cache_keys_name_only_non_default_sensors(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    assert cache.recording_key(3, 20, True, 640, 480) == "v1_room3_20f_noisy_640x480"  # as before sensors
-    assert cache.recording_key(3, 20, True, 640, 480, sensor="kinect_v1") == "v1_room3_20f_noisy_640x480"
-    assert cache.recording_key(3, 20, True, 848, 480, sensor="realsense_d435") == "v1_realsense_d435_room3_20f_noisy_848x480"
-    assert cache.recording_key(3, 20, True, 640, 480, sensor="ideal") != cache.recording_key(3, 20, True, 640, 480)
+    assert cache.recording_key(RecordingSpec(3, 20, True, 640, 480)) == "v1_room3_20f_noisy_640x480"  # as before sensors
+    assert cache.recording_key(RecordingSpec(3, 20, True, 640, 480, sensor="kinect_v1")) == "v1_room3_20f_noisy_640x480"
+    assert cache.recording_key(RecordingSpec(3, 20, True, 848, 480, sensor="realsense_d435")) == \
+        "v1_realsense_d435_room3_20f_noisy_848x480"
+    assert cache.recording_key(RecordingSpec(3, 20, True, 640, 480, sensor="ideal")) != \
+        cache.recording_key(RecordingSpec(3, 20, True, 640, 480))
     monkeypatch.setenv("SCFUSION_CACHE", str(tmp_path))
-    recorded: list[dict] = []
+    recorded: list[RecordingSpec] = []
 
-    def fake_record(seed: int, out: Path, **options: object) -> None:
-        recorded.append(options)
+    def fake_record(spec: RecordingSpec, out: Path, **options: object) -> None:
+        recorded.append(spec)
         (Path(out) / "room.json").write_text("{}")
 
     monkeypatch.setattr(cache, "record", fake_record)
@@ -211,12 +214,12 @@ def test_cache_keys_name_only_non_default_sensors(tmp_path: Path, monkeypatch: p
     old = tmp_path / "sim" / "v1_room5_20f_noisy_640x480"
     old.mkdir(parents=True)
     (old / "room.json").write_text("{}")
-    assert cache.recording_for(5, 20) == old and cache.recording_for(5, 20, sensor="kinect_v1") == old
+    assert cache.recording_for(RecordingSpec(5, 20)) == old and cache.recording_for(RecordingSpec(5, 20, sensor="kinect_v1")) == old
     assert recorded == []
-    d435 = cache.recording_for(5, 20, sensor="realsense_d435")  # at its default resolution
+    d435 = cache.recording_for(RecordingSpec(5, 20, sensor="realsense_d435"))  # at its default resolution
     assert d435.name == "v1_realsense_d435_room5_20f_noisy_848x480"
-    assert recorded == [dict(frames=20, noise=True, width=848, height=480, every=1, generator="v1", sensor="realsense_d435",
-                             speed=1.0)]
+    assert recorded == [RecordingSpec(5, frames=20, noise=True, width=848, height=480, every=1, generator="v1",
+                                      sensor="realsense_d435", speed=1.0)]
 
 
 def test_a_d435_sim_source_renders_at_its_resolution_with_its_intrinsics(tmp_path: Path, monkeypatch) -> None:

@@ -20,11 +20,12 @@ from scfusion_ti.sensor.scannet import ScanNetReader
 from sim_sensor import cache
 from sim_sensor.freespace import OBSTACLE_BAND, in_band
 from sim_sensor.primitives import Box, distance_to_primitives
+from sim_sensor.recording_spec import RecordingSpec
 from sim_sensor.rooms import Room, shell_primitives
 from sim_sensor.scene import Scene, build_scene
 from sim_sensor.sequence import plan_path, simulated_sequence
 from sim_sensor.source import open_sim
-from sim_sensor.trajectory import EYE_HEIGHT, MIN_CLEARANCE, Trajectory
+from sim_sensor.trajectory_base import EYE_HEIGHT, MIN_CLEARANCE, Trajectory
 from sim_sensor.trajectory_spin import ROOMY, SPOT_CLEARANCE, SPOT_TIE, plan_spin
 
 TURN = 180  # frames per full turn: 6 s at 30 Hz
@@ -142,16 +143,16 @@ def test_a_faster_camera_spins_faster_on_the_same_spot(spins) -> None:
 
 
 def test_the_cache_keeps_the_walks_names_and_tells_the_spin_apart() -> None:
-    assert cache.recording_key(3, 20, True, 640, 480) == "v1_room3_20f_noisy_640x480"
-    assert cache.recording_key(3, 20, True, 640, 480, path="walk") == "v1_room3_20f_noisy_640x480"
-    assert cache.recording_key(3, 20, True, 640, 480, path="spin") == "v1_room3_20f_spin_noisy_640x480"
-    faster = cache.recording_key(3, None, False, 160, 120, speed=2.0, path="spin")
+    assert cache.recording_key(RecordingSpec(3, 20, True, 640, 480)) == "v1_room3_20f_noisy_640x480"
+    assert cache.recording_key(RecordingSpec(3, 20, True, 640, 480, path="walk")) == "v1_room3_20f_noisy_640x480"
+    assert cache.recording_key(RecordingSpec(3, 20, True, 640, 480, path="spin")) == "v1_room3_20f_spin_noisy_640x480"
+    faster = cache.recording_key(RecordingSpec(3, None, False, 160, 120, speed=2.0, path="spin"))
     assert faster == "v1_room3_full_speed2x_spin_clean_160x120"
 
 
 def test_an_unknown_scan_path_is_one_line_before_anything_renders(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setenv("SCFUSION_CACHE", str(tmp_path))
-    for opening in (lambda: cache.recording_for(3, 20, path="orbit"),
+    for opening in (lambda: cache.recording_for(RecordingSpec(3, 20, path="orbit")),
                     lambda: open_sim("sim:3", ReaderOptions(), frames=20, path="orbit")):
         with pytest.raises(UserError, match=r"sim:3: unknown scan path 'orbit' \(choose from walk, spin\)") as caught:
             opening()
@@ -160,22 +161,22 @@ def test_an_unknown_scan_path_is_one_line_before_anything_renders(tmp_path: Path
 
 
 def test_the_source_asks_for_the_walk_as_before_and_for_the_spin_by_name(monkeypatch) -> None:
-    asked: list[dict] = []
+    asked: list[RecordingSpec] = []
 
-    def fake_recording_for(seed: int, frames, noise, **options):
-        asked.append(options)
+    def fake_recording_for(spec: RecordingSpec):
+        asked.append(spec)
         raise KeyboardInterrupt  # stop before reading: only the request matters
 
     monkeypatch.setattr(cache, "recording_for", fake_recording_for)
     for path in ("walk", "spin"):
         with pytest.raises(KeyboardInterrupt):
             open_sim("sim:3", ReaderOptions(), frames=20, path=path)
-    assert asked == [{"every": 1}, {"every": 1, "path": "spin"}]
+    assert asked == [RecordingSpec(3, 20, True, every=1), RecordingSpec(3, 20, True, every=1, path="spin")]
 
 
 def test_path_options_on_the_command_line() -> None:
     from runners.cli import app
-    from runners.run_cmd import parse_scan_path
+    from runners.options import parse_scan_path
 
     assert parse_scan_path(None, "sim:0") == {} and parse_scan_path("walk", "sim:0") == {}
     assert parse_scan_path("spin", "sim:0") == {"path": "spin"}
@@ -192,7 +193,7 @@ def test_a_small_spin_recording_renders_valid_depth(tmp_path: Path, monkeypatch)
     sequence = simulated_sequence(3, 4, width=64, height=48, path="spin")
     np.testing.assert_array_equal(sequence.trajectory.poses, plan_spin(build_scene(3), 4).poses)
     monkeypatch.setenv("SCFUSION_CACHE", str(tmp_path))
-    folder = cache.recording_for(3, 4, noise=True, width=64, height=48, path="spin")
+    folder = cache.recording_for(RecordingSpec(3, 4, noise=True, width=64, height=48, path="spin"))
     assert folder.name == "v1_room3_4f_spin_noisy_64x48"
     frames = list(ScanNetReader(folder))
     assert [frame.index for frame in frames] == [0, 1, 2, 3]

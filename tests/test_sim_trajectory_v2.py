@@ -9,7 +9,8 @@ import pytest
 from scipy import ndimage
 
 from sim_sensor.scene import Scene, build_scene
-from sim_sensor.trajectory import FPS, Trajectory, default_frames, plan_trajectory, trajectory_problems, yaw_of
+from sim_sensor.trajectory import default_frames, plan_trajectory
+from sim_sensor.trajectory_base import FPS, Trajectory, trajectory_problems, yaw_of
 
 SEEDS = range(12)
 

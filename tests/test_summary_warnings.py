@@ -40,7 +40,7 @@ def _warn(pathname: str, message: str, *args: object, **extra: object) -> None:
 
 
 def test_only_the_inputs_warnings_are_collected_each_once_and_at_most_so_many() -> None:
-    reader, elsewhere = base.__file__, str(Path(base.__file__).parents[1] / "run" / "run_pipeline.py")
+    reader, elsewhere = base.__file__, str(Path(base.__file__).parents[1] / "run" / "session.py")
     with collect_input_warnings() as collected:
         _warn(reader, "%s: stray lines", "trajectory.log")
         _warn(reader, "%s: stray lines", "trajectory.log")  # once

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from runners.cli import app
 from scfusion_ti.errors import UserError
-from scfusion_ti.evaluation.sweep import CachingCompleter, parse_variants
+from scfusion_ti.bench.sweep import CachingCompleter, parse_variants
 
 
 def test_variant_lines_parse_with_comments_and_a_base_variant():

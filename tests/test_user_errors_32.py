@@ -154,7 +154,7 @@ def test_eval_scene_on_a_truncated_map_npz_through_the_command_line(tmp_path: Pa
 
 
 def test_saved_confusions_that_are_damaged_are_a_user_error(tmp_path: Path) -> None:
-    from scfusion_ti.evaluation.benchmark import load_confusions
+    from scfusion_ti.bench.scene_plan import load_confusions
 
     path = tmp_path / "scene_confusions.npz"
     path.write_bytes(b"PK\x03\x04 not really")

@@ -17,7 +17,7 @@ import pytest
 from scfusion_ti.config import load_config
 from scfusion_ti.geometry import world_to_map_for_up
 from scfusion_ti.run.folder import RunFolderLock, prepare_run_folder
-from scfusion_ti.run.run_pipeline import RunPipeline, ViewerSettings
+from scfusion_ti.run.session import RunSession, ViewerSettings
 from scfusion_ti.sensor.scannet import ScanNetReader
 from test_python_api import python_script
 from test_run_command import FRAMES, K, write_room_sequence
@@ -98,7 +98,7 @@ def test_a_run_with_rerun_save_records_every_frame_and_fused_submap(taichi_cpu, 
     config = load_config(overrides=["pipeline.sync_completion=true", "map.extent=[12.8, 6.4, 12.8]"])
     folder, _ = prepare_run_folder(tmp_path / "run", overwrite=False)
     with RunFolderLock(folder):
-        result = RunPipeline(ScanNetReader(sequence), config, folder, str(sequence), progress=False,
+        result = RunSession(ScanNetReader(sequence), config, folder, str(sequence), progress=False,
                              completer=BoxDependentCompleter(),
                              viewer=ViewerSettings(save=tmp_path / "run.rrd")).run()
     rows = rows_per_entity(tmp_path / "run.rrd")
@@ -112,7 +112,7 @@ def test_without_rerun_the_viewer_is_a_one_line_error() -> None:
         "import sys\n"
         "sys.modules['rerun'] = None\n"
         "from scfusion_ti.errors import UserError\n"
-        "from scfusion_ti.run.run_pipeline import ViewerSettings\n"
+        "from scfusion_ti.run.session import ViewerSettings\n"
         "try:\n"
         "    ViewerSettings(save='x.rrd').check()\n"
         "except UserError as error:\n"

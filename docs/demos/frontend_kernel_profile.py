@@ -8,7 +8,7 @@ The profiler times each offloaded task of a kernel; `integrate_depth`'s top-leve
 tasks 1 (surface-band allocation), 3 (free-space allocation) and 5 (the projective update), the
 even ones its serial statements, and `clean_depth`'s task 1 the input processing. The profiler adds
 its own overhead and serialises nothing, but read its thread scaling with care: its totals on 2
-threads came out close to 1 thread's while `scfusion bench frontend` measured 1.4-1.6x.
+threads came out close to 1 thread's while `scfusion speed frontend` measured 1.4-1.6x.
 """
 
 import sys

@@ -4,7 +4,7 @@ means on a CPU: the time per box at a given sustained GFLOP/s.
 
     .venv/bin/python docs/demos/network_macs.py [--gflops 128]
 
-Why: `scfusion bench completion` measures about 1 s per 64^3 box on the 2-core VM; this says how
+Why: `scfusion speed completion` measures about 1 s per 64^3 box on the 2-core VM; this says how
 much of that is the arithmetic itself (docs/RESULTS.md, "Completion throughput: worker processes").
 The forward runs with gradients on, which takes the plain module path (the fast path's direct
 oneDNN calls are invisible to the counter); both paths do the same arithmetic.

@@ -15,7 +15,8 @@ thread (`worker.CompletionWorker`; pipeline.worker). Per due box:
 
 Modules: `messages` (what crosses the queues), `worker` (the torch thread, and the job code both
 kinds run), `worker_process` (the same in a child process), `worker_child` (that process's entry
-point: a fresh interpreter, never the caller's `__main__`), `floor` (the floor
+point: a fresh interpreter, never the caller's `__main__`), `worker_serve` (that process's job
+loop, once set up), `framing` (what crosses its pipes), `floor` (the floor
 height for sub-map bottoms, cached), `scheduler` (the owner's side), `stats` (counts, lag and the
 latency trace, and `CompletionStatus`: whether completion works).
 

@@ -1,4 +1,4 @@
-"""The completion worker process's own entry point, and the framing of what crosses its pipes.
+"""The completion worker process's own entry point.
 
 `backend/worker_process.py` starts each worker with `subprocess` as a fresh interpreter running
 `main()` here (`python -c "...; from scfusion_ti.backend.worker_child import main; main()" JOBS_FD
@@ -12,8 +12,8 @@ and CUDA threads are never copied half-alive.
 
 The child imports only the standard library until the owner's first message has arrived: the
 owner's `sys.path` (so that a completer's recipe, or a test's fake, unpickles as it was pickled)
-and the pickled setup. Then `worker_process.serve_child` answers jobs until the owner says stop or
-closes the pipe.
+and the pickled setup. Then `worker_serve.serve_child` (torch and the job code) answers jobs until the
+owner says stop or closes the pipe.
 
 Dying with the owner (DESIGN.md section 1): the child ignores SIGINT and SIGHUP (the terminal
 sends them to the whole process group; the owner decides how a run stops), and exits within a
@@ -22,69 +22,28 @@ kernel sends it SIGKILL when the owner dies (prctl PR_SET_PDEATHSIG; asked for o
 owner's main thread started it, since the kernel ties the signal to the starting thread), and a
 watchdog thread checks its parent process id every `PARENT_CHECK_S` everywhere.
 
-Messages are pickles, each after its length (8 bytes, big-endian).
+What crosses the pipes, and how, is `framing.py` (standard library only too).
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
-import pickle
 import signal
-import struct
 import sys
 import threading
 import time
-from typing import IO, Any
+
+from scfusion_ti.backend.framing import ChannelClosed, read_message
 
 PARENT_CHECK_S = 0.2  # the watchdog's period: the child outlives a SIGKILLed owner by at most about this
-_LENGTH = struct.Struct(">Q")
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-class ChannelClosed(EOFError):
-    """The other side closed its end of the pipe (or exited)."""
-
-
-def encode(message: Any) -> bytes:
-    """`message` pickled, after its length: what `write_frame` sends (pickling errors raise here)."""
-    data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
-    return _LENGTH.pack(len(data)) + data
-
-
-def write_frame(stream: IO[bytes], frame: bytes) -> None:
-    """Send an `encode`d message and flush (OSError, e.g. BrokenPipeError, once the reader is gone)."""
-    stream.write(frame)
-    stream.flush()
-
-
-def write_message(stream: IO[bytes], message: Any) -> None:
-    """Pickle `message` onto `stream` after its length, and flush."""
-    write_frame(stream, encode(message))
-
-
-def read_message(stream: IO[bytes]) -> Any:
-    """The next message on `stream`; ChannelClosed at the end of the stream (also mid-message)."""
-    header = _read_exactly(stream, _LENGTH.size)
-    return pickle.loads(_read_exactly(stream, _LENGTH.unpack(header)[0]))
-
-
-def _read_exactly(stream: IO[bytes], size: int) -> bytes:
-    chunks, left = [], size
-    while left > 0:
-        chunk = stream.read(left)
-        if not chunk:
-            raise ChannelClosed()
-        chunks.append(chunk)
-        left -= len(chunk)
-    return b"".join(chunks)
 
 
 def die_with_parent(parent_pid: int, death_signal: bool) -> None:
     """Exit as soon as the process `parent_pid` is gone (module docstring)."""
     if death_signal and sys.platform.startswith("linux"):
         try:
-            import ctypes
-
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(ctypes.c_int(_PR_SET_PDEATHSIG), ctypes.c_ulong(int(signal.SIGKILL)), ctypes.c_ulong(0),
                        ctypes.c_ulong(0), ctypes.c_ulong(0))
@@ -118,7 +77,8 @@ def main(argv: list[str] | None = None) -> None:
         return
     owners = [str(entry) for entry in setup["sys_path"]]
     sys.path[:] = owners + [entry for entry in sys.path if entry not in owners]  # the owner's first
-    from scfusion_ti.backend.worker_process import serve_child
+    # Only now, with the owner's sys.path: the child stays standard-library-only until set up.
+    from scfusion_ti.backend.worker_serve import serve_child
 
     serve_child(jobs, outcomes, setup["payload"])
 

@@ -16,8 +16,8 @@ never copied half-alive.
 
 The child builds its completer itself from a picklable recipe (`Completer.recipe`, set by
 `load_completer`; or a completer that pickles), with the owner's `sys.path`, and then runs the
-thread worker's own job code (`CompletionWorker.run_job`) on each job, so both kinds compute the
-same thing. The interface is the thread worker's: `start`, `submit`, `poll`, `wait`,
+thread worker's own job code (`CompletionWorker.run_job`) on each job (`worker_serve.py`), so both
+kinds compute the same thing. The interface is the thread worker's: `start`, `submit`, `poll`, `wait`,
 `start_warm_up`, `close`. The child never imports the owner's Taichi fields; jobs and outcomes
 cross as pickles through two pipes, in order: a feeder thread writes the jobs (the owner never
 blocks on a busy child) and a reader thread collects the outcomes.
@@ -48,14 +48,11 @@ from pathlib import Path
 from typing import IO, Any
 
 from scfusion_ti.backend.messages import Job, JobFailed, Outcome, job_stage
-from scfusion_ti.backend.worker_child import ChannelClosed, encode, read_message, write_frame, write_message
+from scfusion_ti.backend.framing import STOP, WARM_UP, WARMED, ChannelClosed, encode, read_message, write_frame
 from scfusion_ti.config import CRFConfig
 
 log = logging.getLogger("scfusion")
 
-_WARM_UP = "warm-up"  # owner -> child: run the network and the CRF once
-_WARMED = "warmed"  # child -> owner: done (or failed: a broken completer fails on its first box)
-_STOP = None  # owner -> child: exit after the jobs before this one
 _CLOSE_PIPE = object()  # owner -> its feeder thread: close the jobs pipe
 # How often a blocked wait looks whether the child is still alive.
 _ALIVE_CHECK_S = 0.25
@@ -228,7 +225,7 @@ class ProcessCompletionWorker:
     def start_warm_up(self) -> _Ready:
         """Have the child run the network and the CRF once; the answer's wait() returns when it has
         (or when the child has died: its first real job then fails)."""
-        self._outbox.put(_WARM_UP)
+        self._outbox.put(WARM_UP)
         return _Ready(self._warmed, lambda: self._exit_code() is None)
 
     def close(self) -> None:
@@ -256,7 +253,7 @@ class ProcessCompletionWorker:
         a pool asks all its children first, so that they finish side by side."""
         if not self._stop_sent and self._exit_code() is None:
             self._stop_sent = True
-            self._outbox.put(_STOP)
+            self._outbox.put(STOP)
 
     # --- the feeder and reader threads ---------------------------------------------------------
     def _feed(self, to_child: IO[bytes]) -> None:
@@ -283,7 +280,7 @@ class ProcessCompletionWorker:
         try:
             while True:
                 message = read_message(from_child)
-                if isinstance(message, str) and message == _WARMED:
+                if isinstance(message, str) and message == WARMED:
                     self._warmed.set()
                 else:
                     self._outcomes.put(message)
@@ -338,55 +335,6 @@ def _kill(process: subprocess.Popen | None) -> None:
             process.wait(5.0)
         except (OSError, subprocess.TimeoutExpired):
             pass
-
-
-def serve_child(jobs: IO[bytes], outcomes: IO[bytes], payload: bytes) -> None:
-    """The child's work (worker_child.main runs it): build the completer, then answer jobs until
-    told to stop or until the owner closes the pipe."""
-    import torch
-
-    from scfusion_ti.backend.worker import CompletionWorker, lower_this_threads_priority
-
-    worker: CompletionWorker | None = None
-    problem = ""
-    try:
-        factory, crf_config, label_weight_max, submap_size, torch_threads, niceness, device, sched_idle = \
-            pickle.loads(payload)
-    except Exception as error:  # noqa: BLE001 - every job then fails with this line
-        problem = _load_problem(error)
-    else:
-        lower_this_threads_priority(niceness, sched_idle)
-        if torch_threads > 0:
-            torch.set_num_threads(torch_threads)
-        try:
-            completer = factory() if callable(factory) and not hasattr(factory, "complete") else factory
-            worker = CompletionWorker(completer, crf_config, label_weight_max, submap_size, device=device)
-        except Exception as error:  # noqa: BLE001 - every job then fails with this line
-            problem = _load_problem(error)
-    try:
-        while True:
-            try:
-                job = read_message(jobs)
-            except ChannelClosed:
-                return  # the owner closed the pipe (or is gone)
-            if job is _STOP:
-                return
-            if isinstance(job, str) and job == _WARM_UP:
-                if worker is not None:
-                    worker.warm_up_here()
-                write_message(outcomes, _WARMED)
-            elif worker is None:
-                write_message(outcomes, JobFailed(job.ticket, job_stage(job), problem))
-            else:
-                write_message(outcomes, worker.run_job(job))
-    except (BrokenPipeError, ConnectionError):
-        return  # the owner is gone
-
-
-def _load_problem(error: BaseException) -> str:
-    text = str(error).strip().splitlines()
-    return (f"the completion worker process could not load its network: {type(error).__name__}: "
-            f"{text[0] if text else ''}")
 
 
 class _AllReady:

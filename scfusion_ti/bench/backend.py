@@ -1,4 +1,4 @@
-"""Per-box timings of the back-end's map operations (issue 5 targets), behind `scfusion bench backend`.
+"""Per-box timings of the back-end's map operations (issue 5 targets), behind `scfusion speed backend`.
 
 Each operation is a `BackendCase`: a call timed per 64^3 box, a target, and a reference
 measured in the same run, so the printed ratio does not depend on how loaded the machine is.

@@ -1,4 +1,4 @@
-"""Benchmark baselines and the regression gate behind `scfusion benchmark --save-baseline / --baseline`.
+"""Benchmark baselines and the regression gate behind `scfusion accuracy --save-baseline / --baseline`.
 
 A *record* (the JSON a baseline file holds) is one benchmark: per protocol, method and room, every score
 the benchmark computed for that room (scene_scores of its confusions: per-class IoU, precision and
@@ -35,14 +35,14 @@ import math
 import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Mapping, Optional
+from typing import Any, Iterable, Mapping, Optional
 
 import numpy as np
 
+from scfusion_ti.bench.scene import JOB_FILE
+from scfusion_ti.bench.scene_plan import CONFUSIONS_FILE, Job, Protocol, load_confusions
 from scfusion_ti.errors import UserError
-
-if TYPE_CHECKING:
-    from scfusion_ti.evaluation.benchmark import Job, Protocol
+from scfusion_ti.evaluation.scene import scene_scores
 
 FORMAT = "scfusion-benchmark-baseline"
 FORMAT_VERSION = 1
@@ -125,10 +125,6 @@ def shipped_weights_path() -> Path:
 
 def load_runs(jobs: Iterable[Job], out: Path) -> dict[str, dict[str, dict[str, Metrics]]]:
     """{method key: {room: run_metrics}} of the jobs' finished runs (those with scores) under `out`."""
-    from scfusion_ti.bench.scene import JOB_FILE
-    from scfusion_ti.evaluation.benchmark import CONFUSIONS_FILE, load_confusions
-    from scfusion_ti.evaluation.scene import scene_scores
-
     runs: dict[str, dict[str, dict[str, Metrics]]] = {}
     for job in jobs:
         folder = job.folder(out)

@@ -1,4 +1,4 @@
-"""CPU time of candidate network blocks, behind `scfusion bench blocks`: what each building block of a
+"""CPU time of candidate network blocks, behind `scfusion speed blocks`: what each building block of a
 cheap completion network costs at the size it would run at, fp32, forward and backward.
 
 Every block is a small nn.Module built for a spatial side S and a channel count C (BLOCKS names and
@@ -95,20 +95,20 @@ def check_settings(sizes: Optional[list[int]], channels: Optional[int], batch: i
     """(side, channels) per size to time (default: DEFAULT_CHANNELS); a UserError for a setting that
     cannot be timed."""
     if threads < 1 or repeats < 1 or warmup < 0 or batch < 1 or train_batch < 1:
-        raise UserError("bench blocks: --threads, --repeats, --batch and --train-batch >= 1, --warmup >= 0")
+        raise UserError("speed blocks: --threads, --repeats, --batch and --train-batch >= 1, --warmup >= 0")
     if channels is not None and channels < 1:
-        raise UserError(f"bench blocks: --channels must be >= 1 (got {channels})")
+        raise UserError(f"speed blocks: --channels must be >= 1 (got {channels})")
     unknown = [name for name in blocks or [] if name not in BLOCKS]
     if unknown:
-        raise UserError(f"bench blocks: unknown block '{unknown[0]}' (one of {', '.join(BLOCKS)})")
+        raise UserError(f"speed blocks: unknown block '{unknown[0]}' (one of {', '.join(BLOCKS)})")
     wanted = list(dict.fromkeys(sizes)) if sizes else list(DEFAULT_CHANNELS)
     bad = [s for s in wanted if s < 4 or s % 2]
     if bad:
-        raise UserError(f"bench blocks: --size must be even and >= 4 (got {bad[0]})")
+        raise UserError(f"speed blocks: --size must be even and >= 4 (got {bad[0]})")
     if channels is None:
         missing = [s for s in wanted if default_channels(s) is None]
         if missing:
-            raise UserError(f"bench blocks: --size {missing[0]} has no default channel count "
+            raise UserError(f"speed blocks: --size {missing[0]} has no default channel count "
                             f"(defaults for {', '.join(str(s) for s in DEFAULT_CHANNELS)}); give --channels")
     return [(s, channels if channels is not None else DEFAULT_CHANNELS[s]) for s in wanted]
 
@@ -263,7 +263,7 @@ def build_block(name: str, size: int, channels: int) -> Block:
                                                   k["LeakyReLU"]()), cube),
     }
     if name not in builders:
-        raise UserError(f"bench blocks: unknown block '{name}' (one of {', '.join(BLOCKS)})")
+        raise UserError(f"speed blocks: unknown block '{name}' (one of {', '.join(BLOCKS)})")
     module, shape = builders[name]()
     return Block(name, module.train(), shape)
 

@@ -1,4 +1,4 @@
-"""Forward time of the completion network per sub-map, behind `scfusion bench completion`.
+"""Forward time of the completion network per sub-map, behind `scfusion speed completion`.
 
 Engines (completion/engines.py): the shipped weights run by every engine asked for, timed
 round-robin (one forward of each engine per round) so that a change in the machine's load reaches
@@ -23,9 +23,12 @@ from typing import TYPE_CHECKING, Iterator, Optional
 
 import numpy as np
 
+from scfusion_ti.completion.synthetic import blocky_submaps
+from scfusion_ti.config import NetworkConfig
 from scfusion_ti.errors import UserError
 
-# torch loads only when the benchmark runs: the CLI imports this module at start-up.
+# torch loads only when the benchmark runs (the network's modules, in the functions below): the CLI
+# imports this module at start-up.
 if TYPE_CHECKING:
     from scfusion_ti.completion.engines import Agreement
     from scfusion_ti.completion.network import CompletionNet
@@ -56,7 +59,7 @@ class WidthTiming:
 def check_settings(threads: int, repeats: int, warmup: int, size: int) -> None:
     """A UserError unless the settings can be timed."""
     if threads < 1 or repeats < 1 or warmup < 0 or size < 16 or size % 2:
-        raise UserError("bench completion: --threads and --repeats >= 1, --warmup >= 0, --size even and >= 16")
+        raise UserError("speed completion: --threads and --repeats >= 1, --warmup >= 0, --size even and >= 16")
 
 
 def set_torch_threads(threads: int) -> tuple[str, int]:
@@ -74,8 +77,6 @@ def widths_to_time(widths: Optional[list[float]]) -> list[float]:
 
 def sample_submap(size: int) -> np.ndarray:
     """The network input of one synthetic blocky sub-map of side `size` (seed 0)."""
-    from scfusion_ti.completion.synthetic import blocky_submaps
-
     return blocky_submaps(1, size, seed=0).network_input(0)
 
 
@@ -145,14 +146,13 @@ def engines_to_time(names: Optional[list[str]]) -> list[str]:
 
     unknown = [n for n in names or [] if n not in engines.ENGINES]
     if unknown:
-        raise UserError(f"bench completion: unknown engine '{unknown[0]}' (one of {', '.join(engines.ENGINES)})")
+        raise UserError(f"speed completion: unknown engine '{unknown[0]}' (one of {', '.join(engines.ENGINES)})")
     wanted = names or engines.installed_engines()
     return [engines.REFERENCE] + [n for n in dict.fromkeys(wanted) if n != engines.REFERENCE]
 
 
 def shipped_network() -> CompletionNet:
     from scfusion_ti.completion.predictor import load_completer
-    from scfusion_ti.config import NetworkConfig
 
     return load_completer(NetworkConfig(engine="torch")).network
 
@@ -260,7 +260,7 @@ def archs_to_time(names: Optional[list[str]]) -> list[str]:
 
     unknown = [n for n in names or [] if n not in ARCHS]
     if unknown:
-        raise UserError(f"bench completion: unknown arch '{unknown[0]}' (one of {', '.join(ARCHS)})")
+        raise UserError(f"speed completion: unknown arch '{unknown[0]}' (one of {', '.join(ARCHS)})")
     wanted = names or [a for a in ARCHS if a != PAPER_ARCH]
     return [PAPER_ARCH] + [n for n in dict.fromkeys(wanted) if n != PAPER_ARCH]
 

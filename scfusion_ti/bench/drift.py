@@ -1,4 +1,4 @@
-"""Mapping accuracy under pose drift, behind `scfusion bench drift`: what a real tracker's drift
+"""Mapping accuracy under pose drift, behind `scfusion speed drift`: what a real tracker's drift
 costs the map. For each drift level and each seed of the perturbation, the sequence is mapped at
 rate 0 (every frame integrated) with its camera poses drifted by the config's `stream` section
 (scfusion_ti/sensor/perturb.py, the same playback `scfusion run` uses), and the map is scored against
@@ -35,14 +35,24 @@ from typing import TYPE_CHECKING, Any, Callable, Optional, Sequence
 
 import numpy as np
 
+from scfusion_ti.api import reconstruction
 from scfusion_ti.config import Config, replace
 from scfusion_ti.errors import UserError
+from scfusion_ti.evaluation.scene import (
+    MapPrediction,
+    VoxelGrid,
+    load_ground_truth,
+    map_prediction_from_arrays,
+    scene_confusions,
+    scene_scores,
+    surface_shell,
+)
 from scfusion_ti.sensor.base import ReaderOptions, SequenceReader
+from scfusion_ti.sensor.perturb import StreamPerturbation, stream_playback
+from scfusion_ti.sensor.registry import open_source
 
 if TYPE_CHECKING:
     from scfusion_ti.backend.worker import Completes
-    from scfusion_ti.evaluation.scene import MapPrediction, VoxelGrid
-    from scfusion_ti.sensor.perturb import StreamPerturbation
 
 DEFAULT_DRIFT_M = (0.0, 0.002, 0.005, 0.01, 0.02)  # m per sqrt(s) per world axis
 DEFAULT_DRIFT_DEG = 0.0  # deg per sqrt(s) per world axis, every level: translation drift only by default
@@ -122,9 +132,7 @@ def surface_precision(truth: VoxelGrid, prediction: MapPrediction,
     ground truth's grid (the cell containing it); that cell's Euclidean distance, centre to centre in
     ground-truth voxels, to the nearest occupied cell must be at most the tolerance. The grid is padded
     with empty cells so that surfaces just outside it are judged too; farther out nothing is within."""
-    from scipy.ndimage import distance_transform_edt
-
-    from scfusion_ti.evaluation.scene import surface_shell
+    from scipy.ndimage import distance_transform_edt  # scipy: about a second to import, only here
 
     shell = surface_shell(prediction.occupied)
     index = np.argwhere(shell)
@@ -148,8 +156,6 @@ def surface_precision(truth: VoxelGrid, prediction: MapPrediction,
 
 def geometric_all(truth: VoxelGrid, prediction: MapPrediction) -> dict[str, float | None]:
     """Scene eval's class-agnostic IoU, Precision and Recall on all voxels (eval-scene's geometric "all")."""
-    from scfusion_ti.evaluation.scene import scene_confusions, scene_scores
-
     return scene_scores(scene_confusions(truth, prediction))["geometric"]["all"]
 
 
@@ -238,8 +244,6 @@ class DriftBench:
 
     def __init__(self, source: str, options: ReaderOptions, config: Config,
                  report: Callable[[DriftRun], None] = lambda run: None, **scheme_options: object) -> None:
-        from scfusion_ti.evaluation.scene import load_ground_truth
-
         self.source = source
         self.options = options
         self.scheme_options = scheme_options
@@ -252,14 +256,12 @@ class DriftBench:
         self.network = ""
 
     def _open(self) -> SequenceReader:
-        from scfusion_ti.sensor.registry import open_source
-
         return open_source(self.source, self.options, **self.scheme_options)
 
     def run(self, levels: Sequence[DriftLevel], seeds: Sequence[int]) -> list[LevelResult]:
         """Every level with every seed; a level whose stream perturbs nothing runs once."""
         if self.config.pipeline.completion and self.completer is None:
-            from scfusion_ti.run.run_pipeline import load_network
+            from scfusion_ti.run.session import load_network  # the run's session imports the core (Taichi)
 
             # Loaded once for every run: the runs differ in their poses only.
             self.completer, self.config, self.network = load_network(self.config)
@@ -281,8 +283,6 @@ class DriftBench:
                                             "seed": seed})
 
     def _map_and_score(self, level: DriftLevel, seed: int | None, config: Config) -> DriftRun:
-        from scfusion_ti.evaluation.scene import map_prediction_from_arrays
-
         start = time.perf_counter()
         reader = self._open()  # a fresh reader per run: nothing a pass counts carries over
         replayed = replay(config, reader, self.completer)
@@ -322,9 +322,7 @@ class Replay:
 def replay(config: Config, reader: Any, completer: Any = None) -> Replay:
     """Every frame of `reader` through a reconstruction of `config` (the benchmarks' stream
     playback, no rate), finished; a KeyboardInterrupt if the loop was interrupted."""
-    from scfusion_ti.api import reconstruction
-    from scfusion_ti.run.loop import run_frames
-    from scfusion_ti.sensor.perturb import stream_playback
+    from scfusion_ti.run.loop import run_frames  # imports the core (Taichi)
 
     with reconstruction(config, reader, completer) as system:
         playback, perturbation = stream_playback(reader, 0.0, config.pipeline.input_queue_size, config.stream)

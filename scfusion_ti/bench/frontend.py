@@ -1,6 +1,6 @@
 """Our input processing + mapping per frame against Open3D's VoxelBlockGrid TSDF integration and
 OctoMap's log-odds OcTree (scfusion_ti/bench/octomap_reference.py), on the same frames, in the same
-process (frames preloaded, so reading files does not count), behind `scfusion bench frontend`: ours
+process (frames preloaded, so reading files does not count), behind `scfusion speed frontend`: ours
 and Open3D taking turns in runs of TURN_FRAMES frames, then OctoMap in a pass of its own. The ratios are what to
 compare across machines and loads; the absolute rates are for this machine only. OctoMap is slow, so
 it integrates only every k-th frame and its median is compared with ours on those same frames.
@@ -26,6 +26,7 @@ from scfusion_ti.config import Config
 from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.base import SequenceReader
 from scfusion_ti.sensor.frame import Frame
+from scfusion_ti.sensor.registry import open_source
 
 # Taichi loads only when the benchmark runs: the CLI imports this module at start-up.
 if TYPE_CHECKING:
@@ -56,7 +57,7 @@ def import_open3d(threads: int) -> ModuleType:
     if threads > 0:
         os.environ["OMP_NUM_THREADS"] = str(threads)
     try:
-        import open3d
+        import open3d  # optional: the bench extra
     except (ImportError, OSError) as error:
         raise UserError(f"{OPEN3D_HINT} ({type(error).__name__}: {error})") from None
     return open3d
@@ -119,8 +120,6 @@ def preload_frames(source: str, frames: int, every: int, up: Optional[str],
                    scheme_options: Optional[dict[str, object]] = None) -> tuple[list[Frame], SequenceReader]:
     """Every usable frame of the source in memory (at most `frames`, every `every`-th), and its reader.
     scheme_options: open_source's, for sim: (speed, path)."""
-    from scfusion_ti.sensor.registry import open_source
-
     reader = open_source(source, reader_options(up, every, frames, None, None), **(scheme_options or {}))
     loaded = list(reader)  # a UserError if none is usable
     return loaded, reader

@@ -1,4 +1,4 @@
-"""The front-end benchmark over several kinds of scans and thread counts (`scfusion bench
+"""The front-end benchmark over several kinds of scans and thread counts (`scfusion speed
 frontend-suite`): which scans, the `bench frontend` arguments of each run (each run is its own
 process, as Taichi's thread count is fixed per process), the rows read back from each run's JSON, and
 the issue's targets over them. Pure data: the command line runs the processes and prints the table.
@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Callable, Optional, Union
 
 from scfusion_ti.bench.frontend import AIM_RATIO, TARGET_OCTOMAP_SPEEDUP
+from sim_sensor import source as sim_source
 
 # Part 2 of the front-end issue: the aim of part 1 (ours no slower than Open3D) is the target on every
 # scan kind, at 1 thread and at 2.
@@ -59,9 +60,7 @@ def scan_kinds(redwood: Path) -> dict[str, ScanKind]:
 
 def sim_path_problem() -> Optional[str]:
     """Why `sim:` cannot take a scan path (open_sim's path=), or None when it can."""
-    from sim_sensor.source import open_sim
-
-    if "path" not in inspect.signature(open_sim).parameters:
+    if "path" not in inspect.signature(sim_source.open_sim).parameters:
         return "the simulator has no scan paths yet (sim_sensor.source.open_sim takes no path=)"
     return None
 
@@ -88,7 +87,7 @@ class SuiteOptions:
 
 
 def run_arguments(kind: ScanKind, threads: int, options: SuiteOptions, json_path: Path) -> list[str]:
-    """The `scfusion bench frontend` arguments of one run (Open3D on as many threads as ours)."""
+    """The `scfusion speed frontend` arguments of one run (Open3D on as many threads as ours)."""
     arguments = [kind.source, "--frames", str(options.frames), "--threads", str(threads), *kind.arguments,
                  "--json", str(json_path)]
     if not options.octomap:

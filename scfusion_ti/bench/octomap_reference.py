@@ -1,5 +1,5 @@
 """OctoMap (through pyoctomap, the optional `bench` extra) as the log-odds occupancy reference of
-`scfusion bench frontend`: an OcTree at our voxel size fed one depth frame at a time as a point
+`scfusion speed frontend`: an OcTree at our voxel size fed one depth frame at a time as a point
 cloud with its sensor origin, so that free space is cast along every ray, as ours carves it.
 
 Two insert modes, as OctoMap itself offers: `discretised` casts one ray per end-point voxel (OctoMap's
@@ -33,7 +33,7 @@ _KEY_BITS = 21
 def import_octomap() -> ModuleType:
     """pyoctomap, or a UserError with the one-line install hint."""
     try:
-        import pyoctomap
+        import pyoctomap  # optional: the bench extra
     except (ImportError, OSError) as error:
         raise UserError(f"{OCTOMAP_HINT} ({type(error).__name__}: {error})") from None
     return pyoctomap

@@ -1,4 +1,4 @@
-"""Odometry against true poses, behind `scfusion bench odometry`: what mapping a depth-only
+"""Odometry against true poses, behind `scfusion speed odometry`: what mapping a depth-only
 recording with `--odometry kiss-icp` costs, on simulated rooms whose true poses and ground truth
 are known. Each room (`sim:SEED`, a walk of `sim_frames` frames) is mapped twice at rate 0, mapping
 only: with its recorded (true) poses, and with poses estimated by the odometry stage
@@ -25,8 +25,12 @@ from typing import Any, Callable, Sequence
 from scfusion_ti.bench.drift import SurfacePrecision, geometric_all, ground_truth_of, replay, surface_precision
 from scfusion_ti.config import Config, replace
 from scfusion_ti.errors import UserError
+from scfusion_ti.evaluation.scene import load_ground_truth, map_prediction_from_arrays
 from scfusion_ti.evaluation.trajectory import TrajectoryError, absolute_trajectory_error
 from scfusion_ti.sensor.base import ReaderOptions
+from scfusion_ti.sensor.odometry import OdometryReader, import_kiss_icp
+from scfusion_ti.sensor.registry import open_source
+from sim_sensor.source import register
 
 DEFAULT_SEEDS = (0, 1, 2)
 DEFAULT_SIM_FRAMES = 150  # 5 s of a 30 Hz walk
@@ -78,10 +82,8 @@ class OdometryBench:
 
     def __init__(self, seeds: Sequence[int], sim_frames: int, config: Config, every: int = 1,
                  report: Callable[[RoomResult], None] = lambda result: None, **scheme_options: object) -> None:
-        from scfusion_ti.sensor.odometry import import_kiss_icp
-
         if not seeds:
-            raise UserError("bench odometry: no rooms (give at least one --seed)")
+            raise UserError("speed odometry: no rooms (give at least one --seed)")
         import_kiss_icp()  # a missing package fails before any room is rendered
         self.seeds = list(dict.fromkeys(seeds))
         self.sim_frames = sim_frames
@@ -99,17 +101,11 @@ class OdometryBench:
         return results
 
     def _open(self, seed: int, poses: bool):
-        from scfusion_ti.sensor.registry import open_source
-        from sim_sensor.source import register
-
         register()
         return open_source(f"sim:{seed}", ReaderOptions(every=self.every, poses=poses), frames=self.sim_frames,
                            **self.scheme_options)
 
     def _room(self, seed: int) -> RoomResult:
-        from scfusion_ti.evaluation.scene import load_ground_truth
-        from scfusion_ti.sensor.odometry import OdometryReader
-
         recorded = self._open(seed, poses=True)
         truth = load_ground_truth(ground_truth_of(recorded, f"sim:{seed}"))
         reference = recorded.recorded_poses()
@@ -123,8 +119,6 @@ class OdometryBench:
                           odometry_ms=1000.0 * odometry.seconds / max(odometry.registered, 1))
 
     def _map(self, reader, truth) -> MapScores:
-        from scfusion_ti.evaluation.scene import map_prediction_from_arrays
-
         config = self.config
         start = time.perf_counter()
         replayed = replay(config, reader)

@@ -13,6 +13,7 @@ import numpy as np
 from scfusion_ti.config import Config
 from scfusion_ti.geometry import intrinsics_matrix, world_to_map_for_up
 from scfusion_ti.mapping import DepthIntegrator, OccupancyMap
+from scfusion_ti.submap import cover_frustum, measure_staleness
 from scfusion_ti.testing.analytic_room import furnished_room, orbit_trajectory
 
 WIDTH, HEIGHT = 640, 480
@@ -38,8 +39,6 @@ class RoomScan:
 def scan_room(config: Config, rng: np.random.Generator, frames: int = 10) -> RoomScan:
     """Integrate the sweep (Taichi must be initialised) and pick, among the boxes covering the last
     view, the one with the most allocated voxels."""
-    from scfusion_ti.submap import cover_frustum, measure_staleness
-
     room = furnished_room()
     poses = orbit_trajectory(frames)
     occupancy_map = OccupancyMap.around_camera(config.map, poses[0], world_to_map_for_up("z"))

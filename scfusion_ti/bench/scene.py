@@ -1,5 +1,5 @@
-"""The paper's table 2 on held-out simulated rooms, behind `scfusion benchmark`: each job (a method
-on a room, scfusion_ti.evaluation.benchmark) runs as its own `scfusion run` process, resumably
+"""The paper's table 2 on held-out simulated rooms, behind `scfusion accuracy`: each job (a method
+on a room, scfusion_ti.bench.scene_plan) runs as its own `scfusion run` process, resumably
 (finished runs are kept) and in parallel, is scored against the room's ground truth, and the
 protocol's table is written beside the runs and, if asked, into a Markdown file's marked section.
 Jobs run in threads here or as Ray tasks (scfusion_ti.executors); a Ray task runs its job in a
@@ -23,14 +23,33 @@ from contextlib import closing
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING, Optional, Sequence
+from typing import Optional, Sequence
 
+from tqdm import tqdm
+
+from scfusion_ti.bench.scene_plan import (
+    CONFUSIONS_FILE,
+    METHODS,
+    METHODS_BY_KEY,
+    PROTOCOLS,
+    PROTOCOLS_BY_KEY,
+    Job,
+    Method,
+    Protocol,
+    load_confusions,
+    save_confusions,
+    total_confusions,
+)
 from scfusion_ti.errors import UserError
+from scfusion_ti.evaluation.scene import (
+    load_ground_truth,
+    load_map_prediction,
+    scene_confusions,
+    scene_scores,
+    table2_markdown,
+)
 from scfusion_ti.executors import Executor, map_unordered
-
-# The evaluation modules import the map (Taichi): loaded when the benchmark runs, not when the CLI starts.
-if TYPE_CHECKING:
-    from scfusion_ti.evaluation.benchmark import Job, Method, Protocol
+from sim_sensor.recording_spec import RecordingSpec
 
 RESULTS_BEGIN = "<!-- benchmark:{protocol}:begin -->"
 RESULTS_END = "<!-- benchmark:{protocol}:end -->"
@@ -40,8 +59,6 @@ JOB_FILE = "benchmark_job.json"
 def choose(protocol: str, methods: Optional[list[str]]) -> tuple[tuple[Protocol, ...], tuple[Method, ...]]:
     """The protocols of a --protocol key ("both": the synchronous ones) and the methods of --method keys
     (none: all), or a UserError naming the keys there are."""
-    from scfusion_ti.evaluation.benchmark import METHODS, METHODS_BY_KEY, PROTOCOLS, PROTOCOLS_BY_KEY
-
     chosen_protocols = (tuple(p for p in PROTOCOLS if p.sync) if protocol == "both"
                         else (_lookup(PROTOCOLS_BY_KEY, protocol, "--protocol"),))
     chosen_methods = tuple(_lookup(METHODS_BY_KEY, key, "--method") for key in methods) if methods else METHODS
@@ -64,10 +81,11 @@ def held_out_seeds(protocol: Protocol, rooms: Optional[int], first_seed: int) ->
 
 def render_recordings(protocol: Protocol, seeds: list[int]) -> None:
     """Render each room's recording once, before the runs, so parallel runs never race on the cache."""
+    # Here, not at the top: the simulator (pyrender, OpenGL) loads only when recordings are rendered.
     from sim_sensor.cache import recording_for
 
     for seed in seeds:
-        recording_for(seed, protocol.trajectory_frames, True, every=protocol.every)
+        recording_for(RecordingSpec(seed, protocol.trajectory_frames, True, every=protocol.every))
 
 
 @dataclass(frozen=True)
@@ -84,10 +102,6 @@ def run_jobs(jobs: list[Job], out: Path, workers: int, checkpoint: Optional[Path
     """Every job without scores yet, `workers` at a time in threads (or one Ray task each on a ray
     `executor`), with a progress bar on stderr; returns the folders of the runs that failed, in job
     order. Live jobs run one at a time on either executor: parallel runs would take each other's CPU."""
-    from tqdm import tqdm
-
-    from scfusion_ti.evaluation.benchmark import CONFUSIONS_FILE
-
     pending = [job for job in jobs if not (job.folder(out) / CONFUSIONS_FILE).is_file()]
     one_at_a_time = 1 if any(not job.protocol.sync for job in pending) else None
     if executor is not None and executor.kind == "ray":
@@ -140,8 +154,6 @@ def _checkpoint_file(checkpoint: Optional[Path]) -> Optional[tuple[str, bytes]]:
 def write_run_folder(folder: Path, files: dict[str, bytes]) -> None:
     """Write a run folder sent back by a worker; the scores last, since they mark a finished run
     (an interrupted write is run again on resume)."""
-    from scfusion_ti.evaluation.benchmark import CONFUSIONS_FILE
-
     for name in sorted(files, key=lambda name: name == CONFUSIONS_FILE):
         path = folder / name
         assert not Path(name).is_absolute() and ".." not in Path(name).parts, f"unsafe name {name!r} from a worker"
@@ -153,9 +165,6 @@ def _run_in(job: Job, folder: Path, checkpoint: Optional[Path], overrides: tuple
             launcher: Sequence[str]) -> bool:
     """One `scfusion run` in its own process (Taichi and torch state never shared) writing into
     `folder`, then its scores there; False when the run failed (its run.log says why)."""
-    from scfusion_ti.evaluation.benchmark import CONFUSIONS_FILE, save_confusions
-    from scfusion_ti.evaluation.scene import load_ground_truth, load_map_prediction, scene_confusions
-
     folder.mkdir(parents=True, exist_ok=True)
     arguments = [*launcher, *job.run_arguments(folder, checkpoint, overrides)]
     start = time.perf_counter()
@@ -180,9 +189,6 @@ def _child_env() -> dict[str, str]:
 
 def write_tables(protocol: Protocol, jobs: list[Job], out: Path, command: str) -> str:
     """The protocol's table over every finished room, written beside the runs; returns the Markdown."""
-    from scfusion_ti.evaluation.benchmark import CONFUSIONS_FILE, load_confusions, total_confusions
-    from scfusion_ti.evaluation.scene import scene_scores, table2_markdown
-
     scores, rooms = {}, {}
     for method in dict.fromkeys(job.method for job in jobs):
         parts = [load_confusions(job.folder(out) / CONFUSIONS_FILE) for job in jobs

@@ -12,6 +12,10 @@ import statistics
 import sys
 import time
 
+import taichi as ti
+
+from scfusion_ti import runtime
+
 CHAINS = 8192  # loop iterations: many chunks of Taichi's at least 512 for every thread
 CHAIN_LENGTH = 2000
 REPEATS = 9
@@ -19,10 +23,6 @@ REPEATS = 9
 
 def median_ms(threads: int) -> float:
     """The kernel's median wall time over REPEATS runs, in ms, on `threads` Taichi CPU threads."""
-    import taichi as ti
-
-    from scfusion_ti import runtime
-
     runtime.init_taichi("cpu", threads)
     out = ti.field(ti.f32, shape=CHAINS)
 

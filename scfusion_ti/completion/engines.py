@@ -24,7 +24,7 @@ The registry (`ENGINES`) is explicit; `network.engine` in the config names one o
 Acceptance (`agreement`): an engine is accepted where, on the fixed held-out sub-maps
 (`held_out_inputs`: tests/data/heldout_submaps.npz, six 64^3 sub-maps of test-split rooms 1013, 1027,
 1037, 1040, 1042, 1062 that training never saw), max |softmax - torch's softmax| <= 1e-3 and the
-argmax agrees with torch's on >= 99.9 % of the voxels. `scfusion bench completion` measures both
+argmax agrees with torch's on >= 99.9 % of the voxels. `scfusion speed completion` measures both
 and the speed of every installed engine in one run.
 
 `auto` takes the first installed engine of `AUTO_PREFERENCE`, the order the benchmark established
@@ -60,6 +60,7 @@ from torch import nn
 
 from scfusion_ti.completion.layers import CHANNELS_LAST, NORM_EPS, set_fast_inference
 from scfusion_ti.completion.network import CompletionNet
+from scfusion_ti.completion.shards import read_shard
 from scfusion_ti.config import EngineName
 from scfusion_ti.errors import UserError
 
@@ -70,7 +71,7 @@ REFERENCE = "torch"
 # Acceptance thresholds against the torch reference on the held-out sub-maps.
 MAX_SOFTMAX_DIFF = 1e-3
 MIN_ARGMAX_AGREEMENT = 0.999
-# `auto`: the first installed engine of this order. From `scfusion bench completion --threads 2`
+# `auto`: the first installed engine of this order. From `scfusion speed completion --threads 2`
 # (2026-12-17, the 2-core VM under load, shipped weights, 64^3, median ms and ratio to torch in the
 # same run): torch 937 (1.00); torch-compile 978 (1.04; 0.8 in an exploratory run) after 25-50 s of
 # compiling in every process, and it needs a C++ compiler at run time; onnxruntime 1605 (1.71);
@@ -197,7 +198,7 @@ class CompiledEngine:
         self._shapes: set[tuple[int, ...]] = set()
 
     def __call__(self, x: np.ndarray | torch.Tensor) -> np.ndarray:
-        import torch._inductor.config as inductor_config
+        import torch._inductor.config as inductor_config  # the compiler's config loads torch's compiler
 
         tensor = _as_tensor(x).cpu()
         try:
@@ -220,7 +221,7 @@ def _build_torch_compile(network: CompletionNet, **_: object) -> Engine:
 # --- torch.ao dynamic int8 ------------------------------------------------------------------------
 def _build_int8_dynamic(network: CompletionNet, **_: object) -> Engine:
     try:
-        from torch.ao.quantization import quantize_dynamic
+        from torch.ao.quantization import quantize_dynamic  # not in every torch build
     except ImportError as error:
         raise EngineUnavailable(f"torch-int8-dynamic: torch.ao.quantization is missing ({error})") from None
     clone = _frozen_copy(network)
@@ -377,7 +378,7 @@ class OnnxRuntimeEngine(_PerShape):
     staged_norm = True
 
     def _load(self, path: Path, threads: int) -> Callable[[np.ndarray], np.ndarray]:
-        import onnxruntime as ort
+        import onnxruntime as ort  # optional: the engines extra
 
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
@@ -401,7 +402,7 @@ class OpenVinoEngine(_PerShape):
     staged_norm = False
 
     def _load(self, path: Path, threads: int) -> Callable[[np.ndarray], np.ndarray]:
-        import openvino as ov
+        import openvino as ov  # optional: the engines extra
 
         core = ov.Core()
         compiled = core.compile_model(core.read_model(str(path)), "CPU", {
@@ -531,8 +532,6 @@ def held_out_inputs(size: int = 64, in_channels: int = 2, path: Path | str = HEL
     step size / 2): a crop of constant input (all unknown, say) is a degenerate case where instance
     norm divides rounding noise by sqrt(eps) and no two float32 implementations agree, torch's own
     fast and plain paths included. A larger `size` pads with unknown space (occupancy 0, unknown 1)."""
-    from scfusion_ti.completion.shards import read_shard
-
     if size < 2 or size % 2:
         raise ValueError(f"size must be even and >= 2 (got {size})")
     path = Path(path)

@@ -25,7 +25,7 @@ MAX_SAMPLES = 200_000_000  # a mesh needing more at this voxel size is refused (
 def read_labelled_mesh(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(vertices (N, 3) float64, faces (F, 3) int64, NYU40 ids (N,)) of a labelled PLY mesh; a
     UserError naming the file if it is not one."""
-    import trimesh
+    import trimesh  # seconds to import: only for --scannet-gt
 
     if not Path(path).is_file():
         raise UserError(f"{path}: labelled mesh not found")

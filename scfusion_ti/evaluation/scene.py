@@ -22,7 +22,7 @@ import numpy as np
 
 from scfusion_ti.errors import UserError
 from scfusion_ti.evaluation.metrics import TABLE_COLUMNS, confusion_matrix, geometric_scores, scores_table
-from scfusion_ti.mapping.export import STATE_OCCUPIED
+from scfusion_ti.map_states import STATE_OCCUPIED
 from scfusion_ti.text import printable
 
 

@@ -1,5 +1,6 @@
-"""Colour kernels: the running mean of the RGB seen at each voxel near the measured surface, and
-block-wise copies of the colour layer between the map and numpy.
+"""Colour kernels: the running mean of the RGB seen at each voxel near the measured surface.
+Block-wise copies of the colour layer between the map and numpy, listing and clearing its blocks:
+kernels/blocks.py, the same kernels as the map's.
 
 The colour layer is its own `pointer` SNode over the same block grid (``m.colour_blocks``, with
 ``m.colour`` a vec3 f32 mean in 0..255 and ``m.colour_weight`` f32 per voxel), so a run without
@@ -12,7 +13,7 @@ are updated, so colour blocks are always a subset of the map's allocated blocks.
 
 import taichi as ti
 
-from scfusion_ti.kernels.mapping import LISTED_BLOCKS, SURFACE_BLOCKS
+from scfusion_ti.kernels.mapping import SURFACE_BLOCKS
 
 
 @ti.func
@@ -71,49 +72,3 @@ def integrate_colour(
                         m.colour_weight[g] = weight
             q += depth_step
             qc += colour_step
-
-
-@ti.kernel
-def list_colour_blocks(m: ti.template(), out: ti.types.ndarray(dtype=ti.i32, ndim=2)):
-    """out[:counters[LISTED_BLOCKS]] = indices of the allocated colour blocks (in no particular order)."""
-    m.counters[LISTED_BLOCKS] = 0
-    for i, j, k in m.colour_blocks:
-        slot = ti.atomic_add(m.counters[LISTED_BLOCKS], 1)
-        out[slot, 0] = i
-        out[slot, 1] = j
-        out[slot, 2] = k
-
-
-@ti.kernel
-def deactivate_colour_blocks(m: ti.template()):
-    for i, j, k in m.colour_blocks:
-        ti.deactivate(m.colour_blocks, [int(i), int(j), int(k)])
-
-
-@ti.kernel
-def gather_colour(
-    m: ti.template(),
-    blocks: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    colour: ti.types.ndarray(dtype=ti.f32, ndim=5),
-    weight: ti.types.ndarray(dtype=ti.f32, ndim=4),
-):
-    """Copy the colour of the given blocks into (N, B, B, B, 3) and (N, B, B, B) arrays."""
-    for n, i, j, k in ti.ndrange(blocks.shape[0], m.block_size, m.block_size, m.block_size):
-        g = ti.Vector([blocks[n, 0], blocks[n, 1], blocks[n, 2]]) * m.block_size + ti.Vector([i, j, k])
-        for channel in ti.static(range(3)):
-            colour[n, i, j, k, channel] = m.colour[g][channel]
-        weight[n, i, j, k] = m.colour_weight[g]
-
-
-@ti.kernel
-def scatter_colour(
-    m: ti.template(),
-    blocks: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    colour: ti.types.ndarray(dtype=ti.f32, ndim=5),
-    weight: ti.types.ndarray(dtype=ti.f32, ndim=4),
-):
-    """Allocate the given colour blocks and overwrite their voxels (the inverse of gather_colour)."""
-    for n, i, j, k in ti.ndrange(blocks.shape[0], m.block_size, m.block_size, m.block_size):
-        g = ti.Vector([blocks[n, 0], blocks[n, 1], blocks[n, 2]]) * m.block_size + ti.Vector([i, j, k])
-        m.colour[g] = ti.Vector([colour[n, i, j, k, 0], colour[n, i, j, k, 1], colour[n, i, j, k, 2]])
-        m.colour_weight[g] = weight[n, i, j, k]

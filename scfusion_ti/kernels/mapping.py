@@ -1,6 +1,6 @@
 """Mapping kernels (DESIGN.md section 4): one launch per depth frame (`integrate_depth`: block
-allocation along pixel rays, then the projective log-odds update of the blocks touched), and
-block-wise copies between the map and numpy.
+allocation along pixel rays, then the projective log-odds update of the blocks touched). Block-wise
+copies between the map and numpy, listing and clearing its blocks: kernels/blocks.py.
 
 Every kernel takes the map (`m`, an `OccupancyMap`) as a template argument and uses its fields:
 ``blocks`` (the pointer SNode over voxel blocks), the per-voxel fields, ``touched_stamp`` (dense over
@@ -459,71 +459,3 @@ def integrate_depth(
         fuse_voxel_row(m, s, depth, row, entry[3] == 1, q0, z_step)
     for slot in ti.static(range(NUM_COUNTERS)):
         counters_out[slot] = m.counters[slot]
-
-
-# --- block-wise copies (exports, save and load) ------------------------------------------------
-
-
-@ti.kernel
-def list_active_blocks(m: ti.template(), out: ti.types.ndarray(dtype=ti.i32, ndim=2)):
-    """out[:counters[LISTED_BLOCKS]] = indices of the active blocks (in no particular order)."""
-    m.counters[LISTED_BLOCKS] = 0
-    for i, j, k in m.blocks:
-        slot = ti.atomic_add(m.counters[LISTED_BLOCKS], 1)
-        out[slot, 0] = i
-        out[slot, 1] = j
-        out[slot, 2] = k
-
-
-@ti.kernel
-def deactivate_all_blocks(m: ti.template()):
-    for i, j, k in m.blocks:
-        ti.deactivate(m.blocks, [int(i), int(j), int(k)])
-
-
-@ti.kernel
-def gather_blocks(
-    m: ti.template(),
-    blocks: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    log_odds: ti.types.ndarray(dtype=ti.f32, ndim=4),
-    depth_weight: ti.types.ndarray(dtype=ti.u8, ndim=4),
-    label: ti.types.ndarray(dtype=ti.u8, ndim=4),
-    label_weight: ti.types.ndarray(dtype=ti.f32, ndim=4),
-    completion_stamp: ti.types.ndarray(dtype=ti.i32, ndim=4),
-    naive_label: ti.types.ndarray(dtype=ti.u8, ndim=4),
-):
-    """Copy the voxels of the given (active) blocks into (N, B, B, B) arrays."""
-    for n, i, j, k in ti.ndrange(blocks.shape[0], m.block_size, m.block_size, m.block_size):
-        g = ti.Vector([blocks[n, 0], blocks[n, 1], blocks[n, 2]]) * m.block_size + ti.Vector([i, j, k])
-        log_odds[n, i, j, k] = m.log_odds[g]
-        depth_weight[n, i, j, k] = m.depth_weight[g]
-        label[n, i, j, k] = m.label[g]
-        label_weight[n, i, j, k] = m.label_weight[g]
-        completion_stamp[n, i, j, k] = m.completion_stamp[g]
-        naive_label[n, i, j, k] = m.naive_label[g]
-
-
-@ti.kernel
-def scatter_blocks(
-    m: ti.template(),
-    blocks: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    log_odds: ti.types.ndarray(dtype=ti.f32, ndim=4),
-    depth_weight: ti.types.ndarray(dtype=ti.u8, ndim=4),
-    label: ti.types.ndarray(dtype=ti.u8, ndim=4),
-    label_weight: ti.types.ndarray(dtype=ti.f32, ndim=4),
-    completion_stamp: ti.types.ndarray(dtype=ti.i32, ndim=4),
-    naive_label: ti.types.ndarray(dtype=ti.u8, ndim=4),
-):
-    """Activate the given blocks and overwrite all their voxels (the inverse of gather_blocks)."""
-    for n in range(blocks.shape[0]):
-        b = clamp_block(m, ti.Vector([blocks[n, 0], blocks[n, 1], blocks[n, 2]]))
-        activate_block(m, b)
-    for n, i, j, k in ti.ndrange(blocks.shape[0], m.block_size, m.block_size, m.block_size):
-        b = clamp_block(m, ti.Vector([blocks[n, 0], blocks[n, 1], blocks[n, 2]]))
-        g = b * m.block_size + ti.Vector([i, j, k])
-        m.log_odds[g] = log_odds[n, i, j, k]
-        m.depth_weight[g] = depth_weight[n, i, j, k]
-        m.label[g] = label[n, i, j, k]
-        m.label_weight[g] = label_weight[n, i, j, k]
-        m.completion_stamp[g] = completion_stamp[n, i, j, k]
-        m.naive_label[g] = naive_label[n, i, j, k]

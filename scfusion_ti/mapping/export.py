@@ -11,9 +11,8 @@ from typing import Any
 import numpy as np
 
 from scfusion_ti.errors import UserError
+from scfusion_ti.map_states import STATE_EMPTY, STATE_OCCUPIED, STATE_UNKNOWN
 from scfusion_ti.mapping.block_data import FIELD_DTYPES, BlockData, ColourBlocks
-
-STATE_UNKNOWN, STATE_EMPTY, STATE_OCCUPIED = 0, 1, 2
 
 MAP_NPZ_KEYS = (
     "state", "occupancy", "log_odds", "depth_weight", "observed", "label", "label_weight",

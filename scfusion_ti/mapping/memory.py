@@ -4,7 +4,7 @@ A scratch SNode tree of a map's fields (pool.VoxelStorage) allocates and writes 
 growth of the process's resident memory over the voxels allocated is the figure. It runs in a fresh
 process: in one whose maps freed blocks, Taichi would hand back pages that are already resident and
 the growth would read low. Host memory (Linux /proc/self/statm); the layout is the same on CUDA.
-Imports no map code at module level (occupancy_map.py uses its size check; bench and tests the probe).
+occupancy_map.py uses its size check (no Taichi runs for it); bench and tests the probe.
 """
 
 from __future__ import annotations
@@ -16,6 +16,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import taichi as ti
+
+from scfusion_ti.kernels import blocks as block_kernels
+from scfusion_ti.mapping.block_data import FIELD_DTYPES, BlockData
+from scfusion_ti.mapping.pool import VoxelLayout, VoxelStorage
+from scfusion_ti.runtime import init_taichi
 
 _PROBE_GRID = (16, 8, 16)  # 2047 blocks written: 1 M voxels, about 16 MB
 
@@ -105,14 +111,8 @@ def measured_bytes_per_voxel(block_size: int = 8) -> float:
 
 
 def probe_in_this_process(block_size: int) -> float:
-    """Write every block of a scratch tree but one (which compiles the kernel) and divide the resident
+    """Write every block of a scratch tree but one (which compiles the kernels) and divide the resident
     memory it added by the voxels written. Only meaningful in a process that has freed no map."""
-    import taichi as ti
-
-    from scfusion_ti.kernels import mapping
-    from scfusion_ti.mapping.block_data import FIELD_DTYPES, BlockData
-    from scfusion_ti.mapping.pool import VoxelLayout, VoxelStorage
-
     # A tree of its own, outside the pool: the probe is the only user of this process.
     scratch = VoxelStorage(VoxelLayout(block_size, _PROBE_GRID))
     every_block = np.stack(np.meshgrid(*[np.arange(n) for n in _PROBE_GRID], indexing="ij"), -1).reshape(-1, 3)
@@ -120,24 +120,25 @@ def probe_in_this_process(block_size: int) -> float:
     for array in data.fields.values():
         array.fill(1)  # real content touches every page
     first, rest = _rows(data, slice(0, 1)), _rows(data, slice(1, None))
-    mapping.scatter_blocks(scratch, first.blocks, *(first.fields[name] for name in FIELD_DTYPES))
+    _write(scratch, first)
     ti.sync()
     before = resident_bytes()
-    mapping.scatter_blocks(scratch, rest.blocks, *(rest.fields[name] for name in FIELD_DTYPES))
+    _write(scratch, rest)
     ti.sync()
     return (resident_bytes() - before) / (len(rest) * block_size**3)
 
 
-def _rows(data, rows: slice):
-    from scfusion_ti.mapping.block_data import BlockData
+def _write(storage: VoxelStorage, data: BlockData) -> None:
+    for name in FIELD_DTYPES:
+        block_kernels.scatter_field(getattr(storage, name), storage.block_size, data.blocks, data.fields[name])
 
+
+def _rows(data: BlockData, rows: slice) -> BlockData:
     return BlockData(
         np.ascontiguousarray(data.blocks[rows]), {n: np.ascontiguousarray(a[rows]) for n, a in data.fields.items()}
     )
 
 
 if __name__ == "__main__":
-    from scfusion_ti.runtime import init_taichi
-
     init_taichi("cpu", threads=1)
     print(probe_in_this_process(int(sys.argv[1])))

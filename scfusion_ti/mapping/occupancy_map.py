@@ -18,12 +18,13 @@ from typing import Any
 import numpy as np
 import taichi as ti
 
+import scfusion_ti.mapping.memory as memory
 from scfusion_ti import runtime
 from scfusion_ti.config import MapConfig
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import intrinsics_problem, pose_problem
-from scfusion_ti.kernels import as_mat3, as_vec3, colour, mapping, raycast
-from scfusion_ti.mapping import memory
+from scfusion_ti.kernels import as_mat3, as_vec3, mapping, raycast
+from scfusion_ti.kernels import blocks as block_kernels
 from scfusion_ti.mapping.block_data import FIELD_DTYPES, UNALLOCATED_VALUES, BlockData, ColourBlocks
 from scfusion_ti.mapping.export import MapLayout, map_npz_arrays, read_map_state, write_map_state
 from scfusion_ti.mapping.placement import origin_around_camera
@@ -48,6 +49,10 @@ class OccupancyMap:
     # the map, of which these are read here.
     _storage: VoxelStorage
     counters: Any  # ti.field(ti.i32), the kernels' counters (kernels/mapping.py)
+    blocks: Any  # the pointer SNodes of the map's blocks and of its colour layer's (kernels/blocks.py)
+    colour_blocks: Any
+    colour: Any  # ti.Vector.field(3, ti.f32) and ti.field(ti.f32): the colour layer (kernels/colour.py)
+    colour_weight: Any
 
     def __new__(cls, settings: MapConfig, origin: np.ndarray, world_to_map: np.ndarray) -> "OccupancyMap":
         # The fields come from the process's pool (pool.py), and a released map of the same layout
@@ -118,7 +123,7 @@ class OccupancyMap:
     def active_blocks(self) -> np.ndarray:
         """(N, 3) int32 indices of the allocated blocks, in lexicographic order."""
         listed = np.zeros((self.num_grid_blocks, 3), dtype=np.int32)
-        mapping.list_active_blocks(self, listed)
+        block_kernels.list_blocks(self.blocks, self.counters, listed)
         count = int(self.counters[mapping.LISTED_BLOCKS])
         blocks = listed[:count]
         return np.ascontiguousarray(blocks[np.lexsort(blocks.T[::-1])])
@@ -131,7 +136,8 @@ class OccupancyMap:
         blocks = self.active_blocks() if blocks is None else np.ascontiguousarray(blocks, dtype=np.int32)
         data = BlockData.empty(blocks, self.block_size)
         if len(data):
-            mapping.gather_blocks(self, data.blocks, *(data.fields[name] for name in _FIELD_ORDER))
+            for name in FIELD_DTYPES:
+                block_kernels.gather_field(getattr(self, name), self.block_size, data.blocks, data.fields[name])
         return data
 
     def write_blocks(self, data: BlockData) -> None:
@@ -139,18 +145,20 @@ class OccupancyMap:
         assert data.block_size == self.block_size, "block size differs from the map's"
         assert np.all((data.blocks >= 0) & (data.blocks < np.array(self.grid_blocks))), "blocks outside the grid"
         if len(data):
-            fields = (np.ascontiguousarray(data.fields[name]) for name in _FIELD_ORDER)
-            mapping.scatter_blocks(self, data.blocks, *fields)
+            for name in FIELD_DTYPES:
+                block_kernels.scatter_field(getattr(self, name), self.block_size, data.blocks,
+                                            np.ascontiguousarray(data.fields[name]))
 
     def read_colour(self) -> ColourBlocks:
         """The colour layer (mean RGB and weight per voxel) of every allocated colour block, in
         lexicographic block order; none in a map that never had colour integrated."""
         listed = np.zeros((self.num_grid_blocks, 3), dtype=np.int32)
-        colour.list_colour_blocks(self, listed)
+        block_kernels.list_blocks(self.colour_blocks, self.counters, listed)
         blocks = listed[: int(self.counters[mapping.LISTED_BLOCKS])]
         data = ColourBlocks.empty(blocks[np.lexsort(blocks.T[::-1])], self.block_size)
         if len(data):
-            colour.gather_colour(self, data.blocks, data.colour, data.weight)
+            block_kernels.gather_field(self.colour, self.block_size, data.blocks, data.colour)
+            block_kernels.gather_field(self.colour_weight, self.block_size, data.blocks, data.weight)
         return data
 
     def write_colour(self, data: ColourBlocks) -> None:
@@ -158,7 +166,9 @@ class OccupancyMap:
         assert np.all((data.blocks >= 0) & (data.blocks < np.array(self.grid_blocks))), "blocks outside the grid"
         if len(data):
             assert data.colour.shape[1] == self.block_size, "block size differs from the map's"
-            colour.scatter_colour(self, data.blocks, np.ascontiguousarray(data.colour), np.ascontiguousarray(data.weight))
+            block_kernels.scatter_field(self.colour, self.block_size, data.blocks, np.ascontiguousarray(data.colour))
+            block_kernels.scatter_field(self.colour_weight, self.block_size, data.blocks,
+                                        np.ascontiguousarray(data.weight))
 
     def read_voxels(self, indices: np.ndarray) -> dict[str, np.ndarray]:
         """Every field at (N, 3) voxel indices; unallocated voxels read as UNALLOCATED_VALUES."""
@@ -282,10 +292,6 @@ class OccupancyMap:
         call does nothing. The map is unusable afterwards: drop it, since the next OccupancyMap of
         the same layout may be this very object, re-initialised."""
         POOL.give_back(self)
-
-
-# The per-field arguments of gather_blocks and scatter_blocks, in their order.
-_FIELD_ORDER = tuple(FIELD_DTYPES)
 
 
 def check_map_fits(settings: MapConfig) -> None:

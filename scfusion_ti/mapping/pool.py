@@ -39,7 +39,8 @@ import taichi as ti
 from taichi.lang import impl
 from taichi.lang.util import to_taichi_type
 
-from scfusion_ti.kernels import colour, mapping
+from scfusion_ti.kernels import blocks as block_kernels
+from scfusion_ti.kernels import mapping
 from scfusion_ti.mapping.block_data import FIELD_DTYPES
 
 # The Taichi members a map takes from its storage (the kernels' `m.<name>`).
@@ -110,8 +111,8 @@ class VoxelStorage:
     def clear(self) -> None:
         """Back to the state of a new tree: no block allocated, every dense field 0. Taichi hands a
         deactivated block's memory out again zeroed, as it does new memory."""
-        mapping.deactivate_all_blocks(self)
-        colour.deactivate_colour_blocks(self)
+        block_kernels.deactivate_blocks(self.blocks)
+        block_kernels.deactivate_blocks(self.colour_blocks)
         for dense in (self.touched_stamp, self.touched_list, self.counters):
             dense.fill(0)
 

@@ -22,6 +22,7 @@ def write_latency_plot(folder: Path, trace: LatencyTrace, rate_hz: float, mappin
     run's, timings.json's per_frame; default: the trace's, which a long run keeps thinned)."""
     if not trace.frame_seconds:
         return []
+    # matplotlib: slow to import, and its Agg backend is chosen only when a plot is drawn.
     import matplotlib
 
     matplotlib.use("Agg")

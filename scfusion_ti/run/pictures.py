@@ -105,6 +105,7 @@ def write_views(folder: Path, occupancy_map: OccupancyMap, exported: dict[str, n
 
 
 def _draw(path: Path, rows: list[tuple[str, tuple[np.ndarray, ...]]], mapping_only: bool) -> None:
+    # matplotlib: slow to import, and its Agg backend is chosen only when a picture is drawn.
     import matplotlib
 
     matplotlib.use("Agg")

@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from scfusion_ti.errors import UserError
 from scfusion_ti.limits import MAX_IMAGE_SIDE
 
@@ -68,11 +70,11 @@ def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
 def write_sweep_plot(path: Path, entries: list[dict]) -> None:
     """One panel per swept axis: the front-end's and completion's highest sustainable rate (Hz) at
     each value; a rate not reached even at the search's lower limit is drawn at 0."""
+    # matplotlib: slow to import, and its Agg backend is chosen only when a plot is drawn.
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     axes_names = list(dict.fromkeys(entry["axis"] for entry in entries))
     figure, panels = plt.subplots(1, len(axes_names), figsize=(4.2 * len(axes_names), 3.6), squeeze=False)

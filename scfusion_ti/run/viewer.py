@@ -62,7 +62,7 @@ def submap_points(anchor: tuple[int, int, int], labels: np.ndarray, origin: np.n
 
 def import_rerun():
     try:
-        import rerun
+        import rerun  # optional: the rerun extra (--viewer rerun, --rerun-save)
     except ImportError as missing:
         raise missing_extra("the viewer", "rerun-sdk", "rerun", missing) from None
     return rerun

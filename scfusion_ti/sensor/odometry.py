@@ -49,6 +49,7 @@ MIN_POINTS = 100  # a frame with fewer valid depth pixels keeps the previous pos
 def import_kiss_icp() -> tuple[Any, Any]:
     """(KissICP, KISSConfig), or a one-line UserError naming the extra that installs them."""
     try:
+        # Optional (the odometry extra): only when --odometry kiss-icp asks for it.
         from kiss_icp.config import KISSConfig
         from kiss_icp.kiss_icp import KissICP
     except ImportError as error:

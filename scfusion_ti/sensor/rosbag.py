@@ -68,7 +68,7 @@ MAX_TIME_DIFFERENCE_S = 0.02  # otherwise the nearest pose, within this (as TUM'
 def import_rosbags() -> Any:
     """The rosbags modules this reader uses (a namespace), or a one-line UserError naming the extra."""
     try:
-        from rosbags import highlevel, typesys
+        from rosbags import highlevel, typesys  # optional: the rosbag extra
     except ImportError as error:
         raise UserError(f"reading a rosbag needs the rosbags package ({error}); install the rosbag extra: "
                         f"{INSTALL_HINT}") from None
@@ -134,6 +134,7 @@ class TimedPoses:
 
 
 def _interpolate(before: np.ndarray, after: np.ndarray, share: float) -> np.ndarray:
+    # scipy takes about a second to import, and the registry loads this module at every start-up.
     from scipy.spatial.transform import Rotation, Slerp
 
     rotations = Rotation.from_matrix(np.stack([before[:3, :3], after[:3, :3]]))

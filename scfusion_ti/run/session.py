@@ -1,6 +1,7 @@
-"""`RunPipeline`: one `scfusion run` from an opened source to a complete run folder. It owns the
-loop, the stop signals, the timing report and the output writing (staged, then moved into place
-with the run.json marker last: run/folder.py); `SCFusion` (no I/O) does the work."""
+"""`RunSession`: one `scfusion run` from an opened source to a complete run folder. It owns the
+session around the frame loop (run/loop.py): the stop signals, the timing report and the output
+writing (staged, then moved into place with the run.json marker last: run/folder.py); `SCFusion`
+(no I/O) does the work."""
 
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from scfusion_ti.run.report import RunFacts, mode_text, stages_off, summary_mark
 from scfusion_ti.run.resume import ResumePoint
 from scfusion_ti.run.signals import StopSignals, stop_signals
 from scfusion_ti.run.timings import FrameCounts, timings_document
+from scfusion_ti.run.viewer import RerunViewer, import_rerun
 from scfusion_ti.sensor.base import SequenceReader
 from scfusion_ti.sensor.perturb import StreamPerturbation, stream_playback
 from scfusion_ti.stages import COLOUR, OWNER_EXTRAS
@@ -35,7 +37,6 @@ from scfusion_ti.text import printable
 
 if TYPE_CHECKING:
     from scfusion_ti.backend.worker import Completes
-    from scfusion_ti.run.viewer import RerunViewer
 
 log = logging.getLogger("scfusion")
 
@@ -57,8 +58,6 @@ class ViewerSettings:
         return self.spawn or self.save is not None
 
     def check(self) -> None:
-        from scfusion_ti.run.viewer import import_rerun
-
         import_rerun()
         if self.save is not None and not Path(self.save).parent.is_dir():
             raise UserError(f"{self.save}: --rerun-save folder {Path(self.save).parent} not found")
@@ -87,7 +86,7 @@ def load_network(config: Config) -> tuple[Completes | None, Config, str]:
                                f"engine {completer.engine_name}")
 
 
-class RunPipeline:
+class RunSession:
     """Run `reader`'s frames through SCFusion at `rate_hz` (0: as fast as possible) and write
     everything into `folder`. completer: inject one (tests); default: load_network(config).
     resume: continue the saved run's map (run/resume.py); the reader then starts after its last frame.
@@ -183,8 +182,6 @@ class RunPipeline:
         settings = self.viewer_settings
         if settings is None or not settings.enabled:
             return None
-        from scfusion_ti.run.viewer import RerunViewer
-
         viewer = RerunViewer(settings.save, settings.spawn, system.map.world_to_map, system.map.origin,
                              system.map.voxel_size, self.reader.intrinsics, self.reader.image_size(), self.reader.up_axis)
         system.set_observer(viewer)

@@ -1,10 +1,11 @@
-"""v2 furnishing: v1's room types, filled with a family's pieces that may turn any way.
+"""Furnishing a family room (generator v2): the basic rooms' room types, filled with a family's
+pieces that may turn any way.
 
 Pieces stand against walls (some a little askew), across corners, or free in the room at any
 yaw. Fitting stays exact for turned pieces: a piece's footprint is its own bounding box turned
 with it, which must lie inside the room's footprint, keep GAP from every other piece's footprint
 (a separating-axis test), keep doors clear and stay below the sills in front of windows; and the
-room must stay walkable, tested as in v1 (placement.py) on the rasterised solids.
+room must stay walkable, tested as in the basic rooms (placement.py) on the rasterised solids.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from scipy import ndimage
 
 from scfusion_ti import labels
 from sim_sensor import furniture as fu
-from sim_sensor import furniture_v2 as fv
+from sim_sensor import furniture_family as fv
 from sim_sensor.families import Family, pick
 from sim_sensor.freespace import clearance
 from sim_sensor.furniture import Piece, facing_yaw
@@ -31,11 +32,11 @@ from sim_sensor.placement import (
     SILL_CLEARANCE,
     Maker,
     PlacedPiece,
-    _Placer,
+    Placer,
     choose_room_type,
 )
 from sim_sensor.primitives import Box, Primitive, box_from_bounds
-from sim_sensor.rooms import Room, _is_convex, opening_zone
+from sim_sensor.rooms import Room, is_convex, opening_zone
 
 MAX_TILT = math.radians(15.0)  # pieces askew against a wall turn at most this far off it
 OFF_WALL = (0.08, 0.3)  # pieces that need not be flush stand this far off the wall 30 % of the time
@@ -44,7 +45,7 @@ LOW_PIECE = 1.0  # pieces up to this tall may stand in front of a window, clear 
 SILL_STRIP = 0.08  # ... which reaches this far into the room (4 cm, and a margin)
 SPARSE_SHARE = 0.3  # rooms filled less than this get their optional pieces less often
 FILLS = (0.08, 0.45)  # the emptiest and the fullest rooms' share of the floor under furniture (families.py)
-OPEN_SHARE = (0.3, 0.2)  # ... the share of the floor they keep open for a camera loop (v1: 0.3)
+OPEN_SHARE = (0.3, 0.2)  # ... the share of the floor they keep open for a camera loop (basic rooms: 0.3)
 KEEP_OPEN = (0.85, 0.0)  # ... and the share of the open floor left by the main pieces that the rest keep
 FULL_AFTER = 4  # a room that refused this many fillers in a row is full
 MAIN_PIECE_TRIES = 4  # a room's main piece (a bedroom's bed) is made anew this often until one fits
@@ -122,7 +123,7 @@ def _makers(family: Family, room: Room) -> dict[str, Maker]:
     }
 
 
-def furnish_v2(room: Room, rng: np.random.Generator, family: Family) -> tuple[str, list[Primitive], list[PlacedPiece]]:
+def furnish_family_room(room: Room, rng: np.random.Generator, family: Family) -> tuple[str, list[Primitive], list[PlacedPiece]]:
     """The room type, the furniture's primitives (group ids from 0) and what was placed where."""
     room_type = choose_room_type(room, rng)
     furnishing = _Furnishing(room, family, rng, fill=float(rng.uniform(*family.fill)))
@@ -139,7 +140,7 @@ class _Furnishing:
 
     def __init__(self, room: Room, family: Family, rng: np.random.Generator, fill: float) -> None:
         self.room, self.family, self.rng, self.fill = room, family, rng, fill
-        self.placer = _PlacerV2(room, family)
+        self.placer = _FamilyPlacer(room, family)
         self.makers = _makers(family, room)
         self.counts: collections.Counter[str] = collections.Counter()
 
@@ -150,7 +151,7 @@ class _Furnishing:
         return placed
 
     def main_pieces(self, room_type: str) -> None:
-        """The pieces the room type always has (a bedroom's bed), placed first and as v1 would."""
+        """The pieces the room type always has (a bedroom's bed), placed first and as in a basic room."""
         self.placer.min_open_share = min(MIN_OPEN_SHARE, float(np.interp(self.fill, FILLS, OPEN_SHARE)))
         for probability, name in _PLANS[room_type]:
             if probability >= 1.0:
@@ -158,7 +159,7 @@ class _Furnishing:
 
     def more_pieces(self, room_type: str) -> None:
         """The room type's other pieces, fewer in sparse rooms. From here on sparse rooms stay about
-        as open as the main pieces left them and cluttered ones may fill up more than v1's: every
+        as open as the main pieces left them and cluttered ones may fill up more than basic rooms: every
         piece must leave that much open floor for a camera loop."""
         least_open, keep = (float(np.interp(self.fill, FILLS, shares)) for shares in (OPEN_SHARE, KEEP_OPEN))
         self.placer.min_open_share = max(least_open, keep * self.placer.open_share())
@@ -183,7 +184,7 @@ class _Furnishing:
                 refused = 0 if self.place(name) else refused + 1
 
 
-class _PlacerV2(_Placer):
+class _FamilyPlacer(Placer):
     def __init__(self, room: Room, family: Family) -> None:
         super().__init__(room)
         self.family = family
@@ -198,7 +199,7 @@ class _PlacerV2(_Placer):
         self.corners = [  # (vertex, inward normals of its two walls) of every convex corner
             (np.asarray(room.polygon[i]), room.inward_normal((i - 1) % n), room.inward_normal(i))
             for i in range(n)
-            if _is_convex(room, i)
+            if is_convex(room, i)
         ]
 
     def covered_area(self) -> float:

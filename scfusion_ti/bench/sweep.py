@@ -1,6 +1,6 @@
 """Model selection of back-end settings on validation rooms, in one process per room.
 
-`scfusion benchmark` runs one `scfusion run` process per method and room, which is what a user gets,
+`scfusion accuracy` runs one `scfusion run` process per method and room, which is what a user gets,
 but most of each run is process start, kernel loading and output writing. A sweep over many
 settings of the CRF (or of anything downstream of the network's input) instead maps a room once per
 variant in the same process, on one reused map (`OccupancyMap.reset_around_camera`), and scores each
@@ -21,10 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
+from scfusion_ti import runtime
 from scfusion_ti.completion.predictor import Completer, Completion
-from scfusion_ti.config import Config, load_config
+from scfusion_ti.config import Config, apply_override, config_from_dict, config_to_dict, load_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.evaluation.scene import SceneConfusions, load_ground_truth, map_prediction_from_arrays, scene_confusions
+from scfusion_ti.mapping.occupancy_map import OccupancyMap
+from scfusion_ti.pipeline import SCFusion
 from scfusion_ti.sensor.base import SequenceReader
 
 # Sections a variant may change: what acts after mapping. The map itself (map, input, sensor_model,
@@ -89,11 +92,6 @@ def sweep_room(reader: SequenceReader, base: Config, variants: list[Variant], co
                ground_truth: Path) -> dict[str, SceneConfusions]:
     """Map the reader's frames once per variant (synchronous completion) on one reused map, and
     score each map against the ground truth; {variant name: confusions}."""
-    from scfusion_ti import runtime
-    from scfusion_ti.config import config_to_dict
-    from scfusion_ti.mapping import OccupancyMap
-    from scfusion_ti.pipeline import SCFusion
-
     first_pose = reader.first_valid_pose()
     if first_pose is None:
         raise UserError(f"{reader.root}: no frame with a usable pose")
@@ -122,8 +120,6 @@ def sweep_room(reader: SequenceReader, base: Config, variants: list[Variant], co
 
 
 def _with_overrides(data: dict, variant: Variant) -> Config:
-    from scfusion_ti.config import apply_override, config_from_dict
-
     for override in variant.overrides:
         apply_override(data, override)
     return config_from_dict(data)

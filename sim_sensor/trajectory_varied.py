@@ -1,16 +1,16 @@
-"""v2 scans: v1's hand-held walk (trajectory.py), varied: walk-throughs, standing spins, hand
-shake, and looks up at the ceiling now and then.
+"""The family rooms' scans (generator v2): the basic rooms' hand-held walk (trajectory_survey.py),
+varied: walk-throughs, standing spins, hand shake, and looks up at the ceiling now and then.
 
-Each room's scan draws its style from the seed. A survey walks v1's loop round the room looking
-towards its middle; a walk-through walks a loop through the middle of the room (the outline of
-the free floor on one side of a random line across it) looking where it goes. Every few metres
-the walker may stop for a standing spin: turning on the spot, the camera held out at arm's
+Each room's scan draws its style from the seed. A survey walks the basic walk's loop round the
+room looking towards its middle; a walk-through walks a loop through the middle of the room (the
+outline of the free floor on one side of a random line across it) looking where it goes. Every few
+metres the walker may stop for a standing spin: turning on the spot, the camera held out at arm's
 length goes once round a small circle beside the path and sees the room all round. Hand shake
 adds small fast wobbles of the position (across the path and up and down only, so the speed
 stays within bounds) and of the view; now and then the camera tilts up to the ceiling for a few
-seconds. All of v1's limits (trajectory_problems) hold, and a longer trajectory begins with the
-shorter one: spins, looks up and shake are drawn in order along the path and in time, each from
-its own random stream.
+seconds. All of the basic walk's limits (trajectory_base.trajectory_problems) hold, and a longer
+trajectory begins with the shorter one: spins, looks up and shake are drawn in order along the
+path and in time, each from its own random stream. Built on trajectory_base.py, as the survey is.
 """
 
 from __future__ import annotations
@@ -22,23 +22,23 @@ import numpy as np
 
 from sim_sensor.freespace import FloorRaster, sample
 from sim_sensor.scene import GENERATORS, TRAJECTORY_STREAM, Scene, stream
-from sim_sensor.trajectory import (
+from sim_sensor.trajectory_base import (
     FPS,
     PATH_CLEARANCE,
     STEP,
+    LoopPath,
     Trajectory,
-    _curvature_of,
-    _lap,
-    _LoopPath,
-    _speed_along,
-    _wave,
-    _yaw_along,
-    _yaw_following,
     camera_poses,
+    curvature_of,
+    lap_distances,
     plan_field,
+    speed_along,
     trajectory_problems,
     walk_loop,
     walk_setup,
+    wave,
+    yaw_along,
+    yaw_following,
 )
 
 WALK_THROUGH = 0.6  # share of rooms scanned by walking through them rather than round them
@@ -67,8 +67,8 @@ class _Spin:
     sign: int  # +1 counter-clockwise, -1 clockwise
 
 
-def plan_trajectory_v2(scene: Scene, frames: int | None = None) -> Trajectory:
-    """`frames` poses at 30 Hz for a v2 room (None: a full scan, two rounds of its loop and the
+def plan_varied_scan(scene: Scene, frames: int | None = None) -> Trajectory:
+    """`frames` poses at 30 Hz for a family (v2) room (None: a full scan, two rounds of its loop and the
     spins on the way). Raises RuntimeError where no scan keeps to the limits."""
     if frames is not None and frames < 1:
         raise ValueError(f"a trajectory needs at least one frame (got {frames})")
@@ -100,14 +100,14 @@ def _plan(scene: Scene, frames: int | None, spins_allowed: bool) -> Trajectory:
     if walk_through:
         yaw = _yaw_ahead(path, walked, aside, rng)
     else:
-        yaw = _yaw_along(path, walked, scene.room.centroid_xy(), rng)
+        yaw = yaw_along(path, walked, scene.room.centroid_xy(), rng)
     spins = _spins(scene, path, yaw, raster, field, walked[-1]) if spins_allowed else []
     xy, yaw, walked_at = _with_spins(path.at(walked), yaw, walked, spins)
     if frames is not None:  # the walk with its spins reaches further than needed: cut it back
         keep = len(walked)
         xy, yaw, walked_at = xy[:keep], yaw[:keep], walked_at[:keep]
     distance = np.arange(len(xy)) * STEP
-    speed = _speed_along(distance, yaw, _curvature_of(xy), rng)
+    speed = speed_along(distance, yaw, curvature_of(xy), rng)
     elapsed = np.concatenate([[0.0], np.cumsum(STEP / speed[:-1])])
     if frames is None:
         end = int(np.searchsorted(walked_at, full_walk))
@@ -134,14 +134,14 @@ def _walk_through_loop(scene: Scene, preferred: float, shift: np.ndarray, angle:
     return loop if length >= WALK_THROUGH_LENGTH else None
 
 
-def _yaw_ahead(path: _LoopPath, distance: np.ndarray, aside: float, rng: np.random.Generator) -> np.ndarray:
+def _yaw_ahead(path: LoopPath, distance: np.ndarray, aside: float, rng: np.random.Generator) -> np.ndarray:
     """Unwrapped yaw looking where the walk goes (turned `aside`), smoothed, plus side swings."""
-    lap, lap_step = _lap(path)
+    lap, lap_step = lap_distances(path)
     heading = path.direction(np.append(lap, path.perimeter))
-    return _yaw_following(path, distance, np.unwrap(np.arctan2(heading[:, 1], heading[:, 0])) + aside, lap, lap_step, rng)
+    return yaw_following(path, distance, np.unwrap(np.arctan2(heading[:, 1], heading[:, 0])) + aside, lap, lap_step, rng)
 
 
-def _spins(scene: Scene, path: _LoopPath, yaw: np.ndarray, raster: FloorRaster, field: np.ndarray, end: float) -> list[_Spin]:
+def _spins(scene: Scene, path: LoopPath, yaw: np.ndarray, raster: FloorRaster, field: np.ndarray, end: float) -> list[_Spin]:
     """Standing spins along the walk up to `end`: a chance every few metres, taken where a circle
     beside the path keeps PATH_CLEARANCE from everything. The circle goes round on the side that
     keeps the view closest to looking out from its centre, as a person spinning on the spot sees."""
@@ -162,7 +162,7 @@ def _spins(scene: Scene, path: _LoopPath, yaw: np.ndarray, raster: FloorRaster, 
 
 
 def _spin_at(
-    scene: Scene, path: _LoopPath, index: int, view: float, steps: int, raster: FloorRaster, field: np.ndarray
+    scene: Scene, path: LoopPath, index: int, view: float, steps: int, raster: FloorRaster, field: np.ndarray
 ) -> _Spin | None:
     radius = steps * STEP / (2 * math.pi)
     point, tangent = path.at(index * STEP), path.direction(np.array([index * STEP]))[0]
@@ -212,11 +212,11 @@ def _poses(
     times: np.ndarray,
     rng: np.random.Generator,
 ) -> np.ndarray:
-    """Camera poses along the path at the travelled distances: v1's slow height, pitch and roll
-    changes, the looks up, and the hand shake."""
-    height = float(rng.uniform(1.33, 1.52)) + _wave(rng, times, float(rng.uniform(0.03, 0.1)), (12.0, 25.0))
-    pitch = float(rng.uniform(-0.38, -0.12)) + _wave(rng, times, float(rng.uniform(0.05, 0.15)), (8.0, 16.0))
-    roll = _wave(rng, times, float(rng.uniform(0.0, 0.04)), (5.0, 10.0))
+    """Camera poses along the path at the travelled distances: the survey's slow height, pitch and
+    roll changes, the looks up, and the hand shake."""
+    height = float(rng.uniform(1.33, 1.52)) + wave(rng, times, float(rng.uniform(0.03, 0.1)), (12.0, 25.0))
+    pitch = float(rng.uniform(-0.38, -0.12)) + wave(rng, times, float(rng.uniform(0.05, 0.15)), (8.0, 16.0))
+    roll = wave(rng, times, float(rng.uniform(0.0, 0.04)), (5.0, 10.0))
     pitch = _looking_up(_sub_stream(scene, LOOK_UP_STREAM), times, pitch)
     shake = _sub_stream(scene, SHAKE_STREAM)
     strength = float(shake.uniform(0.2, 1.0))

@@ -1,8 +1,10 @@
-"""v2 furniture: more kinds of each class, proportions sampled widely, parts in a family's style.
+"""The family rooms' furniture (generator v2): more kinds of each class, proportions sampled
+widely, parts in a family's style.
 
 The builders follow furniture.py's conventions (a piece in its own frame: back at y = 0, front
 towards +y, centred on x = 0, standing on z = 0; composites through `combine`) and reuse its
-parts and helpers. v1's builders are left exactly as they were, so v1 rooms do not change.
+parts and helpers. The basic rooms' builders (furniture.py) are left exactly as they were, so
+basic (v1) rooms do not change.
 """
 
 from __future__ import annotations
@@ -14,8 +16,7 @@ import numpy as np
 from scfusion_ti import labels
 from sim_sensor import furniture as fu
 from sim_sensor.families import Family, pick
-from sim_sensor.furniture import Piece, combine, items_on, leg_set, table_lamp
-from sim_sensor.furniture import _book_rows, _box, _chair_facing, _cyl  # v1's parts, shared within the package
+from sim_sensor.furniture import Piece, book_rows, box, chair_facing, combine, cyl, items_on, leg_set, table_lamp
 from sim_sensor.primitives import Box, Oval, Primitive
 
 Rng = np.random.Generator
@@ -31,7 +32,7 @@ def _supports(rng: Rng, family: Family, x0: float, x1: float, y0: float, y1: flo
     """What a carcass stands on from the floor to z1: legs in the family's style, or a plinth."""
     kind = pick(rng, family.legs)
     if kind == "panel":  # carcasses on panels stand on a recessed plinth instead
-        return [_box(x0 + 0.02, x1 - 0.02, y0, y1 - 0.03, 0.0, z1, label)]
+        return [box(x0 + 0.02, x1 - 0.02, y0, y1 - 0.03, 0.0, z1, label)]
     return leg_set(kind, x0, x1, y0, y1, z1, label, _u(rng, 0.03, 0.06))
 
 
@@ -41,15 +42,15 @@ def _fronts(x0: float, x1: float, z0: float, z1: float, columns: int, rows: int,
     xs, zs = np.linspace(x0, x1, columns + 1), np.linspace(z0, z1, rows + 1)
     for a, b in zip(xs, xs[1:]):
         for c, d in zip(zs, zs[1:]):
-            parts.append(_box(a + SEAM, b - SEAM, y, y + FRONT, c + SEAM, d - SEAM, label))
+            parts.append(box(a + SEAM, b - SEAM, y, y + FRONT, c + SEAM, d - SEAM, label))
             x, z = 0.5 * (a + b), (0.5 * (c + d) if rows > 1 else c + 0.6 * (d - c))  # doors: handles at hand height
-            parts.append(_box(x - 0.04, x + 0.04, y + FRONT, y + FRONT + 0.02, z - 0.01, z + 0.01, label))
+            parts.append(box(x - 0.04, x + 0.04, y + FRONT, y + FRONT + 0.02, z - 0.01, z + 0.01, label))
     return parts
 
 
 # --- tables ----------------------------------------------------------------------------------------
 
-TABLE_SIZES = {  # (width, depth, height) ranges, wider than v1's
+TABLE_SIZES = {  # (width, depth, height) ranges, wider than the basic rooms'
     "dining": ((0.8, 2.4), (0.7, 1.1), (0.7, 0.78)),
     "coffee": ((0.6, 1.5), (0.4, 0.85), (0.3, 0.5)),
     "side": ((0.35, 0.7), (0.35, 0.7), (0.45, 0.7)),
@@ -71,7 +72,7 @@ def _rectangular_table(rng: Rng, family: Family, kind: str) -> Piece:
     t = labels.TABLE
     width, depth, height = (_u(rng, *r) for r in TABLE_SIZES[kind])
     top, inset, leg = _u(rng, 0.02, 0.07), _u(rng, 0.0, 0.08), _u(rng, 0.03, 0.08)
-    parts: list[Primitive] = [_box(-width / 2, width / 2, 0, depth, height - top, height, t)]
+    parts: list[Primitive] = [box(-width / 2, width / 2, 0, depth, height - top, height, t)]
     parts += leg_set(pick(rng, family.legs), -width / 2 + inset, width / 2 - inset, inset, depth - inset, height - top, t, leg)
     occupied: list[tuple[float, float, float, float]] = []
     if kind == "desk":
@@ -82,7 +83,7 @@ def _rectangular_table(rng: Rng, family: Family, kind: str) -> Piece:
             occupied.append((x - 0.15, y - 0.15, x + 0.15, y + 0.15))
     if kind == "coffee" and rng.random() < 0.4:  # a lower shelf between the legs
         x, y = width / 2 - inset - leg, depth - inset - leg
-        parts.append(_box(-x, x, inset + leg, y, 0.08, 0.11, t))
+        parts.append(box(-x, x, inset + leg, y, 0.08, 0.11, t))
     count = int(rng.integers(0, _MOST_ITEMS[kind] + 1))
     parts += items_on(rng, -width / 2, width / 2, 0, depth, height, count, occupied=occupied)
     return Piece("desk" if kind == "desk" else f"{kind} table", tuple(parts), against_wall=kind in ("desk", "side"))
@@ -95,7 +96,7 @@ def _desk_pedestals(rng: Rng, width: float, depth: float, under: float) -> list[
     parts: list[Primitive] = []
     for side in sides:
         x0, x1 = sorted((side * (width / 2 - 0.02), side * (width / 2 - 0.02 - pedestal)))
-        parts.append(_box(x0, x1, 0.02, depth - 0.05, 0.0, under, labels.TABLE))
+        parts.append(box(x0, x1, 0.02, depth - 0.05, 0.0, under, labels.TABLE))
         parts += _fronts(x0, x1, 0.05, under, 1, int(rng.integers(2, 5)), depth - 0.05, labels.TABLE)
     return parts
 
@@ -106,23 +107,23 @@ def _curved_table(rng: Rng, family: Family, kind: str, shape: str) -> Piece:
     b = a if shape == "round" else a * _u(rng, 0.5, 0.8)
     height, top = _u(rng, *TABLE_SIZES[kind][2]), _u(rng, 0.02, 0.06)
     parts: list[Primitive] = [
-        _cyl(0, 0, height - top, height, a, t) if shape == "round" else Oval((0.0, 0.0), height - top, height, (a, b), t)
+        cyl(0, 0, height - top, height, a, t) if shape == "round" else Oval((0.0, 0.0), height - top, height, (a, b), t)
     ]
     legs = pick(rng, family.legs)
     if legs == "panel":  # one pedestal, or two under a long oval
         centres = [-0.45 * a, 0.45 * a] if a > 0.8 else [0.0]
         foot = min(_u(rng, 0.18, 0.3), 0.8 * b)
         for x in centres:
-            parts += [_cyl(x, 0, 0.03, height - top, _u(rng, 0.04, 0.07), t), _cyl(x, 0, 0.0, 0.03, foot, t)]
+            parts += [cyl(x, 0, 0.03, height - top, _u(rng, 0.04, 0.07), t), cyl(x, 0, 0.0, 0.03, foot, t)]
     else:
         count, start, size = int(rng.integers(3, 5)), _u(rng, 0, 2 * math.pi), _u(rng, 0.025, 0.05)
         for k in range(count):
             angle = start + 2 * math.pi * k / count
             x, y = 0.75 * a * math.cos(angle), 0.75 * b * math.sin(angle)
             if legs == "round":
-                parts.append(_cyl(x, y, 0.0, height - top, size, t))
+                parts.append(cyl(x, y, 0.0, height - top, size, t))
             else:
-                parts.append(_box(x - size, x + size, y - size, y + size, 0.0, height - top, t))
+                parts.append(box(x - size, x + size, y - size, y + size, 0.0, height - top, t))
     half_a, half_b = a / math.sqrt(2.0), b / math.sqrt(2.0)  # the biggest rectangle on the top
     parts += items_on(rng, -half_a, half_a, -half_b, half_b, height, int(rng.integers(0, _MOST_ITEMS[kind] + 1)))
     return Piece(f"{kind} table", tuple(parts), against_wall=False)
@@ -137,25 +138,25 @@ def dining_chair(rng: Rng, family: Family) -> Piece:
     width, depth = _u(rng, 0.38, 0.58), _u(rng, 0.38, 0.55)
     seat, thick, back_t = _u(rng, 0.42, 0.5), _u(rng, 0.03, 0.07), _u(rng, 0.03, 0.06)
     back_top = seat + _u(rng, 0.25, 0.6)
-    parts: list[Primitive] = [_box(-width / 2, width / 2, 0, depth, seat - thick, seat, c)]
+    parts: list[Primitive] = [box(-width / 2, width / 2, 0, depth, seat - thick, seat, c)]
     if rng.random() < 0.5:
-        parts.append(_box(-width / 2, width / 2, 0, back_t, seat, back_top, c))
+        parts.append(box(-width / 2, width / 2, 0, back_t, seat, back_top, c))
     else:  # two posts, a top rail and some slats between them
         post, rail = _u(rng, 0.03, 0.045), _u(rng, 0.05, 0.12)
         parts += [
-            _box(-width / 2, -width / 2 + post, 0, back_t, seat, back_top, c),
-            _box(width / 2 - post, width / 2, 0, back_t, seat, back_top, c),
-            _box(-width / 2 + post, width / 2 - post, 0, back_t, back_top - rail, back_top, c),
+            box(-width / 2, -width / 2 + post, 0, back_t, seat, back_top, c),
+            box(width / 2 - post, width / 2, 0, back_t, seat, back_top, c),
+            box(-width / 2 + post, width / 2 - post, 0, back_t, back_top - rail, back_top, c),
         ]
         slats = int(rng.integers(0, 4))
         for x in np.linspace(-width / 2, width / 2, slats + 2)[1:-1]:
-            parts.append(_box(x - 0.012, x + 0.012, 0.005, back_t - 0.005, seat, back_top - rail, c))
+            parts.append(box(x - 0.012, x + 0.012, 0.005, back_t - 0.005, seat, back_top - rail, c))
     if rng.random() < 0.15:  # arms on posts
         for side in (-1, 1):
             x0, x1 = sorted((side * width / 2, side * (width / 2 - 0.04)))
             parts += [
-                _box(x0, x1, back_t, depth - 0.02, seat + 0.18, seat + 0.21, c),
-                _box(x0, x1, depth - 0.06, depth - 0.02, seat, seat + 0.18, c),
+                box(x0, x1, back_t, depth - 0.02, seat + 0.18, seat + 0.21, c),
+                box(x0, x1, depth - 0.06, depth - 0.02, seat, seat + 0.18, c),
             ]
     parts += leg_set(pick(rng, family.legs), -width / 2, width / 2, 0, depth, seat - thick, c, _u(rng, 0.03, 0.05))
     return Piece("dining chair", tuple(parts))
@@ -169,22 +170,22 @@ def office_chair(rng: Rng, family: Family) -> Piece:
     back_bottom, back_top = seat + _u(rng, 0.05, 0.15), seat + _u(rng, 0.45, 0.75)
     cy, spoke = depth / 2, _u(rng, 0.25, 0.33)
     parts: list[Primitive] = [
-        _box(-width / 2, width / 2, 0, depth, seat - thick, seat, c),
-        _box(-0.45 * width, 0.45 * width, 0, 0.06, back_bottom, back_top, c),
-        _box(-0.03, 0.03, 0.01, 0.05, seat, back_bottom, c),
-        _cyl(0, cy, 0.1, seat - thick, _u(rng, 0.02, 0.035), c),
-        _cyl(0, cy, 0.04, 0.1, 0.05, c),
+        box(-width / 2, width / 2, 0, depth, seat - thick, seat, c),
+        box(-0.45 * width, 0.45 * width, 0, 0.06, back_bottom, back_top, c),
+        box(-0.03, 0.03, 0.01, 0.05, seat, back_bottom, c),
+        cyl(0, cy, 0.1, seat - thick, _u(rng, 0.02, 0.035), c),
+        cyl(0, cy, 0.04, 0.1, 0.05, c),
     ]
     start = _u(rng, 0, 2 * math.pi / 5)
     for k in range(5):  # spokes turned any way: yawed boxes
         angle = start + 2 * math.pi * k / 5
         x, y = math.cos(angle), math.sin(angle)
         parts.append(Box((0.5 * spoke * x, cy + 0.5 * spoke * y, 0.06), (0.5 * spoke, 0.02, 0.02), c, yaw=angle))
-        parts.append(_cyl(spoke * x, cy + spoke * y, 0.0, 0.04, 0.025, c))
+        parts.append(cyl(spoke * x, cy + spoke * y, 0.0, 0.04, 0.025, c))
     if rng.random() < 0.6:  # arms
         for side in (-1, 1):
             x0, x1 = sorted((side * width / 2, side * (width / 2 - 0.05)))
-            parts += [_box(x0, x1, 0.1, depth - 0.05, seat + 0.2, seat + 0.23, c), _box(x0, x1, 0.2, 0.25, seat, seat + 0.2, c)]
+            parts += [box(x0, x1, 0.1, depth - 0.05, seat + 0.2, seat + 0.23, c), box(x0, x1, 0.2, 0.25, seat, seat + 0.2, c)]
     return Piece("office chair", tuple(parts))
 
 
@@ -195,22 +196,22 @@ def stool(rng: Rng, family: Family) -> Piece:
     height = _u(rng, 0.42, 0.5) if rng.random() < 0.5 else _u(rng, 0.6, 0.8)
     radius, thick = _u(rng, 0.15, 0.22), _u(rng, 0.03, 0.06)
     parts: list[Primitive] = [
-        _cyl(0, radius, height - thick, height, radius, c)
+        cyl(0, radius, height - thick, height, radius, c)
         if rng.random() < 0.7
-        else _box(-radius, radius, 0, 2 * radius, height - thick, height, c)
+        else box(-radius, radius, 0, 2 * radius, height - thick, height, c)
     ]
     legs = pick(rng, family.legs)
     if legs == "panel":
-        parts += [_cyl(0, radius, 0.02, height - thick, 0.035, c), _cyl(0, radius, 0.0, 0.02, 0.8 * radius, c)]
+        parts += [cyl(0, radius, 0.02, height - thick, 0.035, c), cyl(0, radius, 0.0, 0.02, 0.8 * radius, c)]
         return Piece("stool", tuple(parts))
     count, size = int(rng.integers(3, 5)), _u(rng, 0.012, 0.02)
     angles = 2 * math.pi * np.arange(count) / count
     feet = [(0.75 * radius * math.cos(t), radius + 0.75 * radius * math.sin(t)) for t in angles]
     for x, y in feet:
         if legs == "round":
-            parts.append(_cyl(x, y, 0.0, height - thick, size, c))
+            parts.append(cyl(x, y, 0.0, height - thick, size, c))
         else:
-            parts.append(_box(x - size, x + size, y - size, y + size, 0.0, height - thick, c))
+            parts.append(box(x - size, x + size, y - size, y + size, 0.0, height - thick, c))
     if height > 0.6:  # a foot rest: a bar between each pair of neighbouring legs
         z = _u(rng, 0.22, 0.32)
         for (xa, ya), (xb, yb) in zip(feet, feet[1:] + feet[:1]):
@@ -227,17 +228,17 @@ def armchair(rng: Rng, family: Family) -> Piece:
     arm, back_t, arm_h = _u(rng, 0.06, 0.2), _u(rng, 0.1, 0.25), _u(rng, 0.12, 0.3)
     top, base = seat + _u(rng, 0.3, 0.65), _u(rng, 0.05, 0.2)
     parts: list[Primitive] = [
-        _box(-width / 2, width / 2, 0, depth, base, seat, c),
-        _box(-width / 2, width / 2, 0, back_t, seat, top, c),
-        _box(-width / 2, -width / 2 + arm, back_t, depth, seat, seat + arm_h, c),
-        _box(width / 2 - arm, width / 2, back_t, depth, seat, seat + arm_h, c),
+        box(-width / 2, width / 2, 0, depth, base, seat, c),
+        box(-width / 2, width / 2, 0, back_t, seat, top, c),
+        box(-width / 2, -width / 2 + arm, back_t, depth, seat, seat + arm_h, c),
+        box(width / 2 - arm, width / 2, back_t, depth, seat, seat + arm_h, c),
         *leg_set(pick(rng, family.legs), -width / 2, width / 2, 0, depth, base, c, _u(rng, 0.03, 0.06)),
     ]
     if top > seat + arm_h + 0.25 and rng.random() < 0.3:  # wings beside the head
         for x0 in (-width / 2, width / 2 - arm):
-            parts.append(_box(x0, x0 + arm, back_t, back_t + 0.2, seat + arm_h, top - 0.05, c))
+            parts.append(box(x0, x0 + arm, back_t, back_t + 0.2, seat + arm_h, top - 0.05, c))
     if rng.random() < 0.4:
-        parts.append(_box(-0.18, 0.18, back_t, back_t + 0.12, seat, seat + min(0.32, top - seat), labels.OBJECTS))
+        parts.append(box(-0.18, 0.18, back_t, back_t + 0.12, seat, seat + min(0.32, top - seat), labels.OBJECTS))
     return Piece("armchair", tuple(parts))
 
 
@@ -260,23 +261,23 @@ def sofa(rng: Rng, family: Family, kind: str = "three") -> Piece:
     back_top, arm_top, base = _u(rng, max(seat + 0.25, 0.65), 1.0), seat + _u(rng, 0.08, 0.3), _u(rng, 0.03, 0.18)
     legs, leg = pick(rng, family.legs), _u(rng, 0.03, 0.05)
     parts: list[Primitive] = [
-        _box(-width / 2, width / 2, 0, depth, base, seat, s),
-        _box(-width / 2, width / 2, 0, back_t, seat, back_top, s),
+        box(-width / 2, width / 2, 0, depth, base, seat, s),
+        box(-width / 2, width / 2, 0, back_t, seat, back_top, s),
         *leg_set(legs, -width / 2, width / 2, 0, depth, base, s, leg),
     ]
     side, reach = (1 if rng.random() < 0.5 else -1), depth
     if kind == "L":  # the chaise: seat and legs in front of one end, the arm running along it
         chaise, reach = min(_u(rng, 0.7, 1.0), width / 2), depth + _u(rng, 0.6, 1.1)
         x0, x1 = sorted((side * width / 2, side * (width / 2 - chaise)))
-        parts += [_box(x0, x1, depth, reach, base, seat, s), *leg_set(legs, x0, x1, depth, reach, base, s, leg)]
+        parts += [box(x0, x1, depth, reach, base, seat, s), *leg_set(legs, x0, x1, depth, reach, base, s, leg)]
     for end in (-1, 1):
         x0, x1 = sorted((end * width / 2, end * (width / 2 - arm_w)))
-        parts.append(_box(x0, x1, back_t, reach if end == side else depth, seat, arm_top, s))
+        parts.append(box(x0, x1, back_t, reach if end == side else depth, seat, arm_top, s))
     inner = width - 2 * arm_w
     cushions = int(rng.integers(0, seats + 1))
     for i in range(cushions):
         cx, half = -inner / 2 + (i + 0.5) * inner / cushions, min(0.2, inner / cushions / 2 - 0.03)
-        parts.append(_box(cx - half, cx + half, back_t, back_t + 0.13, seat, seat + min(0.36, back_top - seat), labels.OBJECTS))
+        parts.append(box(cx - half, cx + half, back_t, back_t + 0.13, seat, seat + min(0.36, back_top - seat), labels.OBJECTS))
     return Piece("L-sofa" if kind == "L" else "sofa", tuple(parts))
 
 
@@ -290,19 +291,19 @@ def bed(rng: Rng, family: Family, kind: str = "double") -> Piece:
     head_t = _u(rng, 0.04, 0.12) if rng.random() < 0.85 else 0.0
     parts: list[Primitive] = []
     if head_t > 0:
-        parts.append(_box(-width / 2 - 0.02, width / 2 + 0.02, 0, head_t, 0, _u(rng, max(mattress_top + 0.15, 0.6), 1.4), b))
+        parts.append(box(-width / 2 - 0.02, width / 2 + 0.02, 0, head_t, 0, _u(rng, max(mattress_top + 0.15, 0.6), 1.4), b))
     frame_bottom = min(_u(rng, 0.08, 0.2), frame_top - 0.08) if rng.random() < 0.4 else 0.0
-    parts.append(_box(-width / 2, width / 2, head_t, length, frame_bottom, frame_top, b))
+    parts.append(box(-width / 2, width / 2, head_t, length, frame_bottom, frame_top, b))
     if frame_bottom > 0:
         parts += leg_set(pick(rng, family.legs), -width / 2, width / 2, head_t, length, frame_bottom, b, 0.06)
-    parts.append(_box(-width / 2 + 0.02, width / 2 - 0.02, head_t + 0.02, length - 0.02, frame_top, mattress_top, b))
+    parts.append(box(-width / 2 + 0.02, width / 2 - 0.02, head_t + 0.02, length - 0.02, frame_top, mattress_top, b))
     if rng.random() < 0.3:
-        parts.append(_box(-width / 2 - 0.02, width / 2 + 0.02, length, length + 0.05, 0, mattress_top + _u(rng, 0.0, 0.3), b))
+        parts.append(box(-width / 2 - 0.02, width / 2 + 0.02, length, length + 0.05, 0, mattress_top + _u(rng, 0.0, 0.3), b))
     surface = mattress_top
     if rng.random() < 0.7:  # a blanket over the lower part of the mattress
         surface = mattress_top + 0.04
         folded = length * _u(rng, 0.3, 0.5)
-        parts.append(_box(-width / 2 + 0.02, width / 2 - 0.02, folded, length - 0.02, mattress_top, surface, b))
+        parts.append(box(-width / 2 + 0.02, width / 2 - 0.02, folded, length - 0.02, mattress_top, surface, b))
     parts += _pillows(rng, -width / 2, width / 2, head_t + 0.06, mattress_top)
     if rng.random() < 0.35:  # things left on the bed
         count = int(rng.integers(1, 3))
@@ -319,7 +320,7 @@ def _pillows(rng: Rng, x0: float, x1: float, y0: float, z: float) -> list[Primit
     for i in range(count):
         cx = x0 + (i + 0.5) * width / count
         y1, top = y0 + _u(rng, 0.3, 0.42), z + _u(rng, 0.1, 0.16)
-        parts.append(_box(cx - pillow_w / 2, cx + pillow_w / 2, y0, y1, z, top, labels.OBJECTS))
+        parts.append(box(cx - pillow_w / 2, cx + pillow_w / 2, y0, y1, z, top, labels.OBJECTS))
     return parts
 
 
@@ -335,29 +336,29 @@ def bunk_bed(rng: Rng, family: Family, max_height: float) -> Piece:
     parts: list[Primitive] = []
     for x in (x0 - post, x1):
         for y in (0.0, width - post):
-            parts.append(_box(x, x + post, y, y + post, 0.0, top, b))
+            parts.append(box(x, x + post, y, y + post, 0.0, top, b))
     for z0, z1 in ((0.08, low), (upper, upper_top)):
-        parts.append(_box(x0, x1, 0.0, width, z0, z1, b))
-        parts.append(_box(x0 + 0.02, x1 - 0.02, 0.02, width - 0.02, z1, z1 + mattress, b))
+        parts.append(box(x0, x1, 0.0, width, z0, z1, b))
+        parts.append(box(x0 + 0.02, x1 - 0.02, 0.02, width - 0.02, z1, z1 + mattress, b))
         parts += _pillows_along(rng, x0 + 0.06, 0.05, width - 0.05, z1 + mattress)
     rail = (upper_top + mattress + 0.03, top)
     ladder_x = x1 - _u(rng, 0.45, 0.6)
     parts += [
-        _box(x0, x1, 0.0, 0.03, *rail, b),  # against the wall
-        _box(x0, ladder_x - 0.02, width - 0.03, width, *rail, b),  # at the front, open above the ladder
+        box(x0, x1, 0.0, 0.03, *rail, b),  # against the wall
+        box(x0, ladder_x - 0.02, width - 0.03, width, *rail, b),  # at the front, open above the ladder
     ]
     rung_top = upper_top + mattress
     for x in (ladder_x - 0.02, ladder_x + 0.38):
-        parts.append(_box(x, x + 0.03, width, width + 0.04, 0.0, rung_top + 0.1, b))
+        parts.append(box(x, x + 0.03, width, width + 0.04, 0.0, rung_top + 0.1, b))
     for z in np.arange(0.3, rung_top, 0.28):
-        parts.append(_box(ladder_x + 0.01, ladder_x + 0.38, width + 0.01, width + 0.03, z - 0.015, z + 0.015, b))
+        parts.append(box(ladder_x + 0.01, ladder_x + 0.38, width + 0.01, width + 0.03, z - 0.015, z + 0.015, b))
     return Piece("bunk bed", tuple(parts))
 
 
 def _pillows_along(rng: Rng, x0: float, y0: float, y1: float, z: float) -> list[Primitive]:
     """A pillow across a bunk at its head end (x0)."""
     depth = _u(rng, 0.3, 0.4)
-    return [_box(x0, x0 + depth, y0, y1, z, z + _u(rng, 0.08, 0.14), labels.OBJECTS)]
+    return [box(x0, x0 + depth, y0, y1, z, z + _u(rng, 0.08, 0.14), labels.OBJECTS)]
 
 
 # --- storage ---------------------------------------------------------------------------------------
@@ -379,8 +380,8 @@ def cabinet(rng: Rng, family: Family, kind: str, max_height: float) -> Piece:
     base, top_t, overhang = _u(rng, 0.05, 0.15), _u(rng, 0.02, 0.04), _u(rng, 0.0, 0.02)
     parts: list[Primitive] = [
         *_supports(rng, family, -width / 2, width / 2, 0, depth, base, f),
-        _box(-width / 2, width / 2, 0, depth, base, height - top_t, f),
-        _box(-width / 2 - overhang, width / 2 + overhang, 0, depth + overhang, height - top_t, height, f),
+        box(-width / 2, width / 2, 0, depth, base, height - top_t, f),
+        box(-width / 2 - overhang, width / 2 + overhang, 0, depth + overhang, height - top_t, height, f),
     ]
     doors = max(1, int(round(width / _u(rng, 0.4, 0.65))))
     rows = 1 if kind != "night stand" else int(rng.integers(1, 3))
@@ -402,7 +403,7 @@ def chest_of_drawers(rng: Rng, family: Family, max_height: float) -> Piece:
     columns = 2 if width > 0.9 and rng.random() < 0.6 else 1
     parts: list[Primitive] = [
         *_supports(rng, family, -width / 2, width / 2, 0, depth, base, f),
-        _box(-width / 2, width / 2, 0, depth, base, height, f),
+        box(-width / 2, width / 2, 0, depth, base, height, f),
         *_fronts(-width / 2 + 0.02, width / 2 - 0.02, base + 0.02, height - 0.02, columns, rows, depth, f),
     ]
     room_above = max_height - height - 0.05
@@ -418,11 +419,11 @@ def wardrobe(rng: Rng, family: Family, max_height: float) -> Piece:
     body_top = height - (0.05 if rng.random() < 0.3 else 0.0)
     parts: list[Primitive] = [
         *_supports(rng, family, -width / 2, width / 2, 0, depth, base, f),
-        _box(-width / 2, width / 2, 0, depth, base, body_top, f),
+        box(-width / 2, width / 2, 0, depth, base, body_top, f),
         *_fronts(-width / 2, width / 2, base, body_top, max(1, int(math.ceil(width / _u(rng, 0.45, 0.65)))), 1, depth, f),
     ]
     if body_top < height:  # a cornice
-        parts.append(_box(-width / 2 - 0.03, width / 2 + 0.03, 0, depth + 0.04, body_top, height, f))
+        parts.append(box(-width / 2 - 0.03, width / 2 + 0.03, 0, depth + 0.04, body_top, height, f))
     room_above = max_height - height - 0.05
     if room_above > 0.25 and rng.random() < 0.4:
         parts += items_on(rng, -width / 2, width / 2, 0, depth, height, int(rng.integers(1, 3)), max_height=min(0.4, room_above))
@@ -438,27 +439,27 @@ def shelves(rng: Rng, family: Family, max_height: float) -> Piece:
     back = 0.012 if rng.random() < 0.6 else 0.0
     base = _u(rng, 0.0, 0.08)
     parts: list[Primitive] = [
-        _box(-width / 2, -width / 2 + board, 0, depth, 0, height, f),
-        _box(width / 2 - board, width / 2, 0, depth, 0, height, f),
-        _box(-width / 2 + board, width / 2 - board, 0, depth, 0, base + board, f),
-        _box(-width / 2 + board, width / 2 - board, 0, depth, height - board, height, f),
+        box(-width / 2, -width / 2 + board, 0, depth, 0, height, f),
+        box(width / 2 - board, width / 2, 0, depth, 0, height, f),
+        box(-width / 2 + board, width / 2 - board, 0, depth, 0, base + board, f),
+        box(-width / 2 + board, width / 2 - board, 0, depth, height - board, height, f),
     ]
     if back:
-        parts.append(_box(-width / 2 + board, width / 2 - board, 0, back, base + board, height - board, f))
+        parts.append(box(-width / 2 + board, width / 2 - board, 0, back, base + board, height - board, f))
     columns = max(1, int(round((width - 2 * board) / _u(rng, 0.35, 0.8))))
     levels = np.linspace(base + board, height - board, max(1, int(round((height - base) / _u(rng, 0.25, 0.45)))) + 1)
     xs = np.linspace(-width / 2 + board, width / 2 - board, columns + 1)
     for x in xs[1:-1]:
-        parts.append(_box(x - board / 2, x + board / 2, back, depth, base + board, height - board, f))
+        parts.append(box(x - board / 2, x + board / 2, back, depth, base + board, height - board, f))
     for z in levels[1:-1]:
-        parts.append(_box(-width / 2 + board, width / 2 - board, back, depth, z - board, z, f))
+        parts.append(box(-width / 2 + board, width / 2 - board, back, depth, z - board, z, f))
     for z0, z1 in zip(levels[:-1], levels[1:]):
         clear = z1 - board - z0 - 0.02
         for xa, xb in zip(xs, xs[1:]):
             x0, x1 = xa + (board / 2 if xa > xs[0] else 0.0), xb - (board / 2 if xb < xs[-1] else 0.0)
             roll = rng.random()
             if roll < 0.55:
-                parts += _book_rows(rng, x0, x1, back, depth, z0, clear)
+                parts += book_rows(rng, x0, x1, back, depth, z0, clear)
             elif roll < 0.8 and clear > 0.1:
                 parts += items_on(rng, x0, x1, back, depth, z0, int(rng.integers(1, 3)), max_height=clear)
     return Piece("shelves", tuple(parts))
@@ -478,9 +479,9 @@ def tv_unit(rng: Rng, family: Family, max_height: float) -> Piece:
         foot_w, foot_d = _u(rng, 0.4, 0.8), _u(rng, 0.3, 0.45)
         bottom, y = min(_u(rng, 0.5, 1.0), max_height - 0.05 - screen_h), foot_d / 2
         parts = [
-            _box(-foot_w / 2, foot_w / 2, 0, foot_d, 0, 0.03, tv),
-            _box(-0.04, 0.04, y - 0.06, y, 0.03, bottom + 0.5 * screen_h, tv),
-            _box(-screen_w / 2, screen_w / 2, y, y + screen_d, bottom, bottom + screen_h, tv),
+            box(-foot_w / 2, foot_w / 2, 0, foot_d, 0, 0.03, tv),
+            box(-0.04, 0.04, y - 0.06, y, 0.03, bottom + 0.5 * screen_h, tv),
+            box(-screen_w / 2, screen_w / 2, y, y + screen_d, bottom, bottom + screen_h, tv),
         ]
         return Piece("tv", tuple(parts))
     parts: list[Primitive] = []
@@ -490,16 +491,16 @@ def tv_unit(rng: Rng, family: Family, max_height: float) -> Piece:
         base = _u(rng, 0.04, 0.12)
         parts += [
             *_supports(rng, family, -cab_w / 2, cab_w / 2, 0, cab_d, base, labels.FURNITURE),
-            _box(-cab_w / 2, cab_w / 2, 0, cab_d, base, cab_top, labels.FURNITURE),
+            box(-cab_w / 2, cab_w / 2, 0, cab_d, base, cab_top, labels.FURNITURE),
         ]
         if cab_w / 2 - screen_w / 2 > 0.25:
             parts += items_on(rng, screen_w / 2 + 0.02, cab_w / 2, 0, cab_d, cab_top, 1)
     if kind == "cabinet":
         y, bottom = 0.5 * cab_d, cab_top + 0.08
         parts += [
-            _box(-0.2, 0.2, y - 0.1, y + 0.1, cab_top, cab_top + 0.02, tv),
-            _box(-0.04, 0.04, y - 0.02, y + 0.02, cab_top + 0.02, bottom, tv),
-            _box(-screen_w / 2, screen_w / 2, y - screen_d / 2, y + screen_d / 2, bottom, bottom + screen_h, tv),
+            box(-0.2, 0.2, y - 0.1, y + 0.1, cab_top, cab_top + 0.02, tv),
+            box(-0.04, 0.04, y - 0.02, y + 0.02, cab_top + 0.02, bottom, tv),
+            box(-screen_w / 2, screen_w / 2, y - screen_d / 2, y + screen_d / 2, bottom, bottom + screen_h, tv),
         ]
     else:  # on the wall, on a bracket
         bottom = max(cab_top + 0.25, _u(rng, 0.9, 1.5))
@@ -507,23 +508,23 @@ def tv_unit(rng: Rng, family: Family, max_height: float) -> Piece:
             screen_h = max_height - 0.05 - bottom
             screen_w = screen_h / aspect
         parts += [
-            _box(-0.15, 0.15, 0.0, 0.03, bottom + 0.3 * screen_h, bottom + 0.7 * screen_h, tv),
-            _box(-screen_w / 2, screen_w / 2, 0.03, 0.03 + screen_d, bottom, bottom + screen_h, tv),
+            box(-0.15, 0.15, 0.0, 0.03, bottom + 0.3 * screen_h, bottom + 0.7 * screen_h, tv),
+            box(-screen_w / 2, screen_w / 2, 0.03, 0.03 + screen_d, bottom, bottom + screen_h, tv),
         ]
     return Piece("tv", tuple(parts))
 
 
 def plant(rng: Rng) -> Piece:
-    """v1's potted plant, or a small tree: a pot, a trunk and a crown."""
+    """The basic rooms' potted plant, or a small tree: a pot, a trunk and a crown."""
     if rng.random() < 0.5:
         return fu.plant(rng)
     o = labels.OBJECTS
     pot_r, pot_h = _u(rng, 0.15, 0.25), _u(rng, 0.25, 0.45)
     crown_r, crown_z = pot_r * _u(rng, 1.5, 2.2), pot_h + _u(rng, 0.3, 0.8)
     parts = (
-        _cyl(0, crown_r, 0.0, pot_h, pot_r, o),
-        _cyl(0, crown_r, pot_h, crown_z, 0.025, o),
-        _cyl(0, crown_r, crown_z, crown_z + _u(rng, 0.4, 0.8), crown_r, o),
+        cyl(0, crown_r, 0.0, pot_h, pot_r, o),
+        cyl(0, crown_r, pot_h, crown_z, 0.025, o),
+        cyl(0, crown_r, crown_z, crown_z + _u(rng, 0.4, 0.8), crown_r, o),
     )
     return Piece("plant", parts)
 
@@ -536,10 +537,10 @@ def floor_item(rng: Rng) -> Piece:
     if kind in ("bag", "toy box"):
         sizes = ((0.25, 0.5), (0.12, 0.3), (0.2, 0.45)) if kind == "bag" else ((0.4, 0.7), (0.3, 0.45), (0.3, 0.45))
         w, d, h = (_u(rng, *r) for r in sizes)
-        parts: list[Primitive] = [_box(-w / 2, w / 2, 0, d, 0, h, o)]
+        parts: list[Primitive] = [box(-w / 2, w / 2, 0, d, 0, h, o)]
     elif kind == "shoes":
         length, h = _u(rng, 0.24, 0.3), _u(rng, 0.08, 0.12)
-        parts = [_box(-0.13, -0.03, 0, length, 0, h, o), _box(0.03, 0.13, 0, length, 0, h, o)]
+        parts = [box(-0.13, -0.03, 0, length, 0, h, o), box(0.03, 0.13, 0, length, 0, h, o)]
     elif kind == "books":  # a pile, each book turned a little
         parts, z = [], 0.0
         for _ in range(int(rng.integers(2, 7))):
@@ -550,7 +551,7 @@ def floor_item(rng: Rng) -> Piece:
         r = {"ball": (0.08, 0.15), "basket": (0.15, 0.3), "cushion": (0.25, 0.35)}[kind]
         radius = _u(rng, *r)
         h = {"ball": 2 * radius, "basket": _u(rng, 0.2, 0.5), "cushion": _u(rng, 0.15, 0.4)}[kind]
-        parts = [_cyl(0, radius, 0.0, h, radius, o)]
+        parts = [cyl(0, radius, 0.0, h, radius, o)]
     return Piece("clutter", tuple(parts))
 
 
@@ -625,10 +626,10 @@ def dining_group(rng: Rng, family: Family) -> Piece:
             for k in range(per_side):
                 if rng.random() < 0.85:
                     x = -width / 2 + (k + 0.5) * width / per_side
-                    placed.append(_chair_facing(rng, np.array([x, side * depth / 2]), np.array([0.0, -side]), make))
+                    placed.append(chair_facing(rng, np.array([x, side * depth / 2]), np.array([0.0, -side]), make))
         for side in (-1, 1):
             if rng.random() < 0.3 and depth > 0.8:
-                placed.append(_chair_facing(rng, np.array([side * width / 2, 0.0]), np.array([-side, 0.0]), make))
+                placed.append(chair_facing(rng, np.array([side * width / 2, 0.0]), np.array([-side, 0.0]), make))
     else:
         placed.append((top, 0.0, 0.0, 0.0))
         a, b = float(hi[0]), float(hi[1])  # the top's half axes: it is the widest part
@@ -638,5 +639,5 @@ def dining_group(rng: Rng, family: Family) -> Piece:
             t = start + 2 * math.pi * k / count
             normal = np.array([math.cos(t) / a, math.sin(t) / b])
             edge = np.array([a * math.cos(t), b * math.sin(t)])
-            placed.append(_chair_facing(rng, edge, -normal / np.linalg.norm(normal), make))
+            placed.append(chair_facing(rng, edge, -normal / np.linalg.norm(normal), make))
     return combine("dining table", placed, against_wall=False)

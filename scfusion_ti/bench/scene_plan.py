@@ -18,7 +18,6 @@ from pathlib import Path
 
 from scfusion_ti.evaluation.scene import SceneConfusions, _load_npz
 from scfusion_ti.limits import check_trajectory_frames
-from scfusion_ti.mapping.export import write_npz
 
 # Room seeds 0..999 never enter training data (`scfusion gen-data` starts at 1000).
 FIRST_HELD_OUT_SEED = 0
@@ -115,6 +114,9 @@ CONFUSIONS_FILE = "scene_confusions.npz"
 
 
 def save_confusions(path: Path, confusions: SceneConfusions) -> None:
+    # Here, not at the top: the map's package starts Taichi, and the CLI imports this plan at start-up.
+    from scfusion_ti.mapping.export import write_npz
+
     write_npz(path, {"filled": confusions.filled, "surface": confusions.surface,
                      "geometry_all": confusions.geometry_all, "geometry_unobserved": confusions.geometry_unobserved},
               compress=False)
