@@ -21,6 +21,7 @@ from scfusion_ti.geometry import intrinsics_matrix
 from scfusion_ti.sensor.base import ReaderOptions
 from scfusion_ti.sensor.odometry import OdometryReader, depth_points, odometry_stage
 from scfusion_ti.sensor.registry import open_source
+from scfusion_ti.sensor.tum import pose_from_tum, tum_values
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 FRAMES = 20
@@ -141,6 +142,17 @@ def test_scfusion_run_with_odometry(depth_only: Path, tmp_path: Path) -> None:
     assert "poses estimated by kiss-icp" in done.stdout
     assert json.loads((out / "timings.json").read_text())["frames"]["integrated"] == 8
     assert yaml.safe_load((out / "config.yaml").read_text())["odometry"]["method"] == "kiss-icp"
+    # The estimated trajectory is in the run folder, in TUM's format: one rigid pose per frame read,
+    # the first the identity (a depth-only folder: the world is the first camera's frame), read back
+    # by our TUM pose parser.
+    rows = [line.split() for line in (out / "trajectory.txt").read_text().splitlines() if not line.startswith("#")]
+    assert len(rows) == 8 and all(len(row) == 8 for row in rows)
+    timestamps = [float(row[0]) for row in rows]
+    assert timestamps == sorted(timestamps)
+    poses = [pose_from_tum([float(value) for value in row[1:]]) for row in rows]
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)
+    for pose in poses:
+        np.testing.assert_allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-5)
     for args, says in [
         (("run", str(depth_only), "--no-completion", "--out", str(tmp_path / "a")), "pass --odometry kiss-icp"),
         (("run", str(depth_only), "--odometry", "orb", "--out", str(tmp_path / "b")), "--odometry: unknown method 'orb'"),
@@ -150,3 +162,17 @@ def test_scfusion_run_with_odometry(depth_only: Path, tmp_path: Path) -> None:
         refused = _scfusion(*args)
         lines = refused.stderr.strip().splitlines()
         assert refused.returncode == 2 and says in lines[-1], refused.stderr
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_tum_values_invert_pose_from_tum(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    quaternion = rng.normal(size=4)
+    quaternion /= np.linalg.norm(quaternion)
+    if seed == 0:
+        quaternion = np.array([1.0, 0.0, 0.0, 0.0])  # a half turn about x: qw = 0, the w-free branch
+    pose = pose_from_tum([*rng.normal(size=3), *quaternion])
+    values = tum_values(pose)
+    assert values[6] >= 0
+    np.testing.assert_allclose(pose_from_tum(values), pose, atol=1e-12)
+    np.testing.assert_allclose(np.abs(values[3:]), np.abs(quaternion), atol=1e-12)  # q and -q: one rotation

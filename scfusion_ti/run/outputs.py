@@ -1,6 +1,6 @@
 """The files of a run folder (docs/FORMATS.md): map.npz, map_state.npz, mesh.ply, points.ply,
-config.yaml, timings.json, summary.md, the recording's gt_voxels.npz when it has one, and stream.csv
-when the stream was perturbed."""
+config.yaml, timings.json, summary.md, the recording's gt_voxels.npz when it has one, stream.csv
+when the stream was perturbed, and trajectory.txt when the poses were estimated (--odometry)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,10 @@ from scfusion_ti.mapping import STATE_EMPTY, STATE_OCCUPIED, STATE_UNKNOWN, Occu
 from scfusion_ti.mapping.export import write_map_npz
 from scfusion_ti.mapping.mesh import write_map_mesh, write_map_points
 from scfusion_ti.sensor.perturb import STREAM_CSV, StreamPerturbation
+from scfusion_ti.sensor.tum import tum_values
 
 GROUND_TRUTH = "gt_voxels.npz"
+TRAJECTORY = "trajectory.txt"
 
 
 def write_map_files(folder: Path, occupancy_map: OccupancyMap, exported: dict[str, np.ndarray],
@@ -45,6 +47,16 @@ def write_stream(folder: Path, perturbation: StreamPerturbation) -> str:
     """stream.csv: what the stream perturbation did to each frame read."""
     perturbation.write_csv(folder / STREAM_CSV)
     return STREAM_CSV
+
+
+def write_trajectory(folder: Path, trajectory: list[tuple[int, float, np.ndarray]], described: str) -> str:
+    """The estimated camera-to-world of every frame read, in TUM's format (timestamp tx ty tz qx qy
+    qz qw, in the run's world frame; evo and TUM's tools read it), two comment lines first."""
+    lines = [f"# {described}", "# timestamp tx ty tz qx qy qz qw"]
+    for _, timestamp, pose in trajectory:
+        lines.append(f"{timestamp:.6f} " + " ".join(f"{value:.7f}" for value in tum_values(pose)))
+    (folder / TRAJECTORY).write_text("\n".join(lines) + "\n")
+    return TRAJECTORY
 
 
 def write_summary(folder: Path, text: str) -> str:

@@ -31,6 +31,7 @@ from scfusion_ti.run.signals import StopSignals, stop_signals
 from scfusion_ti.run.timings import FrameCounts, timings_document
 from scfusion_ti.run.viewer import RerunViewer, import_rerun
 from scfusion_ti.sensor.base import SequenceReader
+from scfusion_ti.sensor.odometry import OdometryReader
 from scfusion_ti.sensor.perturb import StreamPerturbation, stream_playback
 from scfusion_ti.stages import COLOUR, OWNER_EXTRAS
 from scfusion_ti.text import printable
@@ -263,6 +264,8 @@ class RunSession:
         written += outputs.copy_ground_truth(folder, self.reader.root)
         if self.stream is not None:
             written.append(outputs.write_stream(folder, self.stream))
+        if isinstance(self.reader, OdometryReader) and self.reader.trajectory:  # poses it estimated
+            written.append(outputs.write_trajectory(folder, self.reader.trajectory, self.reader.describe()))
         timings = timings_document(
             system.timer, system.front_end_ms, self._frame_counts(system, loop), system.completion_counts(),
             self.config.output.colour, system.frames_coloured,

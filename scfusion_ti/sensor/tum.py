@@ -73,6 +73,29 @@ def pose_from_tum(values: list[float]) -> np.ndarray:
     return pose
 
 
+def tum_values(pose: np.ndarray) -> list[float]:
+    """"tx ty tz qx qy qz qw" of a rigid 4x4 camera-to-world (the inverse of pose_from_tum; qw >= 0)."""
+    rotation = np.asarray(pose, np.float64)[:3, :3]
+    trace = float(np.trace(rotation))
+    # Shepperd's method: divide by the largest of the four squared components, never by a small one.
+    squares = [1 + trace, 1 + 2 * rotation[0, 0] - trace, 1 + 2 * rotation[1, 1] - trace, 1 + 2 * rotation[2, 2] - trace]
+    largest = int(np.argmax(squares))
+    root = 2.0 * np.sqrt(max(squares[largest], 1e-12))
+    r = rotation
+    if largest == 0:
+        q = [(r[2, 1] - r[1, 2]) / root, (r[0, 2] - r[2, 0]) / root, (r[1, 0] - r[0, 1]) / root, root / 4]
+    elif largest == 1:
+        q = [root / 4, (r[0, 1] + r[1, 0]) / root, (r[0, 2] + r[2, 0]) / root, (r[2, 1] - r[1, 2]) / root]
+    elif largest == 2:
+        q = [(r[0, 1] + r[1, 0]) / root, root / 4, (r[1, 2] + r[2, 1]) / root, (r[0, 2] - r[2, 0]) / root]
+    else:
+        q = [(r[0, 2] + r[2, 0]) / root, (r[1, 2] + r[2, 1]) / root, root / 4, (r[1, 0] - r[0, 1]) / root]
+    quaternion = np.array(q) / np.linalg.norm(q)
+    if quaternion[3] < 0:
+        quaternion = -quaternion
+    return [float(value) for value in (*np.asarray(pose, np.float64)[:3, 3], *quaternion)]
+
+
 def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
     """(1-based line number, fields) of the lines that are neither blank nor comments."""
     lines = path.read_text(errors="replace").splitlines()
