@@ -53,6 +53,7 @@ from scfusion_ti.bench.frontend import (
     preload_frames,
     result_document,
 )
+from scfusion_ti.bench.frontend_alone import DEFAULT_PASSES, AloneResult, open3d_problem, time_alone
 from scfusion_ti.bench.frontend_suite import (
     SUITE_FRAMES,
     SUITE_THREADS,
@@ -87,6 +88,7 @@ from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.text import printable
 
 NO_OCTOMAP, OCTOMAP_NOT_INSTALLED = "--no-octomap", "not installed"
+PROTOCOLS = ("alone", "turns")
 
 
 def _verdict(ok: Optional[bool]) -> str:
@@ -188,11 +190,16 @@ def frontend(
         DISCRETISED, "--octomap-mode", help="OctoMap's inserts: discretised (one ray per end-point voxel) or rays "
         "(one per pixel)."
     ),
+    protocol: str = typer.Option(
+        "alone", "--protocol", help="alone: each system in processes of its own, --passes times, medians with their "
+        "spread; turns: both in this process, in turns of 10 frames (the older protocol)."
+    ),
+    passes: int = typer.Option(DEFAULT_PASSES, "--passes", min=1, help="--protocol alone: passes per system."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the results as JSON here."),
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
 ) -> None:
-    """Time our front-end against Open3D's TSDF integration (in turns of 10 frames) and OctoMap.
+    """Time our front-end against Open3D's TSDF integration, each alone, and OctoMap.
 
     Prints the medians, the ratios, frames per second, active blocks and our measured map memory.
 
@@ -206,10 +213,19 @@ def frontend(
     """
     check_mode(octomap_mode)
     _check_json_path(json_path)
+    if protocol not in PROTOCOLS:
+        raise UserError(f"--protocol: unknown protocol '{protocol}' (choose from {', '.join(PROTOCOLS)})")
     scheme_options = {**parse_camera_speed(camera_speed, source), **parse_scan_path(path, source)}
     config = resolve_config(config_file, overrides, "pipeline.completion=false", f"pipeline.taichi_threads={threads}")
     if open3d_threads is not None:
         check_threads(open3d_threads, "--open3d-threads", zero_means="all cores")
+    if protocol == "alone":
+        problem = open3d_problem()
+        if problem is not None:
+            raise UserError(problem)
+        _frontend_alone(source, frames, every, up, scheme_options, cycle, threads, open3d_threads, trunc_voxels,
+                        _octomap(not no_octomap, octomap_mode), octomap_every, passes, config, json_path)
+        return
     o3d = import_systems(threads if open3d_threads is None else open3d_threads)
     octomap, octomap_missing = _octomap(not no_octomap, octomap_mode)
     console = Console(highlight=False, soft_wrap=True)
@@ -230,6 +246,93 @@ def frontend(
                  "open3d_threads": threads if open3d_threads is None else open3d_threads,
                  "cpus": os.cpu_count(), "load_average": list(os.getloadavg()), "steal_percent": stolen}
         json_path.write_text(json.dumps({**facts, **result_document(result)}, indent=2) + "\n")
+
+
+def _frontend_alone(source: str, frames: int, every: int, up: Optional[str], scheme_options: dict, cycle: bool,
+                    threads: int, open3d_threads: Optional[int], trunc_voxels: float,
+                    octomap_and_why: tuple[Optional[OctoMapIntegrator], Optional[str]], octomap_every: Optional[int],
+                    passes: int, config, json_path: Optional[Path]) -> None:
+    """--protocol alone: ours and Open3D each in processes of their own (bench/frontend_alone.py),
+    then OctoMap in this process, which runs nothing else by then."""
+    octomap, octomap_missing = octomap_and_why
+    console = Console(highlight=False, soft_wrap=True)
+    loaded, reader = preload_frames(source, frames, every, up, scheme_options)
+    recorded = len(loaded)
+    if cycle:
+        loaded = cycled(loaded, frames)
+    every_kth = octomap_every or default_octomap_every(len(loaded), recorded if recorded < len(loaded) else None)
+    _describe(console, source, loaded, recorded, threads, open3d_threads, trunc_voxels, "(its own processes)")
+    console.print(f"protocol alone: each system in a fresh process per pass, {passes} passes, the order alternating; "
+                  "the frames decoded once, ahead, for all")
+    _describe_octomap(console, octomap, octomap_missing, every_kth, len(loaded))
+    before = cpu_times()
+    alone = time_alone(loaded, reader, config, threads, passes, trunc_voxels, open3d_threads)
+    document = alone.document()
+    document["octomap"], document["octomap_missing"] = _octomap_alone(octomap, loaded, every_kth, alone), octomap_missing
+    stolen = steal_percent(before, cpu_times())
+    _report_alone(console, alone, document)
+    console.print(_steal_line(stolen))
+    if json_path is not None:
+        facts = {"source": printable(source), "frames_recorded": recorded, "threads": threads,
+                 "open3d_threads": threads if open3d_threads is None else open3d_threads,
+                 "cpus": os.cpu_count(), "load_average": list(os.getloadavg()), "steal_percent": stolen}
+        json_path.write_text(json.dumps({**facts, **document}, indent=2) + "\n")
+
+
+def _octomap_alone(octomap: Optional[OctoMapIntegrator], loaded: list[Frame], every_kth: int,
+                   alone: AloneResult) -> Optional[dict]:
+    """OctoMap on every k-th frame, against ours on those frames (each frame's median over the passes)."""
+    if octomap is None:
+        return None
+    octomap.warm_up(loaded[0])
+    numbers = list(range(0, len(loaded), every_kth))
+    times, rays = [], []
+    for number in numbers:
+        start = time.perf_counter()
+        rays.append(octomap.integrate(loaded[number]))
+        times.append((time.perf_counter() - start) * 1e3)
+    ours = alone.per_frame_median("ours")
+    ours_there = median([ours[number] for number in numbers])
+    return {"mode": octomap.mode, "every": every_kth, "frames": len(numbers),
+            "ms": {"median": median(times), "mean": float(np.mean(times)), "p95": p95(times)},
+            "ours_ms_same_frames": ours_there, "speedup": median(times) / ours_there if ours_there > 0 else None,
+            "rays_per_frame": median(rays), "leaf_nodes": octomap.leaf_nodes(), "memory_bytes": octomap.memory_bytes()}
+
+
+def _report_alone(console: Console, alone: AloneResult, document: dict) -> None:
+    table = Table(title=f"Per frame, ms, each alone: the median of {len(alone.passes)} pass medians [lowest, highest]",
+                  title_justify="left")
+    for name in ("", "median", "range over passes", "p95 (all frames)", "Hz (median)", "blocks/frame", "blocks"):
+        table.add_column(name, justify="left" if not name else "right")
+    for system, label in (("ours", "ours: input + mapping"), ("open3d", "Open3D TSDF")):
+        times = document[f"{system}_ms"]
+        table.add_row(label, f"{times['median']:.2f}", f"{times['min']:.2f}-{times['max']:.2f}", f"{times['p95']:.2f}",
+                      f"{1000 / times['median']:.1f}", f"{document[f'{system}_blocks_per_frame']:.0f}",
+                      str(document[f"{system}_blocks"]))
+        if system == "ours":
+            table.add_row("  input processing", f"{document['input_processing_ms']:.2f}", "", "", "", "", "")
+            table.add_row("  mapping", f"{document['mapping_ms']:.2f}", "", "", "", "", "")
+    octomap = document["octomap"]
+    if octomap is not None:
+        table.add_row("OctoMap (this process, after)", f"{octomap['ms']['median']:.2f}", "", f"{octomap['ms']['p95']:.2f}",
+                      f"{1000 / octomap['ms']['median']:.1f}", "", f"{octomap['leaf_nodes']} leaves")
+    console.print(table)
+    ratio = document["ratio"]
+    console.print(f"ratio ours / Open3D (medians over passes): {ratio:.2f}, pass by pass {document['ratio_min']:.2f}-"
+                  f"{document['ratio_max']:.2f}; target <= {TARGET_RATIO:g} {_verdict(ratio <= TARGET_RATIO)}, "
+                  f"aim <= {AIM_RATIO:g} {_verdict(ratio <= AIM_RATIO)}")
+    if octomap is not None and octomap["speedup"] is not None:
+        speedup = octomap["speedup"]
+        console.print(f"OctoMap / ours (medians on the {octomap['frames']} frames OctoMap integrated, "
+                      f"{_one_in(octomap['every'])}): {speedup:.1f}x  target >= {TARGET_OCTOMAP_SPEEDUP:g}x "
+                      f"{_verdict(octomap_met(speedup))}")
+    hz = 1000 / document["ours_ms"]["median"]
+    console.print(f"ours at {hz:.1f} Hz: target >= {TARGET_HZ:g} Hz {_verdict(hz >= TARGET_HZ)}")
+    bytes_per_voxel = document["bytes_per_voxel"]
+    map_mib = bytes_per_voxel * document["ours_blocks"] * document["block_voxels"] / 2**20
+    console.print(f"map memory: {bytes_per_voxel:.2f} bytes per allocated voxel (measured, Taichi's pool included), "
+                  f"{map_mib:.1f} MiB for {document['ours_blocks']} blocks; target <= {TARGET_BYTES_PER_VOXEL:g} "
+                  f"{_verdict(bytes_per_voxel <= TARGET_BYTES_PER_VOXEL)}")
 
 
 def _steal_line(stolen: Optional[float]) -> str:
@@ -362,9 +465,10 @@ def suite_table(rows: list[SuiteRow]) -> Table:
 
 def _notes(rows: list[SuiteRow], options: SuiteOptions) -> list[str]:
     measured = [row for row in rows if isinstance(row, RunRow) and row.octomap_ms is not None]
-    notes = [f"each run: its own process (`scfusion speed frontend`), {options.frames} preloaded frames, ours and "
-             "Open3D taking turns in runs of 10 frames, OctoMap after them on some of the same frames; Open3D on as many "
-             "threads as ours; steal %: the CPU time the hypervisor took during the run"]
+    notes = [f"each run: `scfusion speed frontend` (protocol alone), {options.frames} frames decoded ahead; ours and "
+             f"Open3D each in a fresh process per pass, {DEFAULT_PASSES} passes in alternating order, the median of the "
+             "pass medians; OctoMap after them on some of the same frames; Open3D on as many threads as ours; steal %: "
+             "the CPU time the hypervisor took during the run"]
     if measured:
         feeds: dict[tuple[int, int], list[str]] = {}
         for row in measured:

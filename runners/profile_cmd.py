@@ -30,7 +30,8 @@ from runners.options import (
 from scfusion_ti.cli_support import reader_options, resolve_config
 from scfusion_ti.config import replace
 from scfusion_ti.errors import UserError
-from scfusion_ti.run.max_rate import find_max_rate
+from scfusion_ti.bench.steal import cpu_times, steal_percent
+from scfusion_ti.run.max_rate import find_max_rate, rate_range
 from scfusion_ti.run.rate_sweep import parse_size, parse_sweep, write_sweep_plot
 from scfusion_ti.sensor.registry import open_source
 from sim_sensor.source import sim_seed
@@ -76,6 +77,10 @@ def profile(
     repeats: int = typer.Option(
         1, "--repeats", min=1, help="--find-max-rate: live runs per rate tried; a rate holds only if every one does "
         "(2: a steadier, more conservative answer, twice the time)."
+    ),
+    range_repeats: int = typer.Option(
+        3, "--range-repeats", min=0, help="--find-max-rate: then this many runs at the rate found, above and below "
+        "it, for the range and the rate to plan with (the highest rate every one of them held; 0: no range)."
     ),
     sensor: Optional[str] = SimSensor,
     camera_speed: Optional[float] = CameraSpeed,
@@ -144,7 +149,7 @@ def profile(
     runtime.init_taichi(config.pipeline.arch, threads)
     # Twelve columns: at least 130 characters wide, never squeezed into ellipses.
     console = Console(highlight=False, soft_wrap=True, width=max(Console().width, 130))
-    search = _SearchOptions(max_lag_s, verify, repeats, not decode_live, frames)
+    search = _SearchOptions(max_lag_s, verify, repeats, not decode_live, frames, range_repeats)
     played = (f"at least {frames} frames per run (more above {search.longer_above_hz:.0f} Hz, up to {len(reader)})"
               if find_max_rate else f"{len(reader)} frames per setting at {rate:g} Hz")
     console.print(f"scfusion profile {source}: {played}; network {network}; Taichi threads {threads or 'all'}, torch "
@@ -183,6 +188,7 @@ class _SearchOptions:
     repeats: int
     decode_ahead: bool
     min_frames: int
+    range_repeats: int = 0  # runs per rate of the range around the answer (0: no range)
 
     @property
     def _judging_s(self) -> float:
@@ -243,15 +249,23 @@ def _find_max_rates(console: Console, reader, config, completer, sizes: list[tup
             )
             # Both searches first (they share the trials), then each one's report and --verify.
             # A trial holds only if every one of its runs holds: with repeats > 1 the answer is conservative.
+            before = cpu_times()
             searches = {name: find_max_rate(lambda rate, holds=holds: all(holds(row) for row in trial(rate)))
                         for name, _, holds in criteria}
+            ranges = _ranges(searches, criteria, run_once, search.range_repeats)
+            stolen = steal_percent(before, cpu_times())
             entry = {"width": width, "height": height, "voxel_size": voxel_size, "max_lag_s": max_lag_s,
-                     "decoded_ahead": search.decode_ahead, "min_frames": search.min_frames}
+                     "decoded_ahead": search.decode_ahead, "min_frames": search.min_frames, "steal_percent": stolen}
             for name, criterion, holds in criteria:
                 found = searches[name]
                 # Per rate, the run that decided the trial: the first that failed, else the first.
                 runs = {rate: next((row for row in rows if not holds(row)), rows[0]) for rate, rows in trials.items()}
                 console.print(_max_rate_line(setting, name, criterion, found, runs, max_lag_s))
+                if name in ranges:
+                    console.print(_range_line(name, ranges[name], search.range_repeats, stolen))
+                    entry[f"{name}_plan_hz"] = ranges[name].plan_hz
+                    entry[f"{name}_range_hz"] = [ranges[name].plan_hz, ranges[name].high_hz]
+                    entry[f"{name}_range_trials"] = ranges[name].trials
                 entry[f"{name}_max_hz"] = found.held_hz
                 entry[f"{name}_failed_hz"] = found.failed_hz
                 # Which stage stopped the rate above the answer (None: even the highest rate held).
@@ -265,6 +279,43 @@ def _find_max_rates(console: Console, reader, config, completer, sizes: list[tup
             entry["runs"] = [_row_document(row, max_lag_s) for rows in trials.values() for row in rows]
             document.append(entry)
     return document
+
+
+def _ranges(searches: dict, criteria: tuple, run_once, repeats: int) -> dict:
+    """Per criterion, the range around its answer (run/max_rate.rate_range), from `repeats` more runs
+    per rate; both criteria read the same runs (the k-th run at a rate is made once)."""
+    if repeats < 1:
+        return {}
+    rows: dict[float, list] = {}
+
+    def nth_row(rate: float, number: int):
+        while len(rows.setdefault(rate, [])) <= number:
+            rows[rate].append(run_once(rate))
+        return rows[rate][number]
+
+    found = {}
+    for name, _, holds in criteria:
+        counts: dict[float, int] = {}
+
+        def run_holds(rate: float, holds=holds, counts=counts) -> bool:
+            number = counts[rate] = counts.get(rate, -1) + 1
+            return bool(holds(nth_row(rate, number)))
+
+        found[name] = rate_range(run_holds, searches[name], repeats=repeats)
+    return found
+
+
+def _range_line(name: str, found, repeats: int, stolen: Optional[float]) -> str:
+    steal = "steal not reported" if stolen is None else f"CPU steal during the search {stolen:.1f} %"
+    label = name.replace("_", "-")
+    if found.high_hz is None:
+        return f"  {label}: no rate held, so no range; {steal}"
+    if found.plan_hz is None:
+        return (f"  {label}: no rate near the answer held in all {repeats} repeated runs (highest held once: "
+                f"{found.high_hz:.1f} Hz); plan below it; {steal}")
+    return (f"  {label}: plan with {found.plan_hz:.1f} Hz (held in {repeats} of {repeats} runs); range "
+            f"{found.plan_hz:.1f}-{found.high_hz:.1f} Hz from {sum(runs for _, _, runs in found.trials)} more runs; "
+            f"{steal}")
 
 
 def _write_outputs(console: Console, document: list[dict], json_out: Optional[Path], plot: Optional[Path]) -> None:

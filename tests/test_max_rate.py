@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from scfusion_ti.run.max_rate import find_max_rate
+from scfusion_ti.run.max_rate import find_max_rate, rate_range
 
 
 @pytest.mark.parametrize("sustainable_hz", [3.3, 17.0, 29.0, 47.3, 95.0])
@@ -25,6 +25,46 @@ def test_limits_are_reported_not_exceeded() -> None:
     assert always.held_hz == 240.0 and always.failed_hz is None and max(r for r, _ in always.tried) == 240.0
     never = find_max_rate(lambda rate: False, low_limit_hz=1.0)
     assert never.held_hz is None and never.failed_hz == 1.0 and min(r for r, _ in never.tried) == 1.0
+
+
+class NoisyFrontEnd:
+    """A fake whose sustainable rate varies from run to run, cycling through known values: a run at
+    `rate` holds when rate <= this run's capacity."""
+
+    def __init__(self, capacities: list[float]) -> None:
+        self.capacities, self.runs = capacities, 0
+
+    def __call__(self, rate: float) -> bool:
+        capacity = self.capacities[self.runs % len(self.capacities)]
+        self.runs += 1
+        return rate <= capacity
+
+
+def test_the_range_plans_with_a_rate_every_repeat_held() -> None:
+    # Capacity 50, 40 or 45 Hz run by run: the bisection alone may land anywhere in 40-50.
+    fake = NoisyFrontEnd([50.0, 40.0, 45.0])
+    search = find_max_rate(fake, tolerance=0.1)
+    found = rate_range(fake, search, repeats=3, tolerance=0.1)
+    assert found.plan_hz is not None and found.plan_hz <= 40.0  # holds in the worst run
+    assert found.plan_hz >= 40.0 / 1.1 ** 2  # within two grid steps of the worst capacity
+    assert found.high_hz is not None and 40.0 <= found.high_hz <= 50.0
+    assert found.spread == pytest.approx(found.high_hz / found.plan_hz)
+    assert all(runs == 3 for _, _, runs in found.trials)
+    assert found.trials[-1] == (found.plan_hz, 3, 3)  # the search stopped at the first rate all held
+
+
+def test_a_steady_front_end_has_no_spread() -> None:
+    fake = NoisyFrontEnd([30.0])
+    search = find_max_rate(fake, tolerance=0.1)
+    found = rate_range(fake, search, repeats=3)
+    assert found.plan_hz == search.held_hz and found.high_hz == search.held_hz and found.spread == 1.0
+    # The failed rate fails again in every repeat, then the held rate holds in every one.
+    assert [(held, runs) for _, held, runs in found.trials] == [(0, 3), (3, 3)]
+
+
+def test_the_range_is_none_when_nothing_held() -> None:
+    found = rate_range(lambda rate: False, find_max_rate(lambda rate: False))
+    assert found.plan_hz is None and found.high_hz is None and found.trials == []
 
 
 def profile_row(rate_hz: float = 20.0, p95_ms: float = 10.0, dropped: int = 0, received: int = 200,

@@ -45,11 +45,12 @@ def test_user_mistakes_are_one_line_errors(tmp_path: Path) -> None:
         assert done.returncode != 0 and expected in done.stderr and "Traceback" not in done.stderr, done.stderr
 
 
+@pytest.mark.slow
 def test_frontend_benchmark_smoke_run(tmp_path: Path) -> None:
     pytest.importorskip("open3d")
     sequence = write_room_sequence(tmp_path / "scan", frames=4)
     out = tmp_path / "frontend.json"
-    done = scfusion_process("speed", "frontend", str(sequence), "--frames", "4", "--json", str(out))
+    done = scfusion_process("speed", "frontend", str(sequence), "--frames", "4", "--passes", "3", "--json", str(out))
     assert done.returncode == 0, done.stderr
     for text in ("ours: input + mapping", "Open3D TSDF", "OctoMap", "ratio ours / Open3D", "bytes per allocated voxel"):
         assert text in done.stdout
@@ -59,3 +60,17 @@ def test_frontend_benchmark_smoke_run(tmp_path: Path) -> None:
         assert document["octomap_missing"] == OCTOMAP_NOT_INSTALLED
     else:
         assert "OctoMap / ours" in done.stdout and document["octomap"]["frames"] == 4
+    # Each alone: three passes per system, the reported median among the pass medians, the ratio's range
+    # spanning the ratio of the medians.
+    assert document["protocol"] == "alone" and document["passes"] == 3
+    for system in ("ours", "open3d"):
+        times = document[f"{system}_ms"]
+        assert len(times["passes"]) == 3 and times["min"] <= times["median"] <= times["max"]
+        assert times["median"] in times["passes"]
+    assert document["ratio"] == pytest.approx(document["ours_ms"]["median"] / document["open3d_ms"]["median"])
+    assert len(document["pass_ratios"]) == 3 and document["ratio_min"] <= document["ratio_max"]
+    turns = scfusion_process("speed", "frontend", str(sequence), "--frames", "4", "--protocol", "turns", "--no-octomap")
+    assert turns.returncode == 0 and "ratio ours / Open3D" in turns.stdout, turns.stderr
+    refused = scfusion_process("speed", "frontend", str(sequence), "--protocol", "together")
+    assert refused.returncode == 2 and "--protocol: unknown protocol 'together'" in refused.stderr
+    assert "Traceback" not in refused.stderr

@@ -165,7 +165,7 @@ def test_profile_finds_the_highest_rate_per_swept_setting_with_its_runs_table_an
     # search is a dozen live runs in a fresh process, the slowest kind of test here.
     out, plot = tmp_path / "sweep.json", tmp_path / "sweep.png"
     done = scfusion_process("profile", str(room_sequence), "--find-max-rate", "--frames", "6", "--size", "160x120",
-                            "--sweep", "speed=2", "--json", str(out), "--plot", str(plot))
+                            "--sweep", "speed=2", "--range-repeats", "2", "--json", str(out), "--plot", str(plot))
     assert done.returncode == 0, done.stderr
     assert "front-end (no frame dropped, p95 within the frame budget)" in done.stdout
     assert "Highest sustained rate per setting" in done.stdout
@@ -177,6 +177,15 @@ def test_profile_finds_the_highest_rate_per_swept_setting_with_its_runs_table_an
         assert runs[held]["holds_rate"]
     if entry["front_end_failed_hz"] is not None:
         assert not runs[entry["front_end_failed_hz"]]["holds_rate"]
+    # The range: repeated runs near the answer; the rate to plan with held in every repeat, and no
+    # rate above the range's top held in any run.
+    plan, (low, high) = entry["front_end_plan_hz"], entry["front_end_range_hz"]
+    trials = {rate: (held, count) for rate, held, count in entry["front_end_range_trials"]}
+    if plan is not None:
+        assert plan == low <= high and trials[plan] == (2, 2)
+        assert all(held == 0 for rate, (held, _) in trials.items() if rate > high)
+    assert "plan with" in done.stdout or "no rate near the answer" in done.stdout or "no rate held" in done.stdout
+    assert entry["steal_percent"] is None or 0 <= entry["steal_percent"] <= 100
     for run in runs.values():  # each run names its heaviest stage, as the load list's first
         assert run["limited_by"] == run["stage_loads"][0]["stage"]
         assert {load["stage"] for load in run["stage_loads"]} == {"front-end", "input queue", "completion", "reader"}
