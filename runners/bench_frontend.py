@@ -442,19 +442,20 @@ def _ratio_cell(value: Optional[float], met: bool, suffix: str = "") -> str:
 def suite_table(rows: list[SuiteRow]) -> Table:
     """Scan kind x threads x {ours, Open3D, OctoMap}, with the ratios, blocks per frame and memory."""
     table = Table(title="speed frontend-suite: per frame, medians (ti.sync included)", title_justify="left")
-    for name in ("scan", "threads", "ours ms", "Open3D ms", "OctoMap ms", "ours/Open3D", "OctoMap/ours",
+    for name in ("scan", "threads", "ours ms", "Open3D ms", "OctoMap ms", "ours/Open3D", "passes", "OctoMap/ours",
                  "blocks/frame ours", "blocks/frame Open3D", "bytes/voxel", "steal %", "note"):
         table.add_column(name, justify="left" if name in ("scan", "note") else "right")
     for row in rows:
         if isinstance(row, NotRun):
             threads = "" if row.threads is None else str(row.threads)
-            table.add_row(row.kind, threads, "", "", "", "", "", "", "", "", "", row.reason)
+            table.add_row(row.kind, threads, "", "", "", "", "", "", "", "", "", "", row.reason)
             continue
         octomap = f"{row.octomap_ms:.1f}" if row.octomap_ms is not None else (row.octomap_missing or "")
         speedup = row.octomap_speedup
         table.add_row(
             row.kind, str(row.threads), f"{row.ours_ms:.2f}", f"{row.open3d_ms:.2f}", octomap,
             _ratio_cell(row.ratio, ratio_met(row.ratio)),
+            "" if row.ratio_range is None else f"{row.ratio_range[0]:.2f}-{row.ratio_range[1]:.2f}",
             _ratio_cell(speedup, speedup is not None and octomap_met(speedup), "x"),
             f"{row.ours_blocks_per_frame:.0f}", f"{row.open3d_blocks_per_frame:.0f}", f"{row.bytes_per_voxel:.2f}",
             "" if row.steal_percent is None else f"{row.steal_percent:.1f}",

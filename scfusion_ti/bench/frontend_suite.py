@@ -123,6 +123,7 @@ class RunRow:
     frames: int = 0  # integrated
     frames_recorded: int = 0  # distinct: fewer than `frames` where a short recording was fed cyclically
     steal_percent: Optional[float] = None  # the CPU time the hypervisor took during the run (steal.py)
+    ratio_range: Optional[tuple[float, float]] = None  # protocol alone: the lowest and highest pass's ratio
 
     @property
     def cyclic(self) -> bool:
@@ -167,6 +168,7 @@ def row_from_document(kind: str, threads: int, document: dict) -> RunRow:
         octomap_mode=octomap["mode"] if octomap else "", octomap_missing=document.get("octomap_missing"),
         frames=document["frames"], frames_recorded=document.get("frames_recorded", document["frames"]),
         steal_percent=document.get("steal_percent"),
+        ratio_range=(document["ratio_min"], document["ratio_max"]) if "ratio_min" in document else None,
     )
 
 
