@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from scfusion_ti.bench.frontend import OPEN3D_HINT, Open3DIntegrator, import_open3d
 from scfusion_ti.config import Config, config_to_yaml, load_config, replace
 from scfusion_ti.errors import UserError
 from scfusion_ti.sensor.base import SequenceReader
@@ -47,8 +48,6 @@ CHILD_TIMEOUT_S = 900
 def open3d_problem() -> str | None:
     """Why Open3D cannot be timed here (not installed, or its import fails: e.g. Debian's libusb
     missing), found in a child process so that this one never loads Open3D's OpenMP; None if it can."""
-    from scfusion_ti.bench.frontend import OPEN3D_HINT
-
     if importlib.util.find_spec("open3d") is None:
         return OPEN3D_HINT
     done = subprocess.run([sys.executable, "-c", "import open3d"], capture_output=True, text=True, timeout=120)
@@ -110,8 +109,6 @@ def _time_ours(folder: Path, threads: int) -> dict[str, Any]:
 
 
 def _time_open3d(folder: Path, threads: int, trunc_voxels: float) -> dict[str, Any]:
-    from scfusion_ti.bench.frontend import Open3DIntegrator, import_open3d
-
     frames, _, _ = load_frames(folder)
     integrator = Open3DIntegrator(import_open3d(threads), trunc_voxels)
     integrator.warm_up(frames[0])
