@@ -84,6 +84,7 @@ from scfusion_ti.bench.steal import cpu_times, steal_percent
 from scfusion_ti.cli_support import resolve_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.limits import check_threads
+from scfusion_ti.sensor.base import SequenceReader
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.text import printable
 
@@ -229,11 +230,7 @@ def frontend(
     o3d = import_systems(threads if open3d_threads is None else open3d_threads)
     octomap, octomap_missing = _octomap(not no_octomap, octomap_mode)
     console = Console(highlight=False, soft_wrap=True)
-    loaded, reader = preload_frames(source, frames, every, up, scheme_options)
-    recorded = len(loaded)
-    if cycle:
-        loaded = cycled(loaded, frames)
-    every_kth = octomap_every or default_octomap_every(len(loaded), recorded if recorded < len(loaded) else None)
+    loaded, reader, recorded, every_kth = _preloaded(source, frames, every, up, scheme_options, cycle, octomap_every)
     _describe(console, source, loaded, recorded, threads, open3d_threads, trunc_voxels, o3d.__version__)
     _describe_octomap(console, octomap, octomap_missing, every_kth, len(loaded))
     before = cpu_times()
@@ -242,10 +239,28 @@ def frontend(
     report(console, result)
     console.print(_steal_line(stolen))
     if json_path is not None:
-        facts = {"source": printable(source), "frames_recorded": recorded, "threads": threads,
-                 "open3d_threads": threads if open3d_threads is None else open3d_threads,
-                 "cpus": os.cpu_count(), "load_average": list(os.getloadavg()), "steal_percent": stolen}
+        facts = _run_facts(source, recorded, threads, open3d_threads, stolen)
         json_path.write_text(json.dumps({**facts, **result_document(result)}, indent=2) + "\n")
+
+
+def _preloaded(source: str, frames: int, every: int, up: Optional[str], scheme_options: dict, cycle: bool,
+               octomap_every: Optional[int]) -> tuple[list[Frame], SequenceReader, int, int]:
+    """The frames in memory (fed cyclically with --cycle), their reader, how many were recorded, and
+    OctoMap's one-in-k."""
+    loaded, reader = preload_frames(source, frames, every, up, scheme_options)
+    recorded = len(loaded)
+    if cycle:
+        loaded = cycled(loaded, frames)
+    every_kth = octomap_every or default_octomap_every(len(loaded), recorded if recorded < len(loaded) else None)
+    return loaded, reader, recorded, every_kth
+
+
+def _run_facts(source: str, recorded: int, threads: int, open3d_threads: Optional[int],
+               stolen: Optional[float]) -> dict:
+    """What --json records of the run besides its results, under either protocol."""
+    return {"source": printable(source), "frames_recorded": recorded, "threads": threads,
+            "open3d_threads": threads if open3d_threads is None else open3d_threads,
+            "cpus": os.cpu_count(), "load_average": list(os.getloadavg()), "steal_percent": stolen}
 
 
 def _frontend_alone(source: str, frames: int, every: int, up: Optional[str], scheme_options: dict, cycle: bool,
@@ -256,11 +271,7 @@ def _frontend_alone(source: str, frames: int, every: int, up: Optional[str], sch
     then OctoMap in this process, which runs nothing else by then."""
     octomap, octomap_missing = octomap_and_why
     console = Console(highlight=False, soft_wrap=True)
-    loaded, reader = preload_frames(source, frames, every, up, scheme_options)
-    recorded = len(loaded)
-    if cycle:
-        loaded = cycled(loaded, frames)
-    every_kth = octomap_every or default_octomap_every(len(loaded), recorded if recorded < len(loaded) else None)
+    loaded, reader, recorded, every_kth = _preloaded(source, frames, every, up, scheme_options, cycle, octomap_every)
     _describe(console, source, loaded, recorded, threads, open3d_threads, trunc_voxels, "(its own processes)")
     console.print(f"protocol alone: each system in a fresh process per pass, {passes} passes, the order alternating; "
                   "the frames decoded once, ahead, for all")
@@ -273,9 +284,7 @@ def _frontend_alone(source: str, frames: int, every: int, up: Optional[str], sch
     _report_alone(console, alone, document)
     console.print(_steal_line(stolen))
     if json_path is not None:
-        facts = {"source": printable(source), "frames_recorded": recorded, "threads": threads,
-                 "open3d_threads": threads if open3d_threads is None else open3d_threads,
-                 "cpus": os.cpu_count(), "load_average": list(os.getloadavg()), "steal_percent": stolen}
+        facts = _run_facts(source, recorded, threads, open3d_threads, stolen)
         json_path.write_text(json.dumps({**facts, **document}, indent=2) + "\n")
 
 
