@@ -13,7 +13,6 @@ Taichi nor torch.
 from __future__ import annotations
 
 import importlib
-from typing import Any
 
 __version__ = "0.1.0"
 
@@ -34,7 +33,7 @@ _PUBLIC = {
 __all__ = [*_PUBLIC, "__version__"]  # noqa: PLE0604 - the keys of _PUBLIC are strings
 
 
-def __getattr__(name: str) -> Any:
+def __getattr__(name: str) -> object:  # no `typing` import: this runs before the command's signals are held
     if name not in _PUBLIC:
         raise AttributeError(f"module 'scfusion_ti' has no attribute {name!r}")
     return getattr(importlib.import_module(_PUBLIC[name]), name)

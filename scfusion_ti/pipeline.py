@@ -240,17 +240,21 @@ class SCFusion:
         """What a run resumed from this one needs besides the map (its frame count is in map_state.npz):
         the last frame given to `integrate`, the back-end's floor estimate and the due boxes not
         completed yet (queued, or abandoned in the worker by a stop), in the order they would have
-        been completed. JSON-ready."""
+        been completed, and the fused boxes whose CRF was not written back ("crf"). JSON-ready."""
         self._check_open("resume_state")
         if self._scheduler is None:
-            return {"last_frame": self.last_frame_index, "floor": None, "queued": []}
+            return {"last_frame": self.last_frame_index, "floor": None, "queued": [], "crf": []}
         queued = [{"anchor": list(box.anchor), "priority": box.stale_fraction, "queued_frame": box.queued_frame,
                    "measured_frame": box.measured_frame} for box in self._scheduler.pending_boxes()]
-        return {"last_frame": self.last_frame_index, "floor": self._scheduler.floor.state(), "queued": queued}
+        crf = [{"anchor": list(anchor), "queued_frame": queued_frame}
+               for anchor, queued_frame in self._scheduler.pending_crf()]
+        return {"last_frame": self.last_frame_index, "floor": self._scheduler.floor.state(), "queued": queued,
+                "crf": crf}
 
     def restore(self, state: dict[str, object]) -> None:
         """Continue from a `resume_state()` of a run whose saved map this object was made with: its
-        last frame, floor estimate and the due boxes it had not completed (queued again). With
+        last frame, floor estimate, the due boxes it had not completed (queued again) and the CRFs it
+        had not written back (redone first, backend/scheduler.py). With
         completion synchronous or off, the frames after it then give the map an uninterrupted run
         would have made, bit for bit (the due queue is empty between frames then)."""
         self._check_open("restore")
@@ -264,6 +268,10 @@ class SCFusion:
             self._scheduler.put_back([DueBox((int(box["anchor"][0]), int(box["anchor"][1]), int(box["anchor"][2])),
                                              float(box["priority"]), int(box["queued_frame"]),
                                              int(box["measured_frame"])) for box in queued])
+        crf = state.get("crf")
+        if self._scheduler is not None and isinstance(crf, list) and crf:
+            self._scheduler.redo_crf([((int(box["anchor"][0]), int(box["anchor"][1]), int(box["anchor"][2])),
+                                       int(box["queued_frame"])) for box in crf])
 
     @property
     def mapping_only(self) -> bool:

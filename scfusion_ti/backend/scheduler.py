@@ -23,6 +23,12 @@ the front-end time counts only what the owner itself does.
 Every stage gets its settings passed from the scheduler's own `config` (its submap, fusion, crf,
 pipeline and sensor_model sections), the config the worker was made with too; of the map, the
 stages read only its storage and layout (voxel grid, origin, frame count): the map has no config.
+
+A stop that abandons jobs out (`SCFusion.stop_worker`) loses nothing a resumed run cannot redo:
+`pending_boxes` are the network jobs out and the queue; `pending_crf` the fused boxes whose CRF was
+out. A resumed run redoes those CRFs first (`redo_crf`): the box's network input is extracted again
+(completed voxels never count as observed, so it is the input of the saved run's job), completed
+without fusing, and its CRF job follows, with the network's softmax as before.
 """
 
 from __future__ import annotations
@@ -97,6 +103,9 @@ class CompletionScheduler:
         self._slots = 1 if self.sync else worker.capacity
         self._network_out: dict[int, tuple[Ticket, np.ndarray]] = {}
         self._boxes_out: dict[int, DueBox] = {}  # the queue's box of each network job out (`pending_boxes`)
+        self._crf_out: dict[int, Ticket] = {}  # the fused boxes whose CRF job is out (`pending_crf`)
+        self._crf_redo: list[tuple[tuple[int, int, int], int]] = []  # (anchor, queued_frame) to redo
+        self._redo_out: dict[int, Ticket] = {}  # network jobs out for a CRF redo (never fused)
         self._outstanding = 0  # jobs submitted whose outcome has not been handled
         self._tickets = 0
         self._failures_told: set[str] = set()  # failure messages already logged (once each)
@@ -124,6 +133,10 @@ class CompletionScheduler:
             upward_surface_histogram(self.map, self.config.sensor_model.observed_weight)  # the floor estimate's kernel
         ti.sync()
         worker_ready.wait()
+        if self.sync and (self._crf_redo or len(self.queue)):
+            # A resumed synchronous run: what the saved run had not finished comes before any frame,
+            # as it would have in that run (the CRFs it abandoned first).
+            self._complete_due_boxes()
 
     @property
     def busy(self) -> bool:
@@ -173,6 +186,17 @@ class CompletionScheduler:
         it, `SCFusion.stop_worker`), then the queue's in the order `pop` would take them."""
         return [*(self._boxes_out[number] for number in sorted(self._boxes_out)), *self.queue.waiting()]
 
+    def pending_crf(self) -> list[tuple[tuple[int, int, int], int]]:
+        """(anchor, queued_frame) of the fused boxes whose CRF is not written back yet: jobs out (after
+        a stop that abandoned them), then redos not finished, in the order they were due."""
+        out = {**self._crf_out, **self._redo_out}
+        return [*((out[n].anchor, out[n].queued_frame) for n in sorted(out)), *self._crf_redo]
+
+    def redo_crf(self, boxes: list[tuple[tuple[int, int, int], int]]) -> None:
+        """Redo the CRF of a saved run's `pending_crf()` boxes before any other job (module docstring)."""
+        if self.use_crf:
+            self._crf_redo.extend(boxes)
+
     def put_back(self, boxes: list[DueBox]) -> int:
         """Queue a saved run's `pending_boxes()` again (a resumed run, `SCFusion.restore`), so
         they are completed as if that run had gone on; returns how many are waiting."""
@@ -189,6 +213,8 @@ class CompletionScheduler:
             return False
         if self._worker_problem() is not None:  # its processes have exited: extracting for it is wasted time
             return False
+        if self._crf_redo:
+            return self._dispatch_crf_redo()
         out = [ticket.anchor for ticket, _ in self._network_out.values()]
         size = self.config.submap.size
         accept = None if not out else (lambda anchor: all(box_overlap(anchor, other, size) <= 0.5 for other in out))
@@ -203,6 +229,18 @@ class CompletionScheduler:
         ticket = self._ticket(box, extracted.frame)
         self._network_out[ticket.number] = (ticket, buffer)
         self._boxes_out[ticket.number] = box
+        self._submit(NetworkJob(ticket, extracted.network_input))
+        return True
+
+    def _dispatch_crf_redo(self) -> bool:
+        anchor, queued_frame = self._crf_redo.pop(0)
+        buffer = self._free_inputs.pop()
+        with self.timer.stage(SUBMAP_EXTRACTION):
+            extracted = extract_submap(self.map, np.asarray(anchor), self.config.submap.size,
+                                       self.config.sensor_model.observed_weight, out=buffer)
+        ticket = self._ticket(DueBox(anchor, 0.0, queued_frame, queued_frame), extracted.frame)
+        self._network_out[ticket.number] = (ticket, buffer)
+        self._redo_out[ticket.number] = ticket
         self._submit(NetworkJob(ticket, extracted.network_input))
         return True
 
@@ -253,6 +291,9 @@ class CompletionScheduler:
         ticket = done.ticket
         self._network_back(ticket)
         self.timer.add(COMPLETION, done.milliseconds)
+        if self._redo_out.pop(ticket.number, None) is not None:  # fused by the saved run: its CRF only
+            self._submit_crf(ticket)
+            return
         with self.timer.stage(SUBMAP_FUSION):
             counts = fuse_submap(self.map, np.asarray(ticket.anchor), done.labels, done.confidence,
                                  ticket.extracted_frame, self.config.fusion, self.config.sensor_model)
@@ -264,14 +305,19 @@ class CompletionScheduler:
         if self.observer is not None:
             self.observer.on_submap(ticket.anchor, done.labels)
         if self.use_crf:
-            with self.timer.stage(CRF_SNAPSHOT):
-                snapshot = read_crf_snapshot(self.map, np.asarray(ticket.anchor), self.config.submap.size)
-            self._submit(CRFJob(ticket, snapshot))
+            self._submit_crf(ticket)
+
+    def _submit_crf(self, ticket: Ticket) -> None:
+        with self.timer.stage(CRF_SNAPSHOT):
+            snapshot = read_crf_snapshot(self.map, np.asarray(ticket.anchor), self.config.submap.size)
+        self._crf_out[ticket.number] = ticket  # before the hand-over: a stop in between redoes it
+        self._submit(CRFJob(ticket, snapshot))
 
     def _write_back(self, done: CRFDone) -> None:
         self.timer.add(CRF, done.milliseconds)
         with self.timer.stage(CRF_WRITE_BACK):
             counts = write_back_crf(self.map, done.snapshot, done.result)
+        self._crf_out.pop(done.ticket.number, None)
         self.stats.regularized += 1
         self.stats.crf_written += counts.written
         self.stats.crf_skipped += counts.skipped
@@ -281,7 +327,10 @@ class CompletionScheduler:
         ticket = failed.ticket
         if failed.stage == COMPLETION:
             self._network_back(ticket)
+            self._redo_out.pop(ticket.number, None)
             self.stats.network_errors += 1
+        else:
+            self._crf_out.pop(ticket.number, None)
         self.stats.worker_errors += 1
         self.stats.last_error = failed.message
         self.stats.record_event("failed", ticket.anchor, self.map.frame_count - ticket.queued_frame)

@@ -4,9 +4,10 @@ config and last frame, read and checked before anything starts.
 A run folder holds what a resumed run needs: map_state.npz (every block, bit for bit, and the
 map's frame count), config.yaml (the settings it ran with) and, in run.json, "resume": the index of
 the last frame it processed, the back-end's floor estimate and the due sub-maps still queued, with
-those whose completion was abandoned (`SCFusion.resume_state`). The new run puts the queued boxes
-back, reads the frames after that one and writes a complete run folder of its own; with completion
-off or synchronous its final map is the one an uninterrupted run would have made.
+those whose completion was abandoned, and the fused boxes whose CRF a stop abandoned
+(`SCFusion.resume_state`). The new run puts the queued boxes back (and redoes those CRFs first),
+reads the frames after that one and writes a complete run folder of its own; with completion off
+or synchronous its final map is the one an uninterrupted run would have made.
 
 A run interrupted after its last frame (while it completed its queued sub-maps, or wrote its
 outputs) resumes too: with no frame left to read, the new run completes the boxes it left queued
@@ -70,6 +71,9 @@ def read_resume_point(folder: Path) -> ResumePoint:
     if not _queued_boxes_parse(state.get("queued", [])):
         raise UserError(f"{printable(folder)}: run.json's resume point is damaged (its queued sub-maps); "
                         "cannot resume from it")
+    if not _crf_boxes_parse(state.get("crf", [])):
+        raise UserError(f"{printable(folder)}: run.json's resume point is damaged (its unfinished CRFs); "
+                        "cannot resume from it")
     for needed in (MAP_STATE, CONFIG):
         if not (folder / needed).is_file():
             raise UserError(f"{printable(folder)}: incomplete run folder ({needed} missing); cannot resume from it")
@@ -95,6 +99,16 @@ def _queued_boxes_parse(queued: Any) -> bool:
         if not all(_is_int(frame) for frame in frames):
             return False
     return True
+
+
+def _crf_boxes_parse(boxes: Any) -> bool:
+    """Whether run.json's "crf" is what SCFusion.resume_state writes: boxes with an anchor of three
+    integers and the frame they were queued at."""
+    return isinstance(boxes, list) and all(
+        isinstance(box, dict) and isinstance(box.get("anchor"), list) and len(box["anchor"]) == 3
+        and all(_is_int(value) for value in box["anchor"]) and _is_int(box.get("queued_frame"))
+        for box in boxes
+    )
 
 
 def _is_int(value: Any) -> bool:

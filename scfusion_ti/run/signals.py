@@ -21,13 +21,12 @@ one whose exception some library swallows is still acted on at the next safe poi
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
-from typing import Any
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 # The `scfusion` command: the console script, or `python -m runners.cli`.
@@ -124,7 +123,7 @@ def stop_signals() -> Iterator[StopSignals]:
 
 # --- the `scfusion` command's handlers, from its first instruction ------------------------------
 _process: StopSignals | None = None  # installed by hold_process_signals, until released
-_previous: dict[int, Any] = {}  # the handlers it replaced
+_previous: dict[int, signal._HANDLER] = {}  # the handlers it replaced (no `typing` import: see hold_if_scfusion_command)
 
 
 def is_scfusion_command(argv: list[str] | None = None, orig_argv: list[str] | None = None) -> bool:
@@ -132,7 +131,7 @@ def is_scfusion_command(argv: list[str] | None = None, orig_argv: list[str] | No
     runners.cli` (not a test, a worker process or a program that imports the runners)."""
     argv = sys.argv if argv is None else argv
     orig_argv = list(getattr(sys, "orig_argv", [])) if orig_argv is None else orig_argv
-    if argv and Path(argv[0]).name in COMMAND_NAMES:
+    if argv and os.path.basename(argv[0]) in COMMAND_NAMES:
         return True
     options = iter(orig_argv[1:])  # the interpreter's own options, up to -m, -c or a script
     for option in options:
@@ -148,7 +147,12 @@ def is_scfusion_command(argv: list[str] | None = None, orig_argv: list[str] | No
 
 
 def hold_if_scfusion_command() -> StopSignals | None:
-    """In the `scfusion` command's main thread: `hold_process_signals()`; elsewhere nothing."""
+    """In the `scfusion` command's main thread: `hold_process_signals()`; elsewhere nothing.
+
+    What runs before this call (the scfusion_ti and scfusion_ti.run packages, this module) imports
+    nothing heavy (no `typing`, no `pathlib`): a signal that arrives before it is the interpreter's
+    (Python's default: a KeyboardInterrupt, exit 130), so that window is kept short (about 7 ms of
+    ours after the interpreter's own start-up, docs/RESULTS.md "Reliability")."""
     if not is_scfusion_command() or threading.current_thread() is not threading.main_thread():
         return None
     return hold_process_signals()
