@@ -22,12 +22,14 @@ from scfusion_ti.bench.odometry import (
     DEFAULT_SIM_FRAMES,
     TARGET_PRECISION_GAP,
     OdometryBench,
+    RecordingResult,
     RoomResult,
+    compare_on_recording,
     results_document,
     summary,
 )
 from scfusion_ti.bench.scene import machine_description
-from scfusion_ti.cli_support import resolve_config
+from scfusion_ti.cli_support import reader_options, resolve_config
 from scfusion_ti.errors import UserError
 from scfusion_ti.limits import check_trajectory_frames
 from scfusion_ti.text import printable
@@ -62,6 +64,20 @@ def _table(results: list[RoomResult]) -> Table:
     return table
 
 
+def _recording_table(result: RecordingResult) -> Table:
+    table = Table(title="Odometry (kiss-icp) against the recording's own poses, mapping only", title_justify="left")
+    for name in ("recording", "frames\nposes / odo", "path\nm", "ATE RMSE\nm", "ATE max\nm", "final\nm",
+                 "rot mean\n°", "surface prec\nvs pose map", "occupied\nIoU", "odometry\nms/frame"):
+        table.add_column(name, justify="right", no_wrap=True)
+    trajectory = result.trajectory
+    table.add_row(printable(Path(result.source).name), f"{result.frames_recorded_poses} / {result.frames_odometry}",
+                  _cell(trajectory.path_m, 2), _cell(trajectory.rmse_m, 4), _cell(trajectory.max_m, 4),
+                  _cell(trajectory.final_m, 4), _cell(trajectory.mean_deg, 2),
+                  _cell(result.agreement.surface_precision.precision), _cell(result.agreement.occupied_iou),
+                  _cell(result.odometry_ms, 0))
+    return table
+
+
 def _progress(result: RoomResult) -> None:
     typer.echo(f"sim:{result.seed}: ATE RMSE {result.trajectory.rmse_m:.4f} m over {result.trajectory.path_m:.2f} m; "
                f"surface precision {_cell(result.true_poses.surface.precision)} (true poses), "
@@ -77,6 +93,11 @@ def odometry(
     ),
     path: str = typer.Option("walk", "--path", help="The scan path: " + PATH_CHOICES),
     every: int = Every,
+    source: Optional[str] = typer.Option(
+        None, "--source", help="A recording of yours with poses (anything `scfusion run` reads) instead of the "
+        "simulated rooms: kiss-icp against its own poses, its map against the recorded-pose map.",
+    ),
+    frames: Optional[int] = typer.Option(None, "--frames", help="With --source: its first N frames."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the results as JSON here."),
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
@@ -91,7 +112,16 @@ def odometry(
       scfusion speed odometry --seed 0 --seed 1 --seed 2 --sim-frames 150
 
       scfusion speed odometry --set odometry.voxel_size=0.1 --json runs/odometry.json
+
+      scfusion speed odometry --source path/to/redwood_scene
     """
+    if source is not None:
+        if seed:
+            raise UserError("--source and --seed: give one (a recording of yours, or simulated rooms)")
+        _on_recording(source, every, frames, json_path, resolve_config(config_file, overrides))
+        return
+    if frames is not None:
+        raise UserError("--frames is for --source (simulated rooms: --sim-frames)")
     seeds = list(seed) if seed else list(DEFAULT_SEEDS)
     if any(value < 0 for value in seeds):
         raise UserError(f"--seed: room seeds must be >= 0 (got {min(seeds)})")
@@ -126,6 +156,29 @@ def odometry(
             "machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M %Z"), "wall_s": wall_s,
         }
         json_path.write_text(json.dumps(results_document(results, facts), indent=2) + "\n")
+        console.print(f"wrote {printable(json_path)}")
+
+
+def _on_recording(source: str, every: int, frames: Optional[int], json_path: Optional[Path], config) -> None:
+    if every < 1:
+        raise UserError(f"--every must be at least 1 (got {every})")
+    if frames is not None and frames < 1:
+        raise UserError(f"--frames must be at least 1 (got {frames})")
+    if json_path is not None and not json_path.parent.is_dir():
+        raise UserError(f"{json_path}: --json folder {json_path.parent} not found")
+    console = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else TABLE_WIDTH)
+    start = time.perf_counter()
+    result = compare_on_recording(source, config, reader_options(None, every, frames, None, None))
+    wall_s = time.perf_counter() - start
+    console.print(_recording_table(result))
+    console.print("ATE: position error of kiss-icp's trajectory after aligning its first frame with the recorded one; "
+                  "surface precision: share of the odometry map's surface voxels within 1 voxel of the recorded-pose "
+                  f"map's occupied voxels. {wall_s:.0f} s in all.")
+    if json_path is not None:
+        facts = {"command": shlex.join(["scfusion", *sys.argv[1:]]) if sys.argv else "",
+                 "machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M %Z"), "wall_s": wall_s,
+                 "odometry": config.odometry.model_dump(mode="json")}
+        json_path.write_text(json.dumps({**facts, "recording": result.as_dict()}, indent=2) + "\n")
         console.print(f"wrote {printable(json_path)}")
 
 

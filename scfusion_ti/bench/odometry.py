@@ -13,19 +13,27 @@ starts at the recording's first pose. Per room:
 - the odometry's milliseconds per frame (back-projection and registration, in the reading thread).
 
 The maps are made in memory from the lower layers a run is made of, as in `bench drift`.
+
+A recording of the user's with poses (`compare_on_recording`, `--source`) has no ground truth: its
+recorded poses are the reference. The ATE is taken against them, and the odometry map is scored
+against the recorded-pose map (`map_agreement`): the share of its surface voxels within one voxel
+of the reference map's occupied voxels, and the occupied voxels' IoU.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
+import numpy as np
+
 from scfusion_ti.bench.drift import SurfacePrecision, geometric_all, ground_truth_of, replay, surface_precision
 from scfusion_ti.config import Config, replace
 from scfusion_ti.errors import UserError
-from scfusion_ti.evaluation.scene import load_ground_truth, map_prediction_from_arrays
+from scfusion_ti.evaluation.scene import MapPrediction, VoxelGrid, load_ground_truth, map_prediction_from_arrays
 from scfusion_ti.evaluation.trajectory import TrajectoryError, absolute_trajectory_error
 from scfusion_ti.sensor.base import ReaderOptions
 from scfusion_ti.sensor.odometry import OdometryReader, import_kiss_icp
@@ -147,3 +155,63 @@ def results_document(results: Sequence[RoomResult], facts: dict[str, Any]) -> di
     """--json: the facts (command, machine, date, sim_frames, settings), the target, the rooms and the means."""
     return {**facts, "target_precision_gap": TARGET_PRECISION_GAP, "mean": summary(results),
             "rooms": [result.as_dict() for result in results]}
+
+
+# --- a recording with poses of its own ----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MapAgreement:
+    """How closely one map (odometry poses) follows a reference map of the same grid (recorded poses)."""
+
+    surface_precision: SurfacePrecision  # of the map's surface voxels against the reference's occupied ones
+    occupied_iou: float | None
+
+
+def map_agreement(reference: MapPrediction, other: MapPrediction) -> MapAgreement:
+    """`other` scored against `reference`'s occupied voxels as if they were ground truth (both maps in
+    the same map frame: the same recording, the odometry's trajectory starting at its first pose)."""
+    if not np.allclose(reference.world_to_map, other.world_to_map) or reference.voxel_size != other.voxel_size:
+        raise ValueError("map_agreement needs two maps of one grid (world_to_map and voxel size differ)")
+    # Map frame for both: the reference's occupancy as a ground-truth grid, the other's frame the same.
+    truth = VoxelGrid(reference.occupied.astype(np.uint8), reference.origin.astype(np.float64), reference.voxel_size)
+    in_map_frame = dataclasses.replace(other, world_to_map=np.eye(4))
+    return MapAgreement(surface_precision(truth, in_map_frame), geometric_all(truth, in_map_frame)["IoU"])
+
+
+@dataclass(frozen=True)
+class RecordingResult:
+    source: str
+    trajectory: TrajectoryError
+    frames_recorded_poses: int  # frames integrated with the recorded poses
+    frames_odometry: int  # and with the odometry's
+    agreement: MapAgreement
+    odometry_ms: float  # per frame registered
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"source": self.source, "trajectory": self.trajectory.as_dict(),
+                "frames_recorded_poses": self.frames_recorded_poses, "frames_odometry": self.frames_odometry,
+                "surface_voxels": self.agreement.surface_precision.surface_voxels,
+                "surface_precision_vs_recorded_poses": self.agreement.surface_precision.precision,
+                "occupied_iou_vs_recorded_poses": self.agreement.occupied_iou, "odometry_ms_per_frame": self.odometry_ms}
+
+
+def compare_on_recording(source: str, config: Config, options: ReaderOptions) -> RecordingResult:
+    """Map `source` (any recording `scfusion run` reads, with poses) with its recorded poses and with
+    kiss-icp's, mapping only (`config` made so, its other odometry settings kept), and compare."""
+    import_kiss_icp()
+    config = replace(config, pipeline={"completion": False}, odometry={"method": "kiss-icp"})
+    recorded = open_source(source, dataclasses.replace(options, poses=True))
+    reference_poses = recorded.recorded_poses()
+    if not reference_poses:
+        raise UserError(f"{source}: no usable recorded pose; the comparison needs a recording with poses")
+    reference = replay(config, recorded)
+    estimated = OdometryReader(open_source(source, dataclasses.replace(options, poses=False)), config.odometry)
+    odometry_map = replay(config, estimated)
+    odometry = estimated.odometry
+    assert odometry is not None
+    agreement = map_agreement(map_prediction_from_arrays(reference.arrays, config.fusion.mode),
+                              map_prediction_from_arrays(odometry_map.arrays, config.fusion.mode))
+    trajectory = absolute_trajectory_error({index: pose for index, _, pose in estimated.trajectory}, reference_poses)
+    return RecordingResult(source, trajectory, reference.frames_integrated, odometry_map.frames_integrated, agreement,
+                           1000.0 * odometry.seconds / max(odometry.registered, 1))
