@@ -52,6 +52,10 @@ def train(
         None, "--balance",
         help="Share of crops centred on a voxel of a rare class: window, chair, table, tv, objects (default: 0.5).",
     ),
+    unknown_weight: Optional[float] = typer.Option(
+        None, "--unknown-weight",
+        help="Loss weight of the voxels the input has as unknown, observed ones 1 (default: 1).",
+    ),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out (its step, optimiser, RNG)."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: cpu); may change on --resume."),
     threads: int = typer.Option(0, "--threads", help="torch threads (0: torch's default)."),
@@ -86,7 +90,7 @@ def train(
         for key, value in dict(
             arch=arch, variant=variant, width=width, crop=crop, crop_height=crop_height, seed=seed, optimiser=optimiser, lr=lr, cosine_steps=cosine_steps,
             batch_size=batch_size, accumulation=accumulation, val_every=val_every,
-            val_limit=val_limit, augment=augment, balance=balance, init=None if init is None else str(init), device=device, precision=precision,
+            val_limit=val_limit, augment=augment, balance=balance, unknown_weight=unknown_weight, init=None if init is None else str(init), device=device, precision=precision,
         ).items()
         if value is not None
     }

@@ -37,6 +37,19 @@ def test_weighted_nll_is_the_weighted_mean_of_minus_log_p() -> None:
     assert abs(float(weighted_nll(probabilities, target, weights)) - expected) < 1e-6
 
 
+def test_voxel_weights_multiply_the_class_weights() -> None:
+    # The same three voxels; the second is unknown in the input and weighs 3 times more.
+    probabilities = torch.tensor([[0.9, 0.1], [0.2, 0.8], [0.0, 1.0]]).T.reshape(1, 2, 3, 1, 1)
+    target = torch.tensor([0, 0, 1]).reshape(1, 3, 1, 1)
+    weights = torch.tensor([0.5, 2.0])
+    voxel_weight = torch.tensor([1.0, 3.0, 1.0]).reshape(1, 3, 1, 1)
+    expected = (0.5 * -math.log(0.9) + 1.5 * -math.log(0.2) + 2.0 * -math.log(1.0)) / (0.5 + 1.5 + 2.0)
+    assert abs(float(weighted_nll(probabilities, target, weights, voxel_weight)) - expected) < 1e-6
+    ones = torch.ones_like(voxel_weight)
+    assert abs(float(weighted_nll(probabilities, target, weights, ones))
+               - float(weighted_nll(probabilities, target, weights))) < 1e-6
+
+
 def test_a_zero_probability_is_clamped_not_infinite() -> None:
     probabilities = torch.tensor([[1.0, 0.0]]).T.reshape(1, 2, 1, 1, 1)
     target = torch.ones(1, 1, 1, 1, dtype=torch.long)

@@ -19,10 +19,16 @@ def class_weights(target: torch.Tensor, num_classes: int) -> torch.Tensor:
     return weights.float()
 
 
-def weighted_nll(probabilities: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """Weighted mean over voxels of -log p(target): sum_v w_{t_v} (-log p_v) / sum_v w_{t_v}."""
+def weighted_nll(probabilities: torch.Tensor, target: torch.Tensor, weights: torch.Tensor,
+                 voxel_weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Weighted mean over voxels of -log p(target): sum_v w_{t_v} (-log p_v) / sum_v w_{t_v}, each
+    voxel's class weight times its `voxel_weight` (shaped like target) where one is given."""
     log_p = torch.log(probabilities.clamp(min=PROBABILITY_FLOOR, max=1.0))
-    return F.nll_loss(log_p, target.long(), weight=weights)
+    if voxel_weight is None:
+        return F.nll_loss(log_p, target.long(), weight=weights)
+    per_voxel = F.nll_loss(log_p, target.long(), reduction="none")
+    voxel_weights = weights[target.long()] * voxel_weight
+    return (voxel_weights * per_voxel).sum() / voxel_weights.sum()
 
 
 def generator_gan_loss(fake_logits: torch.Tensor) -> torch.Tensor:

@@ -67,6 +67,7 @@ class TrainOptions:
     seed: int = 0
     augment: bool = True
     balance: float = 0.5  # share of crops centred on a rare-class voxel (completion.crops)
+    unknown_weight: float = 1.0  # loss weight of voxels the input has as unknown, relative to observed ones
     init: str | None = None  # a checkpoint whose generator weights a fresh run starts from (fine-tuning)
     val_every: int = 50  # optimiser steps between validations (0: only at the end)
     val_limit: int = 32  # validation sub-maps (the split's first ones)
@@ -98,6 +99,8 @@ class TrainOptions:
                 raise UserError(f"{name} must be at least 1 (got {getattr(self, name)})")
         if not 0.0 <= self.balance <= 1.0:
             raise UserError(f"--balance must be in [0, 1] (got {self.balance})")
+        if not 0.0 < self.unknown_weight <= 100.0:
+            raise UserError(f"--unknown-weight must be in (0, 100] (got {self.unknown_weight})")
         if self.lr is not None and self.lr <= 0:
             raise UserError(f"--lr must be > 0 (got {self.lr})")
         if self.cosine_steps is not None and self.cosine_steps < 1:
@@ -183,7 +186,8 @@ class _Run:
         self.trainer = Trainer(self.options.variant, self.options.width, lr, betas,
                                self.options.gan_weight, self.options.seed, self.options.device,
                                self.options.precision, group, arch=self.options.arch,
-                               arch_options=self._arch_options(self.train.target.shape[2]))
+                               arch_options=self._arch_options(self.train.target.shape[2]),
+                               unknown_weight=self.options.unknown_weight)
         self.sampler = CropSampler(self.train, self.options.crop, self.options.seed, self.options.augment,
                                    self.options.crop_height, self.options.balance)
         self.step, self.elapsed, self.best = 0, 0.0, -math.inf
@@ -289,6 +293,7 @@ def _resumed_options(stored: dict[str, Any], given: Mapping[str, Any], out_dir: 
     kept = {k: v for k, v in saved.items() if k in known}
     kept.setdefault("balance", 0.0)  # runs from before balanced sampling sampled uniformly
     kept.setdefault("arch", PAPER_ARCH)  # runs from before the light archs trained the paper's
+    kept.setdefault("unknown_weight", 1.0)  # runs from before it weighted every voxel alike
     for name, value in given.items():
         if name not in known:
             raise ValueError(f"unknown training option '{name}'")

@@ -103,7 +103,8 @@ class Trainer:
     def __init__(self, variant: str, width: float, lr: float, betas: tuple[float, float],
                  gan_weight: float = GAN_WEIGHT, seed: int = 0, device: str = "cpu",
                  precision: str = "fp32", group: distributed.Group = distributed.SINGLE,
-                 arch: str = PAPER_ARCH, arch_options: dict[str, int] | None = None) -> None:
+                 arch: str = PAPER_ARCH, arch_options: dict[str, int] | None = None,
+                 unknown_weight: float = 1.0) -> None:
         torch.manual_seed(seed)
         self.group = group
         self.device = torch.device(device)
@@ -114,6 +115,7 @@ class Trainer:
         self.generator = build_network(arch, variant, width, **(arch_options or {})).to(self.device)
         self.discriminator = PatchDiscriminator(width).to(self.device) if variant == "full" else None
         self.gan_weight = gan_weight
+        self.unknown_weight = unknown_weight  # loss weight of the input's unknown voxels (observed: 1)
         self.generator_optimiser = torch.optim.Adam(self.generator.parameters(), lr=lr, betas=betas)
         self.discriminator_optimiser = (
             torch.optim.Adam(self.discriminator.parameters(), lr=lr, betas=betas)
@@ -184,7 +186,8 @@ class Trainer:
         with self._autocast():
             probabilities = self.generator(inputs[:, : self.generator.in_channels])
         probabilities = probabilities.float()
-        nll = weighted_nll(probabilities, target, class_weights(target, self.generator.num_classes))
+        voxel_weight = None if self.unknown_weight == 1.0 else 1.0 + (self.unknown_weight - 1.0) * inputs[:, 1]
+        nll = weighted_nll(probabilities, target, class_weights(target, self.generator.num_classes), voxel_weight)
         loss = nll
         gan_g = gan_d = torch.zeros((), device=inputs.device)
         if self.discriminator is not None:
