@@ -176,3 +176,43 @@ def test_tum_values_invert_pose_from_tum(seed: int) -> None:
     assert values[6] >= 0
     np.testing.assert_allclose(pose_from_tum(values), pose, atol=1e-12)
     np.testing.assert_allclose(np.abs(values[3:]), np.abs(quaternion), atol=1e-12)  # q and -q: one rotation
+
+
+def corner_points(spacing: float, rng: np.random.Generator | None = None) -> np.ndarray:
+    """Three perpendicular 1 m squares meeting at the origin (floor and two walls), every `spacing` m,
+    jittered within the planes when rng is given."""
+    grid = np.arange(0.0, 1.0, spacing)
+    u, v = (axis.ravel() for axis in np.meshgrid(grid, grid))
+    if rng is not None:
+        u, v = u + rng.uniform(0, spacing, u.shape), v + rng.uniform(0, spacing, v.shape)
+    zero = np.zeros_like(u)
+    return np.concatenate([np.stack(plane, axis=1) for plane in ((u, v, zero), (u, zero, v), (zero, u, v))])
+
+
+def test_point_to_plane_refinement_recovers_a_small_offset_on_a_corner(rng: np.random.Generator) -> None:
+    from scfusion_ti.sensor.odometry import _twist, refine_point_to_plane
+
+    map_points = corner_points(0.02)
+    source = corner_points(0.05, rng)  # other points of the same surfaces
+    offset = _twist(np.array([0.01, -0.015, 0.02, 0.02, -0.015, 0.01]))  # about 1.5 degrees, 2.7 cm
+    refined = refine_point_to_plane(source, map_points, offset, iterations=20, max_distance=0.16)
+    assert np.linalg.norm(refined[:3, 3]) < 1e-3
+    assert np.degrees(np.arccos(np.clip((np.trace(refined[:3, :3]) - 1) / 2, -1, 1))) < 0.05
+
+
+def test_point_to_plane_refinement_leaves_an_unconstrained_pose_alone(rng: np.random.Generator) -> None:
+    from scfusion_ti.sensor.odometry import refine_point_to_plane
+
+    line = np.stack([np.linspace(0, 1, 200), np.zeros(200), np.zeros(200)], axis=1)  # no plane anywhere
+    pose = np.eye(4)
+    pose[:3, 3] = [0.01, 0.0, 0.0]
+    np.testing.assert_array_equal(refine_point_to_plane(line, line, pose, iterations=5, max_distance=0.16), pose)
+
+
+def test_refined_odometry_tracks_the_walk(recorded: Path) -> None:
+    reference = open_source(str(recorded), ReaderOptions()).recorded_poses()
+    estimated = OdometryReader(open_source(str(recorded), ReaderOptions(poses=False)),
+                               OdometryConfig(method="kiss-icp", refine_iterations=5))
+    assert len(list(estimated)) == FRAMES
+    error = absolute_trajectory_error({index: pose for index, _, pose in estimated.trajectory}, reference)
+    assert error.rmse_m < 0.05
