@@ -402,10 +402,6 @@ class OdometryConfig(_Section):
         0.01, gt=0, description="KISS-ICP adapts its threshold from frames that moved at least this far (m)"
     )
     threads: int = Field(1, ge=0, description="KISS-ICP's threads; 0: all cores")
-    refine_iterations: int = Field(
-        0, ge=0, le=50, description="point-to-plane Gauss-Newton steps refining each KISS-ICP pose against its "
-        "local map (normals from each point's nearest map points) before the map takes the frame; 0: off",
-    )
 
     @field_validator("threads")
     @classmethod

@@ -100,84 +100,10 @@ class KissIcpOdometry:
         if len(points) < MIN_POINTS:
             self.coasted += 1
             return np.array(self._icp.last_pose, np.float64)
-        if settings.refine_iterations:
-            self._register_refined(points)
-        else:
-            self._icp.register_frame(points, np.zeros(0))
+        self._icp.register_frame(points, np.zeros(0))
         self.seconds += time.perf_counter() - start
         self.registered += 1
         return np.array(self._icp.last_pose, np.float64)
-
-
-    def _register_refined(self, points: np.ndarray) -> None:
-        """KISS-ICP's `register_frame` (kiss_icp 1.3) with the point-to-plane refinement between its
-        point-to-point alignment and the update of its threshold, local map and motion model."""
-        icp = self._icp
-        source, downsampled = icp.voxelize(icp.preprocessor.preprocess(points, np.zeros(0), icp.last_delta))
-        sigma = icp.adaptive_threshold.get_threshold()
-        guess = icp.last_pose @ icp.last_delta
-        pose = icp.registration.align_points_to_map(points=source, voxel_map=icp.local_map, initial_guess=guess,
-                                                    max_correspondance_distance=3 * sigma, kernel=sigma)
-        if not icp.local_map.empty():
-            pose = refine_point_to_plane(source, icp.local_map.point_cloud(), pose, self.settings.refine_iterations,
-                                         max_distance=2.0 * self.settings.voxel_size)
-        icp.adaptive_threshold.update_model_deviation(np.linalg.inv(guess) @ pose)
-        icp.local_map.update(downsampled, pose)
-        icp.last_delta = np.linalg.inv(icp.last_pose) @ pose
-        icp.last_pose = pose
-
-
-NORMAL_NEIGHBOURS = 10  # map points whose plane a source point is compared with
-PLANAR = 0.1  # a neighbourhood is a plane where its smallest spread is below this share of the middle one
-
-
-def refine_point_to_plane(source: np.ndarray, map_points: np.ndarray, pose: np.ndarray, iterations: int,
-                          max_distance: float) -> np.ndarray:
-    """`pose` (4x4, source frame to map frame) after up to `iterations` Gauss-Newton steps minimising
-    sum_i w_i (n_i . (T s_i - c_i))^2: c_i and n_i the centroid and normal of the NORMAL_NEIGHBOURS
-    map points nearest to T s_i (within `max_distance`; planar neighbourhoods only), w_i a Cauchy
-    weight at `max_distance` / 3. The pose is returned unchanged with fewer than 6 such pairs."""
-    from scipy.spatial import cKDTree  # scipy: imported only when the refinement runs
-
-    if len(map_points) < NORMAL_NEIGHBOURS:
-        return pose
-    tree = cKDTree(map_points)
-    pose = np.array(pose, np.float64)
-    scale = max_distance / 3.0
-    for _ in range(iterations):
-        moved = source @ pose[:3, :3].T + pose[:3, 3]
-        distance, nearest = tree.query(moved, k=NORMAL_NEIGHBOURS)
-        close = distance[:, 0] < max_distance
-        neighbourhoods = map_points[nearest[close]]  # (M, k, 3)
-        centroids = neighbourhoods.mean(axis=1)
-        spread = neighbourhoods - centroids[:, None]
-        values, vectors = np.linalg.eigh(np.einsum("mki,mkj->mij", spread, spread))
-        planar = values[:, 0] < PLANAR * values[:, 1]
-        if planar.sum() < 6:
-            break
-        points, normals = moved[close][planar], vectors[planar][:, :, 0]
-        residuals = np.einsum("mi,mi->m", normals, points - centroids[planar])
-        jacobian = np.concatenate([np.cross(points, normals), normals], axis=1)  # d r / d (rotation, translation)
-        weights = 1.0 / (1.0 + (residuals / scale) ** 2)
-        step = np.linalg.lstsq((jacobian * weights[:, None]).T @ jacobian, -(jacobian.T @ (weights * residuals)),
-                               rcond=None)[0]
-        pose = _twist(step) @ pose
-        if np.linalg.norm(step) < 1e-6:
-            break
-    return pose
-
-
-def _twist(step: np.ndarray) -> np.ndarray:
-    """The rigid motion of a small (rotation vector, translation) step, rotation by Rodrigues' formula."""
-    rotation_vector, translation = step[:3], step[3:]
-    angle = float(np.linalg.norm(rotation_vector))
-    motion = np.eye(4)
-    if angle > 0:
-        axis = rotation_vector / angle
-        cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-        motion[:3, :3] = np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
-    motion[:3, 3] = translation
-    return motion
 
 
 class OdometryReader:
