@@ -34,8 +34,9 @@ def scores() -> dict:
 
 def test_the_shipped_weights_complete_unknown_space_geometrically(scores: dict) -> None:
     geometric = scores["geometric_unknown"]
-    # Measured on these 6 boxes: the shipped plan2d network (its second cosine, 2026-12-25) IoU 0.318
-    # (precision 0.707, recall 0.366; mean IoU 0.389); its first 5,000 steps 0.299 (0.754 / 0.332);
+    # Measured on these 6 boxes: the shipped plan2d network (its third stage, 2026-12-25) IoU 0.354
+    # (precision 0.673, recall 0.427; mean IoU 0.398); its second cosine 0.318 (0.707 / 0.366; mean
+    # IoU 0.389); its first 5,000 steps 0.299 (0.754 / 0.332);
     # the paper-arch weights 0.405 (0.674 / 0.504): the CPU-sized network completes less of the
     # unknown space, more precisely (docs/RESULTS.md, "A network sized for this CPU").
     assert geometric["IoU"] > 0.3 and geometric["Precision"] > 0.5
