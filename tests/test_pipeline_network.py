@@ -31,13 +31,15 @@ def test_the_network_defaults_defer_to_the_checkpoint() -> None:
 
 
 def test_the_shipped_weights_are_the_documented_network() -> None:
-    """docs/RESULTS.md "A network sized for this CPU": plan2d, width 1.0, step 7500 of the second
-    cosine's 10,000 (after the first run's 5,000), fp16, trained on the data of manifest 01d95ca2843b."""
+    """docs/RESULTS.md "A network sized for this CPU": plan2d, width 1.0, step 4000 of the third stage
+    (48 x 48 crops, after the first run's 5,000 steps and the second cosine's 10,000), fp16, trained on
+    the data of manifest 01d95ca2843b."""
     assert SHIPPED_CHECKPOINT.is_file() and SHIPPED_CHECKPOINT.stat().st_size < 10 * 2**20
     completer = load_completer(NetworkConfig())
     assert (completer.arch, completer.variant, completer.width) == ("plan2d", "gated", 1.0)
     assert completer.info.arch_options == {"height": 64}
-    assert completer.info.dtype == "float16" and completer.info.step == 7500
+    assert completer.info.dtype == "float16" and completer.info.step == 4000
+    assert completer.info.train_options["crop"] == 48 and completer.info.train_options["lr"] == 5e-4
     assert completer.info.data_sha256.startswith("01d95ca2843b")
     assert completer.info.classes == tuple(NAMES)
 
