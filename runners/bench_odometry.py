@@ -30,6 +30,7 @@ from scfusion_ti.bench.odometry import (
 )
 from scfusion_ti.bench.scene import machine_description
 from scfusion_ti.cli_support import reader_options, resolve_config
+from scfusion_ti.config import Config, OdometryConfig
 from scfusion_ti.errors import UserError
 from scfusion_ti.limits import check_trajectory_frames
 from scfusion_ti.text import printable
@@ -115,6 +116,10 @@ def odometry(
 
       scfusion speed odometry --source path/to/redwood_scene
     """
+    if every < 1:
+        raise UserError(f"--every must be at least 1 (got {every})")
+    if json_path is not None and not json_path.parent.is_dir():
+        raise UserError(f"{json_path}: --json folder {json_path.parent} not found")
     if source is not None:
         if seed:
             raise UserError("--source and --seed: give one (a recording of yours, or simulated rooms)")
@@ -126,15 +131,11 @@ def odometry(
     if any(value < 0 for value in seeds):
         raise UserError(f"--seed: room seeds must be >= 0 (got {min(seeds)})")
     check_trajectory_frames(sim_frames, "--sim-frames")
-    if every < 1:
-        raise UserError(f"--every must be at least 1 (got {every})")
-    if json_path is not None and not json_path.parent.is_dir():
-        raise UserError(f"{json_path}: --json folder {json_path.parent} not found")
     check_path_option(path)
     config = resolve_config(config_file, overrides)
     scheme = {} if path == "walk" else {"path": path}
     bench = OdometryBench(seeds, sim_frames, config, every=every, report=_progress, **scheme)
-    console = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else TABLE_WIDTH)
+    console = _console()
     settings = bench.config.odometry
     console.print(f"speed odometry: rooms {', '.join(f'sim:{value}' for value in bench.seeds)}, {sim_frames} frames "
                   f"of the {path} each (every {every}), mapping only at --rate 0; kiss-icp voxel "
@@ -150,23 +151,26 @@ def odometry(
                   f"occupancy; gap: true poses minus odometry (target at most {TARGET_PRECISION_GAP:g} in every room: "
                   f"{verdict}, largest {_cell(gap)}). {wall_s:.0f} s in all.")
     if json_path is not None:
-        facts = {
-            "sim_frames": sim_frames, "path": path, "every": every, "odometry": settings.model_dump(mode="json"),
-            "command": shlex.join(["scfusion", *sys.argv[1:]]) if sys.argv else "",
-            "machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M %Z"), "wall_s": wall_s,
-        }
+        facts = {"sim_frames": sim_frames, "path": path, "every": every, **_run_facts(settings, wall_s)}
         json_path.write_text(json.dumps(results_document(results, facts), indent=2) + "\n")
         console.print(f"wrote {printable(json_path)}")
 
 
-def _on_recording(source: str, every: int, frames: Optional[int], json_path: Optional[Path], config) -> None:
-    if every < 1:
-        raise UserError(f"--every must be at least 1 (got {every})")
+def _console() -> Console:
+    return Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else TABLE_WIDTH)
+
+
+def _run_facts(settings: OdometryConfig, wall_s: float) -> dict:
+    """What --json records of the run besides its results, for rooms and for --source alike."""
+    return {"odometry": settings.model_dump(mode="json"),
+            "command": shlex.join(["scfusion", *sys.argv[1:]]) if sys.argv else "",
+            "machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M %Z"), "wall_s": wall_s}
+
+
+def _on_recording(source: str, every: int, frames: Optional[int], json_path: Optional[Path], config: Config) -> None:
     if frames is not None and frames < 1:
         raise UserError(f"--frames must be at least 1 (got {frames})")
-    if json_path is not None and not json_path.parent.is_dir():
-        raise UserError(f"{json_path}: --json folder {json_path.parent} not found")
-    console = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else TABLE_WIDTH)
+    console = _console()
     start = time.perf_counter()
     result = compare_on_recording(source, config, reader_options(None, every, frames, None, None))
     wall_s = time.perf_counter() - start
@@ -175,10 +179,8 @@ def _on_recording(source: str, every: int, frames: Optional[int], json_path: Opt
                   "surface precision: share of the odometry map's surface voxels within 1 voxel of the recorded-pose "
                   f"map's occupied voxels. {wall_s:.0f} s in all.")
     if json_path is not None:
-        facts = {"command": shlex.join(["scfusion", *sys.argv[1:]]) if sys.argv else "",
-                 "machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M %Z"), "wall_s": wall_s,
-                 "odometry": config.odometry.model_dump(mode="json")}
-        json_path.write_text(json.dumps({**facts, "recording": result.as_dict()}, indent=2) + "\n")
+        json_path.write_text(json.dumps({**_run_facts(config.odometry, wall_s), "recording": result.as_dict()},
+                                        indent=2) + "\n")
         console.print(f"wrote {printable(json_path)}")
 
 

@@ -265,13 +265,11 @@ class SCFusion:
             self._scheduler.floor.restore(floor)
         queued = state.get("queued")
         if self._scheduler is not None and isinstance(queued, list) and queued:
-            self._scheduler.put_back([DueBox((int(box["anchor"][0]), int(box["anchor"][1]), int(box["anchor"][2])),
-                                             float(box["priority"]), int(box["queued_frame"]),
+            self._scheduler.put_back([DueBox(_anchor(box), float(box["priority"]), int(box["queued_frame"]),
                                              int(box["measured_frame"])) for box in queued])
         crf = state.get("crf")
         if self._scheduler is not None and isinstance(crf, list) and crf:
-            self._scheduler.redo_crf([((int(box["anchor"][0]), int(box["anchor"][1]), int(box["anchor"][2])),
-                                       int(box["queued_frame"])) for box in crf])
+            self._scheduler.redo_crf([(_anchor(box), int(box["queued_frame"])) for box in crf])
 
     @property
     def mapping_only(self) -> bool:
@@ -400,3 +398,9 @@ class SCFusion:
         self._check_open("stop_worker")
         if self._scheduler is not None:
             self._scheduler.worker.close()
+
+
+def _anchor(box: dict) -> tuple[int, int, int]:
+    """A resume point's box anchor (run.json: a list of three integers) as the scheduler's tuple."""
+    x, y, z = box["anchor"]
+    return int(x), int(y), int(z)

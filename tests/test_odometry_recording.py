@@ -6,7 +6,6 @@ shared Redwood sample."""
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -20,6 +19,7 @@ from scfusion_ti.bench.odometry import compare_on_recording, map_agreement
 from scfusion_ti.config import load_config
 from scfusion_ti.evaluation.scene import MapPrediction
 from scfusion_ti.sensor.base import ReaderOptions
+from test_odometry import FRAMES, recorded  # noqa: F401 - the walk exported with its true poses (a fixture)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 VOXEL = 0.05
@@ -49,21 +49,10 @@ def test_map_agreement_refuses_maps_of_different_grids() -> None:
         map_agreement(wall_map(5), wall_map(5, turned))
 
 
-@pytest.fixture(scope="module")
-def walk_with_poses(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from scfusion_ti.api import open_sequence
-
-    source = open_sequence("sim:0", sim_frames=20)
-    root = tmp_path_factory.mktemp("walk") / "scan"
-    for name in ("depth", "pose", "intrinsic"):
-        shutil.copytree(source.root / name, root / name)
-    return root
-
-
-def test_a_walk_against_its_own_poses(taichi_cpu, walk_with_poses: Path) -> None:
-    result = compare_on_recording(str(walk_with_poses), load_config(None, []), ReaderOptions())
-    assert result.frames_recorded_poses == result.frames_odometry == 20
-    assert result.trajectory.frames == 20 and result.trajectory.rmse_m < 0.05
+def test_a_walk_against_its_own_poses(taichi_cpu, recorded: Path) -> None:  # noqa: F811
+    result = compare_on_recording(str(recorded), load_config(None, []), ReaderOptions())
+    assert result.frames_recorded_poses == result.frames_odometry == FRAMES
+    assert result.trajectory.frames == FRAMES and result.trajectory.rmse_m < 0.05
     assert result.agreement.surface_precision.surface_voxels > 1000
     assert result.agreement.surface_precision.precision > 0.9 and result.agreement.occupied_iou > 0.5
 

@@ -213,8 +213,10 @@ class CompletionScheduler:
             return False
         if self._worker_problem() is not None:  # its processes have exited: extracting for it is wasted time
             return False
-        if self._crf_redo:
-            return self._dispatch_crf_redo()
+        if self._crf_redo:  # a resumed run's abandoned CRFs: completed again, never fused (module docstring)
+            anchor, queued_frame = self._crf_redo.pop(0)
+            self._hand_over(DueBox(anchor, 0.0, queued_frame, queued_frame), redo=True)
+            return True
         out = [ticket.anchor for ticket, _ in self._network_out.values()]
         size = self.config.submap.size
         accept = None if not out else (lambda anchor: all(box_overlap(anchor, other, size) <= 0.5 for other in out))
@@ -222,27 +224,23 @@ class CompletionScheduler:
             box = pop_still_due(self.queue, self.map, self.config.submap, accept)
         if box is None:
             return False
+        self._hand_over(box)
+        return True
+
+    def _hand_over(self, box: DueBox, redo: bool = False) -> None:
+        """Extract `box` into a free input buffer and submit its network job, recorded as out first
+        (`pending_boxes`, or `pending_crf` for a redo)."""
         buffer = self._free_inputs.pop()
         with self.timer.stage(SUBMAP_EXTRACTION):
-            extracted = extract_submap(self.map, np.asarray(box.anchor), size,
+            extracted = extract_submap(self.map, np.asarray(box.anchor), self.config.submap.size,
                                        self.config.sensor_model.observed_weight, out=buffer)
         ticket = self._ticket(box, extracted.frame)
         self._network_out[ticket.number] = (ticket, buffer)
-        self._boxes_out[ticket.number] = box
+        if redo:
+            self._redo_out[ticket.number] = ticket
+        else:
+            self._boxes_out[ticket.number] = box
         self._submit(NetworkJob(ticket, extracted.network_input))
-        return True
-
-    def _dispatch_crf_redo(self) -> bool:
-        anchor, queued_frame = self._crf_redo.pop(0)
-        buffer = self._free_inputs.pop()
-        with self.timer.stage(SUBMAP_EXTRACTION):
-            extracted = extract_submap(self.map, np.asarray(anchor), self.config.submap.size,
-                                       self.config.sensor_model.observed_weight, out=buffer)
-        ticket = self._ticket(DueBox(anchor, 0.0, queued_frame, queued_frame), extracted.frame)
-        self._network_out[ticket.number] = (ticket, buffer)
-        self._redo_out[ticket.number] = ticket
-        self._submit(NetworkJob(ticket, extracted.network_input))
-        return True
 
     def _network_back(self, ticket: Ticket) -> None:
         """A network job's outcome is in: its buffer may be refilled."""

@@ -92,7 +92,7 @@ def _queued_boxes_parse(queued: Any) -> bool:
             return False
         anchor, priority = box.get("anchor"), box.get("priority")
         frames = (box.get("queued_frame"), box.get("measured_frame"))
-        if not (isinstance(anchor, list) and len(anchor) == 3 and all(_is_int(value) for value in anchor)):
+        if not _is_anchor(anchor):
             return False
         if not (isinstance(priority, (int, float)) and not isinstance(priority, bool) and math.isfinite(priority)):
             return False
@@ -105,10 +105,13 @@ def _crf_boxes_parse(boxes: Any) -> bool:
     """Whether run.json's "crf" is what SCFusion.resume_state writes: boxes with an anchor of three
     integers and the frame they were queued at."""
     return isinstance(boxes, list) and all(
-        isinstance(box, dict) and isinstance(box.get("anchor"), list) and len(box["anchor"]) == 3
-        and all(_is_int(value) for value in box["anchor"]) and _is_int(box.get("queued_frame"))
-        for box in boxes
+        isinstance(box, dict) and _is_anchor(box.get("anchor")) and _is_int(box.get("queued_frame")) for box in boxes
     )
+
+
+def _is_anchor(value: Any) -> bool:
+    """A box anchor as run.json holds it: a list of three integers."""
+    return isinstance(value, list) and len(value) == 3 and all(_is_int(index) for index in value)
 
 
 def _is_int(value: Any) -> bool:
