@@ -94,6 +94,41 @@ def pose_problem(pose: np.ndarray) -> str | None:
     return None
 
 
+# --- small matrices without BLAS ---------------------------------------------------------------
+# numpy sends `@` of float64 matrices and np.linalg.inv to OpenBLAS, whose worker threads, once woken,
+# spin (sched_yield) for a while before they sleep: one inverse per frame kept a core of the 2-core VM
+# busy all run long (docs/RESULTS.md, "A core lost to OpenBLAS"). The per-frame path uses these.
+
+
+def compose(*matrices: np.ndarray) -> np.ndarray:
+    """The product of small matrices (or a last vector), left to right, as float64, without BLAS."""
+    product = np.asarray(matrices[0], np.float64)
+    for matrix in matrices[1:]:
+        matrix = np.asarray(matrix, np.float64)
+        product = np.einsum("ij,j->i" if matrix.ndim == 1 else "ij,jk->ik", product, matrix)
+    return product
+
+
+def inverse3(matrix: np.ndarray) -> np.ndarray:
+    """The inverse of an invertible 3x3 matrix (the adjugate over the determinant), without LAPACK."""
+    m = np.asarray(matrix, np.float64)
+    adjugate = np.array([
+        [m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1], m[0, 2] * m[2, 1] - m[0, 1] * m[2, 2], m[0, 1] * m[1, 2] - m[0, 2] * m[1, 1]],
+        [m[1, 2] * m[2, 0] - m[1, 0] * m[2, 2], m[0, 0] * m[2, 2] - m[0, 2] * m[2, 0], m[0, 2] * m[1, 0] - m[0, 0] * m[1, 2]],
+        [m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0], m[0, 1] * m[2, 0] - m[0, 0] * m[2, 1], m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]],
+    ])
+    return adjugate / (m[0, 0] * adjugate[0, 0] + m[0, 1] * adjugate[1, 0] + m[0, 2] * adjugate[2, 0])
+
+
+def affine_inverse(transform: np.ndarray) -> np.ndarray:
+    """The inverse of a 4x4 affine transform [A t; 0 1] (a pose, a map frame): [A^-1, -A^-1 t]."""
+    transform = np.asarray(transform, np.float64)
+    inverse = np.eye(4)
+    inverse[:3, :3] = inverse3(transform[:3, :3])
+    inverse[:3, 3] = -compose(inverse[:3, :3], transform[:3, 3])
+    return inverse
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     """4x4 pose of an OpenCV camera (x right, y down, z forward) at `eye` looking at `target`, with
     the frame's `up` pointing up in the image (the pose is in the frame of eye, target and up)."""
@@ -110,7 +145,8 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
 def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (N, 3) points."""
     points = np.asarray(points, dtype=np.float64)
-    return points @ transform[:3, :3].T + transform[:3, 3]
+    transform = np.asarray(transform, np.float64)
+    return np.einsum("ij,kj->ki", transform[:3, :3], points) + transform[:3, 3]  # no BLAS (compose)
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:

@@ -310,7 +310,7 @@ class SCFusion:
         assert frame.colour is not None and self.colour_integrator is not None
         image = frame.colour
         elapsed_ms = self.colour_integrator.integrate(
-            self.map, self.integrator.processed_depth_field(), frame.intrinsics, frame.pose, image.rgb,
+            self.map, self.integrator, frame.intrinsics, frame.pose, image.rgb,
             image.intrinsics, image.depth_to_colour,
         )
         self.timer.add(COLOUR, elapsed_ms)

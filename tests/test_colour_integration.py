@@ -67,7 +67,7 @@ def integrate(occupancy_map, config, rgb, colour_intrinsics=K, depth_to_colour=n
     stats = depth_integrator.integrate(occupancy_map, wall_depth(), K, camera_pose())
     assert stats.integrated and stats.touched_blocks > 0
     ColourIntegrator(settings or config.colour).integrate(
-        occupancy_map, depth_integrator.processed_depth_field(), K, camera_pose(), rgb, colour_intrinsics,
+        occupancy_map, depth_integrator, K, camera_pose(), rgb, colour_intrinsics,
         depth_to_colour,
     )
 

@@ -49,6 +49,7 @@ from scfusion_ti.backend.worker_process import ProcessCompletionWorker, ProcessW
 from scfusion_ti.config import Config
 from scfusion_ti.crf import CRFResult
 from scfusion_ti.fusion import fuse_submap, read_crf_snapshot, write_back_crf
+from scfusion_ti.geometry import compose
 from scfusion_ti.observer import RunObserver
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.stages import (
@@ -171,7 +172,7 @@ class CompletionScheduler:
         if not self.sync and (self.map.frame_count - 1) % self.config.pipeline.cover_every != 0:
             return
         with self.timer.stage(COVERING):
-            camera_height = float((self.map.world_to_map @ frame.pose)[1, 3])
+            camera_height = float(compose(self.map.world_to_map, frame.pose)[1, 3])
             floor = self.floor.height(self.map, camera_height)
             if floor is None:
                 return  # no floor seen yet: sub-maps have no bottom

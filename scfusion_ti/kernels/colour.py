@@ -32,7 +32,9 @@ def nearest_pixel(q: ti.math.vec3, width: ti.i32, height: ti.i32) -> ti.math.ive
 @ti.kernel
 def integrate_colour(
     m: ti.template(),
-    depth: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    height: ti.i32,
+    width: ti.i32,
     rgb: ti.types.ndarray(dtype=ti.u8, ndim=3),
     voxel_to_pixel: ti.math.mat3,
     voxel_to_pixel_offset: ti.math.vec3,
@@ -47,7 +49,6 @@ def integrate_colour(
     likewise in the colour camera), fold the colour pixel it projects to into its running mean; the
     weight stops at max_weight, so later views keep a share of 1 / max_weight (changing light is
     followed). One task per row of voxels along z, both projections stepped incrementally."""
-    height, width = depth.shape[0], depth.shape[1]
     colour_height, colour_width = rgb.shape[0], rgb.shape[1]
     size = m.block_size
     depth_step = ti.Vector([voxel_to_pixel[0, 2], voxel_to_pixel[1, 2], voxel_to_pixel[2, 2]])
@@ -61,7 +62,7 @@ def integrate_colour(
         for k in range(size):
             pixel = nearest_pixel(q, width, height)
             if pixel[2] == 1:
-                measured = depth[pixel[1], pixel[0]]
+                measured = depth[pixel[1] * width + pixel[0]]
                 if measured > 0.0 and ti.abs(measured - q[2]) <= band:
                     c = nearest_pixel(qc, colour_width, colour_height)
                     if c[2] == 1:

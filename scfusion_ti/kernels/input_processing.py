@@ -16,14 +16,15 @@ PIXELS_PER_TASK = 64
 
 @ti.kernel
 def clean_depth(
-    raw: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    depth: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    raw: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
     depth_min: ti.f32,
     depth_max: ti.f32,
     counters: ti.template(),
     valid_slot: ti.template(),
 ):
-    """depth = raw where usable, else 0; counters[valid_slot] = number of usable pixels.
+    """depth = raw where usable, else 0; counters[valid_slot] = number of usable pixels. Both images
+    are flat, row after row (H * W): a 2D index cost about 0.2 ms more per 640 x 480 frame.
 
     Tested on the bits, not with isnan and comparisons of floats: Taichi compiles with fast-math,
     under which NaN tests may be folded away. Positive finite float32 values order as their bit
@@ -33,18 +34,16 @@ def clean_depth(
     counters[valid_slot] = 0
     lowest = ti.max(ti.bit_cast(depth_min, ti.i32), _SMALLEST_POSITIVE_BITS)
     highest = ti.min(ti.bit_cast(depth_max, ti.i32), _LARGEST_FINITE_BITS)
-    # Runs of PIXELS_PER_TASK pixels of a row per loop iteration, each with a local count: a
-    # per-pixel atomic on one counter costs more than the test, and Taichi's CPU backend hands out
-    # a range-for in chunks of at least 512 iterations, so a loop over the 480 rows ran on one thread.
-    width = raw.shape[1]
-    runs_per_row = (width + PIXELS_PER_TASK - 1) // PIXELS_PER_TASK
-    for task in range(raw.shape[0] * runs_per_row):
-        v = task // runs_per_row
-        first = (task % runs_per_row) * PIXELS_PER_TASK
+    # Runs of PIXELS_PER_TASK pixels per loop iteration, each with a local count: a per-pixel
+    # atomic on one counter costs more than the test, and Taichi's CPU backend hands out a range-for
+    # in chunks of at least 512 iterations, so a loop over the 480 rows ran on one thread.
+    size = raw.shape[0]
+    for task in range((size + PIXELS_PER_TASK - 1) // PIXELS_PER_TASK):
+        first = task * PIXELS_PER_TASK
         run_valid = 0
-        for u in range(first, ti.min(first + PIXELS_PER_TASK, width)):
-            bits = ti.bit_cast(raw[v, u], ti.i32)
+        for i in range(first, ti.min(first + PIXELS_PER_TASK, size)):
+            bits = ti.bit_cast(raw[i], ti.i32)
             usable = (bits >= lowest) & (bits <= highest)
-            depth[v, u] = ti.bit_cast(ti.select(usable, bits, 0), ti.f32)
+            depth[i] = ti.bit_cast(ti.select(usable, bits, 0), ti.f32)
             run_valid += ti.cast(usable, ti.i32)
         counters[valid_slot] += run_valid

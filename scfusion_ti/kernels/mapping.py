@@ -349,13 +349,11 @@ def samples(size: ti.i32, stride: ti.i32) -> ti.i32:
 
 @ti.func
 def fuse_voxel_row(
-    m: ti.template(), s: ti.template(), depth: ti.template(), row: ti.math.ivec3, fresh: bool, q0: ti.math.vec3,
-    z_step: ti.math.vec3,
+    m: ti.template(), s: ti.template(), depth: ti.template(), height: ti.i32, width: ti.i32, row: ti.math.ivec3,
+    fresh: bool, q0: ti.math.vec3, z_step: ti.math.vec3,
 ):
     """The projective update of the block_size voxels from `row` along z; q0 = (u z, v z, z) of the
     first voxel's centre, stepped incrementally (about 3x faster than projecting each voxel)."""
-    height = depth.shape[0]
-    width = depth.shape[1]
     q = q0
     for k in range(m.block_size):
         g = ti.Vector([row[0], row[1], row[2] + k])
@@ -367,7 +365,7 @@ def fuse_voxel_row(
             u = ti.cast(ti.floor(q[0] * inverse_z + 0.5), ti.i32)
             v = ti.cast(ti.floor(q[1] * inverse_z + 0.5), ti.i32)
             if 0 <= u and u < width and 0 <= v and v < height:
-                measured = depth[v, u]
+                measured = depth[v * width + u]
                 if measured > 0.0:
                     fuse_depth_observation(m, s, g, measured, z)
         q += z_step
@@ -388,14 +386,12 @@ def ray_tasks(height: ti.i32, width: ti.i32, stride: ti.i32, rays_per_task: ti.t
 
 @ti.func
 def touch_blocks_of_rays(
-    m: ti.template(), depth: ti.template(), frame: ti.template(), task: ti.i32, stride: ti.i32,
-    rays_per_task: ti.template(), surface_band: ti.template(), stamp: ti.i32,
+    m: ti.template(), depth: ti.template(), height: ti.i32, width: ti.i32, frame: ti.template(), task: ti.i32,
+    stride: ti.i32, rays_per_task: ti.template(), surface_band: ti.template(), stamp: ti.i32,
 ):
     """Task `task` of ray_tasks: up to rays_per_task sampled pixels of one sampled row, each
     touching the blocks of its surface band [d - mu, d + mu] (surface_band) or of the free space
     from z_start to d - mu before it."""
-    height = depth.shape[0]
-    width = depth.shape[1]
     columns = samples(width, stride)
     tasks_per_row = (columns + rays_per_task - 1) // rays_per_task
     v = sampled_pixel(task // tasks_per_row, stride, height)
@@ -406,7 +402,7 @@ def touch_blocks_of_rays(
     mu = frame[MU]
     for c in range(first, ti.min(first + rays_per_task, columns)):
         u = sampled_pixel(c, stride, width)
-        measured = depth[v, u]
+        measured = depth[v * width + u]
         if ti.static(surface_band):
             if measured > 0.0 and measured + mu > z_start:
                 direction = pixel_to_grid @ ti.Vector([ti.cast(u, ti.f32), ti.cast(v, ti.f32), 1.0])
@@ -421,14 +417,17 @@ def touch_blocks_of_rays(
 def integrate_depth(
     m: ti.template(),
     s: ti.template(),
-    depth: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    depth: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    height: ti.i32,
+    width: ti.i32,
     frame: ti.types.ndarray(dtype=ti.f32, ndim=1),
     band_stride: ti.i32,
     free_stride: ti.i32,
     stamp: ti.i32,
     counters_out: ti.types.ndarray(dtype=ti.i32, ndim=1),
 ):
-    """One depth frame into the map, in one launch (frame: the `frame_parameters` array):
+    """One depth frame into the map, in one launch (depth: the processed image, flat, height rows of
+    width pixels; frame: the `frame_parameters` array):
 
     1. Touch the blocks along pixel rays from camera depth z_start to d + mu: the surface band
        [d - mu, d + mu] from every band_stride-th pixel (the first counters[SURFACE_BLOCKS] entries
@@ -441,13 +440,11 @@ def integrate_depth(
     m.counters[TOUCHED_BLOCKS] = 0
     m.counters[NEW_BLOCKS] = 0
     m.counters[OUT_OF_EXTENT] = 0
-    height = depth.shape[0]
-    width = depth.shape[1]
     for task in range(ray_tasks(height, width, band_stride, BAND_RAYS_PER_TASK)):
-        touch_blocks_of_rays(m, depth, frame, task, band_stride, BAND_RAYS_PER_TASK, True, stamp)
+        touch_blocks_of_rays(m, depth, height, width, frame, task, band_stride, BAND_RAYS_PER_TASK, True, stamp)
     m.counters[SURFACE_BLOCKS] = m.counters[TOUCHED_BLOCKS]
     for task in range(ray_tasks(height, width, free_stride, FREE_RAYS_PER_TASK)):
-        touch_blocks_of_rays(m, depth, frame, task, free_stride, FREE_RAYS_PER_TASK, False, stamp)
+        touch_blocks_of_rays(m, depth, height, width, frame, task, free_stride, FREE_RAYS_PER_TASK, False, stamp)
     size = m.block_size
     for n, i, j in ti.ndrange(m.counters[TOUCHED_BLOCKS], size, size):
         voxel_to_pixel = read_mat3(frame, VOXEL_TO_PIXEL)
@@ -456,6 +453,6 @@ def integrate_depth(
         entry = m.touched_list[n]
         row = ti.Vector([entry[0] * size + i, entry[1] * size + j, entry[2] * size])
         q0 = voxel_to_pixel @ (ti.cast(row, ti.f32) + 0.5) + offset
-        fuse_voxel_row(m, s, depth, row, entry[3] == 1, q0, z_step)
+        fuse_voxel_row(m, s, depth, height, width, row, entry[3] == 1, q0, z_step)
     for slot in ti.static(range(NUM_COUNTERS)):
         counters_out[slot] = m.counters[slot]

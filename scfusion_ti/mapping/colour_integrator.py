@@ -11,7 +11,9 @@ import numpy as np
 import taichi as ti
 
 from scfusion_ti.config import ColourConfig
+from scfusion_ti.geometry import affine_inverse, compose
 from scfusion_ti.kernels import as_mat3, as_vec3, colour
+from scfusion_ti.mapping.depth_integrator import DepthIntegrator
 from scfusion_ti.mapping.occupancy_map import OccupancyMap
 
 
@@ -24,7 +26,7 @@ class ColourIntegrator:
     def integrate(
         self,
         occupancy_map: OccupancyMap,
-        processed_depth: ti.Ndarray,
+        depth_integrator: DepthIntegrator,
         intrinsics: np.ndarray,
         pose: np.ndarray,
         rgb: np.ndarray,
@@ -32,18 +34,18 @@ class ColourIntegrator:
         depth_to_colour: np.ndarray,
     ) -> float:
         """Right after `DepthIntegrator.integrate` of the same frame (its touched list and processed
-        depth, `processed_depth`): rgb (Hc, Wc, 3) uint8 seen by a colour camera with
+        depth, from `depth_integrator`): rgb (Hc, Wc, 3) uint8 seen by a colour camera with
         `colour_intrinsics` whose axes are `depth_to_colour` from the depth camera's. Returns its
         milliseconds, ti.sync included."""
         rgb = np.ascontiguousarray(rgb)
         assert rgb.ndim == 3 and rgb.shape[2] == 3 and rgb.dtype == np.uint8, "rgb must be (H, W, 3) uint8"
         start = time.perf_counter()
         to_depth_pixel, depth_offset = occupancy_map.voxel_projection(intrinsics, pose)
-        colour_pose = np.asarray(pose, np.float64) @ np.linalg.inv(np.asarray(depth_to_colour, np.float64))
+        colour_pose = compose(pose, affine_inverse(depth_to_colour))
         to_colour_pixel, colour_offset = occupancy_map.voxel_projection(colour_intrinsics, colour_pose)
         settings = self.settings
         colour.integrate_colour(
-            occupancy_map, processed_depth, rgb, as_mat3(to_depth_pixel), as_vec3(depth_offset),
+            occupancy_map, depth_integrator.processed_depth_field(), *depth_integrator.processed_depth_shape, rgb, as_mat3(to_depth_pixel), as_vec3(depth_offset),
             as_mat3(to_colour_pixel), as_vec3(colour_offset),
             settings.surface_band_voxels * occupancy_map.voxel_size, float(settings.max_weight),
         )

@@ -21,7 +21,7 @@ import numpy as np
 import taichi as ti
 
 from scfusion_ti.config import InputConfig, SensorModelConfig
-from scfusion_ti.geometry import intrinsics_problem, pose_problem
+from scfusion_ti.geometry import compose, intrinsics_problem, inverse3, pose_problem
 from scfusion_ti.kernels import input_processing, mapping
 from scfusion_ti.mapping.occupancy_map import OccupancyMap
 
@@ -76,7 +76,8 @@ class DepthIntegrator:
     def __init__(self, input_settings: InputConfig, sensor_model: SensorModelConfig) -> None:
         self.input_settings = input_settings
         self.sensor_model = sensor_model
-        self._depth: ti.Ndarray | None = None
+        self._depth: ti.Ndarray | None = None  # the processed image, flat (H * W): the kernels index it by row
+        self._image_shape: tuple[int, int] = (0, 0)
         # The kernel writes the map's counters here (read in place on the CPU, copied back on CUDA).
         self._counters = np.zeros(mapping.NUM_COUNTERS, np.int32)
         self._compiled: dict[float, _CompiledSensorModel] = {}  # by the map's voxel size
@@ -104,28 +105,35 @@ class DepthIntegrator:
         return replace(stats, input_ms=(processed - start) * 1e3, mapping_ms=(done - processed) * 1e3)
 
     def processed_depth(self) -> np.ndarray:
-        """The last processed depth image (holes 0)."""
-        return self.processed_depth_field().to_numpy()
+        """The last processed depth image (H, W) (holes 0)."""
+        return self.processed_depth_field().to_numpy().reshape(self._image_shape)
 
     def processed_depth_field(self) -> ti.Ndarray:
-        """The last processed depth image as the kernels' ndarray (for the colour integrator)."""
+        """The last processed depth image as the kernels' ndarray, flat (H * W, row after row; the
+        image's shape: `processed_depth_shape`), for the colour integrator."""
         assert self._depth is not None, "no frame processed yet"
         return self._depth
 
+    @property
+    def processed_depth_shape(self) -> tuple[int, int]:
+        """(H, W) of the last processed depth image."""
+        return self._image_shape
+
     def _process_input(self, occupancy_map: OccupancyMap, depth: np.ndarray) -> None:
-        if self._depth is None or tuple(self._depth.shape) != depth.shape:
-            self._depth = ti.ndarray(ti.f32, shape=depth.shape)
+        if self._depth is None or self._image_shape != depth.shape:
+            self._depth = ti.ndarray(ti.f32, shape=depth.size)
+            self._image_shape = (int(depth.shape[0]), int(depth.shape[1]))
         settings = self.input_settings
-        # The numpy array goes to the kernel as is: read in place on the CPU, copied over on CUDA.
+        # The numpy array goes to the kernel as is (a flat view): read in place on the CPU, copied over on CUDA.
         input_processing.clean_depth(
-            np.ascontiguousarray(depth), self._depth, settings.depth_min, settings.depth_max,
+            np.ascontiguousarray(depth).reshape(-1), self._depth, settings.depth_min, settings.depth_max,
             occupancy_map.counters, mapping.VALID_PIXELS,
         )
 
     def _update_map(self, occupancy_map: OccupancyMap, intrinsics: np.ndarray, pose: np.ndarray) -> IntegrationStats:
         model = self.sensor_model
         mapping.integrate_depth(
-            occupancy_map, self._sensor_for(occupancy_map.voxel_size), self._depth,
+            occupancy_map, self._sensor_for(occupancy_map.voxel_size), self._depth, *self._image_shape,
             self._frame_parameters(occupancy_map, intrinsics, pose), model.allocation_stride,
             max(model.allocation_stride, model.free_space_stride), occupancy_map.next_touch_stamp(), self._counters,
         )
@@ -143,9 +151,9 @@ class DepthIntegrator:
         return stats
 
     def _frame_parameters(self, occupancy_map: OccupancyMap, intrinsics: np.ndarray, pose: np.ndarray) -> np.ndarray:
-        camera_to_map = occupancy_map.world_to_map @ pose
+        camera_to_map = compose(occupancy_map.world_to_map, pose)
         block_metres = occupancy_map.voxel_size * occupancy_map.block_size
-        pixel_to_grid = camera_to_map[:3, :3] @ np.linalg.inv(intrinsics) / block_metres
+        pixel_to_grid = compose(camera_to_map[:3, :3], inverse3(intrinsics)) / block_metres
         camera_in_grid = (camera_to_map[:3, 3] - occupancy_map.origin) / block_metres
         voxel_to_pixel, offset = occupancy_map.voxel_projection(intrinsics, pose)
         return mapping.frame_parameters(

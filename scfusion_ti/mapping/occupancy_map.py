@@ -22,7 +22,7 @@ import scfusion_ti.mapping.memory as memory
 from scfusion_ti import runtime
 from scfusion_ti.config import MapConfig
 from scfusion_ti.errors import UserError
-from scfusion_ti.geometry import intrinsics_problem, pose_problem
+from scfusion_ti.geometry import affine_inverse, compose, intrinsics_problem, inverse3, pose_problem
 from scfusion_ti.kernels import as_mat3, as_vec3, mapping, raycast
 from scfusion_ti.kernels import blocks as block_kernels
 from scfusion_ti.mapping.block_data import FIELD_DTYPES, UNALLOCATED_VALUES, BlockData, ColourBlocks
@@ -192,10 +192,9 @@ class OccupancyMap:
     def voxel_projection(self, intrinsics: np.ndarray, camera_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(A, b) with A (g + 0.5) + b = (u z, v z, z): a voxel centre of grid index g seen by a
         camera with 3x3 `intrinsics` at `camera_to_world` (the kernels' per-voxel projection)."""
-        map_to_camera = np.linalg.inv(self.world_to_map @ np.asarray(camera_to_world, np.float64))
-        intrinsics = np.asarray(intrinsics, np.float64)
-        matrix = intrinsics @ map_to_camera[:3, :3] * self.voxel_size
-        offset = intrinsics @ (map_to_camera[:3, :3] @ self.origin + map_to_camera[:3, 3])
+        map_to_camera = affine_inverse(compose(self.world_to_map, camera_to_world))
+        matrix = compose(intrinsics, map_to_camera[:3, :3]) * self.voxel_size
+        offset = compose(intrinsics, compose(map_to_camera[:3, :3], self.origin) + map_to_camera[:3, 3])
         return matrix, offset
 
     def voxel_centers(self, indices: np.ndarray) -> np.ndarray:
@@ -226,8 +225,8 @@ class OccupancyMap:
         max_height: map-frame y above which voxels are ignored (e.g. below the ceiling)."""
         assert pose_problem(pose) is None and intrinsics_problem(intrinsics) is None, "pose/intrinsics unusable"
         far = float(np.linalg.norm(np.array(self.shape) * self.voxel_size)) if far is None else far
-        camera_to_map = self.world_to_map @ np.asarray(pose, np.float64)
-        pixel_to_voxels = camera_to_map[:3, :3] @ np.linalg.inv(np.asarray(intrinsics, np.float64)) / self.voxel_size
+        camera_to_map = compose(self.world_to_map, pose)
+        pixel_to_voxels = compose(camera_to_map[:3, :3], inverse3(intrinsics)) / self.voxel_size
         camera_in_voxels = (camera_to_map[:3, 3] - self.origin) / self.voxel_size
         depth = np.zeros((height, width), np.float32)
         labels = np.zeros((height, width), np.int32)

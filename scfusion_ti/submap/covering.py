@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from scfusion_ti.geometry import intrinsics_problem, pose_problem
+from scfusion_ti.geometry import compose, intrinsics_problem, inverse3, pose_problem, transform_points
 from scfusion_ti.kernels import submap as kernels
 
 if TYPE_CHECKING:
@@ -61,12 +61,10 @@ def frustum_corners(
 ) -> np.ndarray:
     """(8, 3) map-frame corners of the view frustum between camera depths near and far
     (submap.frustum_near, submap.frustum_far): near plane 0-3, far plane 4-7."""
-    camera_to_map = occupancy_map.world_to_map @ np.asarray(pose, np.float64)
-    inverse_k = np.linalg.inv(np.asarray(intrinsics, np.float64))
+    camera_to_map = compose(occupancy_map.world_to_map, pose)
     pixels = np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]])
-    rays = np.c_[pixels, np.ones(4)] @ inverse_k.T  # camera frame, z = 1
-    corners = np.concatenate([rays * near, rays * far])
-    return corners @ camera_to_map[:3, :3].T + camera_to_map[:3, 3]
+    rays = np.einsum("ij,kj->ki", inverse3(intrinsics), np.c_[pixels, np.ones(4)])  # camera frame, z = 1
+    return transform_points(camera_to_map, np.concatenate([rays * near, rays * far]))
 
 
 def region_footprint(corners: np.ndarray, y_low: float, y_high: float) -> np.ndarray:
@@ -121,7 +119,7 @@ def square_meets_polygon(low: np.ndarray, high: np.ndarray, hull: np.ndarray) ->
     square = np.array([[low[0], low[1]], [high[0], low[1]], [high[0], high[1]], [low[0], high[1]]])
     for start, end in zip(hull, np.roll(hull, -1, axis=0)):
         normal = np.array([end[1] - start[1], start[0] - end[0]])  # outward for a counter-clockwise hull
-        if np.min((square - start) @ normal) > 0.0:
+        if np.min(((square - start) * normal).sum(axis=1)) > 0.0:  # elementwise: no BLAS (geometry.compose)
             return False
     return True
 
