@@ -535,6 +535,8 @@ def frontend_suite(
     threads_text: str = typer.Option(",".join(map(str, SUITE_THREADS)), "--threads",
                                      help="Comma-separated thread counts (ours and Open3D)."),
     frames: int = typer.Option(SUITE_FRAMES, "--frames", min=2, help="Frames per run."),
+    passes: Optional[int] = typer.Option(None, "--passes", min=1,
+                                         help=f"Passes per system in each run (default {DEFAULT_PASSES})."),
     redwood: Optional[Path] = typer.Option(
         None, "--redwood", help="The Redwood sample folder (default: ../shared/data/redwood_livingroom_5frames)."
     ),
@@ -562,7 +564,8 @@ def frontend_suite(
     _check_json_path(json_path)
     kinds = _parse_kinds(kinds_text, scan_kinds(redwood or default_redwood()))
     threads = _parse_threads(threads_text)
-    options = SuiteOptions(frames, not no_octomap, octomap_every, octomap_mode, config_file, tuple(overrides or ()))
+    options = SuiteOptions(frames, not no_octomap, octomap_every, octomap_mode, config_file, tuple(overrides or ()),
+                           passes)
     console = Console(highlight=False, soft_wrap=True)
     console.print(f"speed frontend-suite: {len(kinds)} scan kinds x threads {', '.join(map(str, threads))}; "
                   f"{os.cpu_count()} CPUs, load average {_load_average()}")

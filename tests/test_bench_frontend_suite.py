@@ -129,6 +129,9 @@ def test_the_redwood_kind_is_fed_cyclically_and_skipped_without_the_sample(tmp_p
     assert "--cycle" in arguments and arguments[arguments.index("--threads") + 1] == "2"
     fast = run_arguments(kinds["fast"], 1, SuiteOptions(), tmp_path / "run.json")
     assert fast[fast.index("--camera-speed") + 1] == "3"
+    assert "--passes" not in fast  # bench frontend's default unless the suite is given --passes
+    quick = run_arguments(kinds["fast"], 1, SuiteOptions(passes=2), tmp_path / "run.json")
+    assert quick[quick.index("--passes") + 1] == "2"
 
 
 def test_spin_is_unavailable_while_the_simulator_has_no_scan_paths(monkeypatch: pytest.MonkeyPatch,
@@ -163,7 +166,7 @@ def test_frontend_suite_smoke_run(tmp_path: Path) -> None:
     sequence = write_room_sequence(tmp_path / "scan", frames=3)
     out = tmp_path / "suite.json"
     done = scfusion_process("speed", "frontend-suite", "--kinds", "redwood", "--redwood", str(sequence),
-                            "--frames", "6", "--threads", "1,2", "--json", str(out))
+                            "--frames", "6", "--threads", "1,2", "--passes", "1", "--json", str(out))
     assert done.returncode == 0, done.stdout + done.stderr
     for text in ("ours/Open3D", "OctoMap/ours", "bytes/voxel", "fed cyclically",
                  "redwood: our 2 threads >= 1.5x faster than our 1 thread"):

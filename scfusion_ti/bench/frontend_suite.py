@@ -84,12 +84,15 @@ class SuiteOptions:
     octomap_mode: str = "discretised"
     config_file: Optional[Path] = None
     overrides: tuple[str, ...] = ()
+    passes: Optional[int] = None  # None: bench frontend's default
 
 
 def run_arguments(kind: ScanKind, threads: int, options: SuiteOptions, json_path: Path) -> list[str]:
     """The `scfusion speed frontend` arguments of one run (Open3D on as many threads as ours)."""
     arguments = [kind.source, "--frames", str(options.frames), "--threads", str(threads), *kind.arguments,
                  "--json", str(json_path)]
+    if options.passes is not None:
+        arguments += ["--passes", str(options.passes)]
     if not options.octomap:
         arguments.append("--no-octomap")
     else:
