@@ -59,3 +59,11 @@ def init_taichi(arch: str = "cpu", threads: int = 0, kernel_profiler: bool = Fal
 
 def current_arch() -> str | None:
     return None if _current is None else _current[0]
+
+
+def serial_loops() -> bool:
+    """True where Taichi runs on one CPU thread: then the front-end's kernels run their loops on the
+    calling thread (`ti.loop_config(serialize=True)`) instead of handing each to the pool's one thread
+    and sleeping until it is done; on a VM, waking an idle vCPU for each hand-off cost more than the
+    loop's work on small frames (docs/RESULTS.md, "A core lost to OpenBLAS")."""
+    return _current is not None and _current[0] == "cpu" and _current[1] == 1

@@ -22,6 +22,7 @@ def clean_depth(
     depth_max: ti.f32,
     counters: ti.template(),
     valid_slot: ti.template(),
+    serial: ti.template(),
 ):
     """depth = raw where usable, else 0; counters[valid_slot] = number of usable pixels. Both images
     are flat, row after row (H * W): a 2D index cost about 0.2 ms more per 640 x 480 frame.
@@ -38,6 +39,7 @@ def clean_depth(
     # atomic on one counter costs more than the test, and Taichi's CPU backend hands out a range-for
     # in chunks of at least 512 iterations, so a loop over the 480 rows ran on one thread.
     size = raw.shape[0]
+    ti.loop_config(serialize=serial)  # on the calling thread (runtime.serial_loops)
     for task in range((size + PIXELS_PER_TASK - 1) // PIXELS_PER_TASK):
         first = task * PIXELS_PER_TASK
         run_valid = 0

@@ -425,6 +425,7 @@ def integrate_depth(
     free_stride: ti.i32,
     stamp: ti.i32,
     counters_out: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    serial: ti.template(),
 ):
     """One depth frame into the map, in one launch (depth: the processed image, flat, height rows of
     width pixels; frame: the `frame_parameters` array):
@@ -436,16 +437,20 @@ def integrate_depth(
     2. The projective update of every voxel of the touched blocks: nearest pixel floor(u + 0.5).
     3. counters_out = the map's counters (one copy out instead of a field read per counter).
 
-    Top-level loops run one after the other, so each step sees the previous one's blocks."""
+    Top-level loops run one after the other, so each step sees the previous one's blocks; `serial`
+    runs them on the calling thread (runtime.serial_loops)."""
     m.counters[TOUCHED_BLOCKS] = 0
     m.counters[NEW_BLOCKS] = 0
     m.counters[OUT_OF_EXTENT] = 0
+    ti.loop_config(serialize=serial)
     for task in range(ray_tasks(height, width, band_stride, BAND_RAYS_PER_TASK)):
         touch_blocks_of_rays(m, depth, height, width, frame, task, band_stride, BAND_RAYS_PER_TASK, True, stamp)
     m.counters[SURFACE_BLOCKS] = m.counters[TOUCHED_BLOCKS]
+    ti.loop_config(serialize=serial)
     for task in range(ray_tasks(height, width, free_stride, FREE_RAYS_PER_TASK)):
         touch_blocks_of_rays(m, depth, height, width, frame, task, free_stride, FREE_RAYS_PER_TASK, False, stamp)
     size = m.block_size
+    ti.loop_config(serialize=serial)
     for n, i, j in ti.ndrange(m.counters[TOUCHED_BLOCKS], size, size):
         voxel_to_pixel = read_mat3(frame, VOXEL_TO_PIXEL)
         offset = read_vec3(frame, VOXEL_TO_PIXEL_OFFSET)

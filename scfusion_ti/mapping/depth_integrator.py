@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import taichi as ti
 
+from scfusion_ti import runtime
 from scfusion_ti.config import InputConfig, SensorModelConfig
 from scfusion_ti.geometry import compose, intrinsics_problem, inverse3, pose_problem
 from scfusion_ti.kernels import input_processing, mapping
@@ -127,7 +128,7 @@ class DepthIntegrator:
         # The numpy array goes to the kernel as is (a flat view): read in place on the CPU, copied over on CUDA.
         input_processing.clean_depth(
             np.ascontiguousarray(depth).reshape(-1), self._depth, settings.depth_min, settings.depth_max,
-            occupancy_map.counters, mapping.VALID_PIXELS,
+            occupancy_map.counters, mapping.VALID_PIXELS, runtime.serial_loops(),
         )
 
     def _update_map(self, occupancy_map: OccupancyMap, intrinsics: np.ndarray, pose: np.ndarray) -> IntegrationStats:
@@ -136,6 +137,7 @@ class DepthIntegrator:
             occupancy_map, self._sensor_for(occupancy_map.voxel_size), self._depth, *self._image_shape,
             self._frame_parameters(occupancy_map, intrinsics, pose), model.allocation_stride,
             max(model.allocation_stride, model.free_space_stride), occupancy_map.next_touch_stamp(), self._counters,
+            runtime.serial_loops(),
         )
         counters = self._counters
         stats = IntegrationStats(
