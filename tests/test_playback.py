@@ -45,7 +45,9 @@ def test_fixed_rate_drops_and_counts_frames_when_the_consumer_falls_behind() -> 
     assert playback.dropped > 10
     assert playback.delivered == len(got) < 30
     assert playback.received == playback.delivered + playback.dropped == 30
-    assert got == sorted(got) and got[0] == 0
+    # In order; frame 0 may be among the dropped: on a loaded machine the consumer can start after
+    # the sensor has emitted more than the queue holds (a full suite beside a training job did).
+    assert got == sorted(got)
     # The oldest waiting frames are the ones dropped, so the last frame always gets through.
     assert got[-1] == 29
 
