@@ -50,7 +50,7 @@ def sweep(
 
       scfusion sweep --variants docs/crf_variants.txt --out runs/crf_sweep --first-seed 900 --rooms 40
     """
-    from scfusion_ti.bench.sweep import parse_variants  # Taichi and torch load only for this command
+    from scfusion_ti.bench.sweep import crf_options_left_off, parse_variants  # Taichi and torch: this command only
 
     if not variants_file.is_file():
         raise UserError(f"{variants_file}: variants file not found")
@@ -67,6 +67,10 @@ def sweep(
         raise UserError(f"{checkpoint}: checkpoint not found")
     settings = list(overrides or ())
     resolve_config(None, settings)
+    left_off = crf_options_left_off(variants, settings)
+    if left_off:
+        raise UserError(f"{variants_file}: {', '.join(left_off)} set CRF options but leave the CRF off (crf.enabled is "
+                        "false by default), so they would map as no CRF: add crf.enabled=true")
     if only_room is not None:
         _sweep_one_room(only_room, chosen, variants, out, checkpoint, settings, workers)
         return

@@ -60,3 +60,21 @@ def test_reported_and_training_rooms_are_refused(tmp_path):
         result = CliRunner().invoke(app, ["sweep", "--variants", str(variants), "--out", str(tmp_path / "o"),
                                           "--first-seed", str(first), "--rooms", str(rooms)])
         assert result.exit_code != 0 and "validation rooms must lie in 20..999" in str(result.exception)
+
+
+def test_variants_that_set_crf_options_with_the_crf_off_are_named():
+    from scfusion_ti.bench.sweep import crf_options_left_off
+
+    variants = parse_variants(["off: crf.enabled=false", "forgot: crf.weight=3", "on: crf.enabled=true crf.weight=3",
+                               "fusion_only: fusion.mode=gated"])
+    assert crf_options_left_off(variants, []) == ["forgot"]
+    assert crf_options_left_off(variants, ["crf.enabled=true"]) == []  # the base settings turn it on
+
+
+def test_the_sweep_refuses_crf_variants_that_leave_the_crf_off(tmp_path):
+    variants = tmp_path / "variants.txt"
+    variants.write_text("no_crf: crf.enabled=false\nforgot: crf.weight=3\n")
+    result = CliRunner().invoke(app, ["sweep", "--variants", str(variants), "--out", str(tmp_path / "out"),
+                                      "--first-seed", "900", "--rooms", "1"])
+    assert result.exit_code != 0
+    assert "forgot set CRF options but leave the CRF off" in str(result.exception)

@@ -88,6 +88,17 @@ def parse_variants(lines: list[str]) -> list[Variant]:
     return variants
 
 
+def crf_options_left_off(variants: list[Variant], base_overrides: list[str]) -> list[str]:
+    """Names of the variants that set CRF options while the CRF stays off (crf.enabled false: the default,
+    unless the base settings or the variant turn it on): they would map exactly as no CRF."""
+    names = []
+    for variant in variants:
+        sets_crf = any(o.startswith("crf.") and not o.startswith("crf.enabled=") for o in variant.overrides)
+        if sets_crf and not load_config(overrides=[*base_overrides, *variant.overrides]).crf.enabled:
+            names.append(variant.name)
+    return names
+
+
 def sweep_room(reader: SequenceReader, base: Config, variants: list[Variant], completer: Completer,
                ground_truth: Path) -> dict[str, SceneConfusions]:
     """Map the reader's frames once per variant (synchronous completion) on one reused map, and
