@@ -42,6 +42,7 @@ def integrate_colour(
     voxel_to_colour_offset: ti.math.vec3,
     band: ti.f32,
     max_weight: ti.f32,
+    serial: ti.template(),
 ):
     """For every voxel of this frame's surface-band blocks (the band is mu, wider than `band`)
     whose centre lies within `band` metres of the depth measured along its pixel (voxel_to_pixel maps
@@ -53,6 +54,7 @@ def integrate_colour(
     size = m.block_size
     depth_step = ti.Vector([voxel_to_pixel[0, 2], voxel_to_pixel[1, 2], voxel_to_pixel[2, 2]])
     colour_step = ti.Vector([voxel_to_colour[0, 2], voxel_to_colour[1, 2], voxel_to_colour[2, 2]])
+    ti.loop_config(serialize=serial)  # on the calling thread (runtime.serial_loops)
     for n, i, j in ti.ndrange(m.counters[SURFACE_BLOCKS], size, size):
         entry = m.touched_list[n]
         row = ti.Vector([entry[0] * size + i, entry[1] * size + j, entry[2] * size])

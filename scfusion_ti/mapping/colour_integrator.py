@@ -10,6 +10,7 @@ import time
 import numpy as np
 import taichi as ti
 
+from scfusion_ti import runtime
 from scfusion_ti.config import ColourConfig
 from scfusion_ti.geometry import affine_inverse, compose
 from scfusion_ti.kernels import as_mat3, as_vec3, colour
@@ -45,9 +46,9 @@ class ColourIntegrator:
         to_colour_pixel, colour_offset = occupancy_map.voxel_projection(colour_intrinsics, colour_pose)
         settings = self.settings
         colour.integrate_colour(
-            occupancy_map, depth_integrator.processed_depth_field(), *depth_integrator.processed_depth_shape, rgb, as_mat3(to_depth_pixel), as_vec3(depth_offset),
-            as_mat3(to_colour_pixel), as_vec3(colour_offset),
-            settings.surface_band_voxels * occupancy_map.voxel_size, float(settings.max_weight),
+            occupancy_map, depth_integrator.processed_depth_field(), *depth_integrator.processed_depth_shape, rgb,
+            as_mat3(to_depth_pixel), as_vec3(depth_offset), as_mat3(to_colour_pixel), as_vec3(colour_offset),
+            settings.surface_band_voxels * occupancy_map.voxel_size, float(settings.max_weight), runtime.serial_loops(),
         )
         ti.sync()
         return (time.perf_counter() - start) * 1e3
