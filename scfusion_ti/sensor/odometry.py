@@ -33,7 +33,7 @@ import numpy as np
 
 from scfusion_ti.config import OdometryConfig
 from scfusion_ti.errors import UserError
-from scfusion_ti.geometry import auto_up_axis, world_to_map_for_up
+from scfusion_ti.geometry import auto_up_axis, compose, world_to_map_for_up
 from scfusion_ti.sensor.frame import Frame
 
 if TYPE_CHECKING:
@@ -183,7 +183,7 @@ class OdometryReader:
         self.trajectory = []
         anchor = self.anchor
         for frame in self.reader:
-            pose = anchor @ odometry.register(frame.depth, frame.intrinsics)
+            pose = compose(anchor, odometry.register(frame.depth, frame.intrinsics))  # no BLAS per frame (geometry)
             self.trajectory.append((frame.index, frame.timestamp, pose))
             yield replace(frame, pose=pose)
         if odometry.coasted:
