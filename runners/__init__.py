@@ -18,7 +18,7 @@ import os  # noqa: E402
 # numpy's OpenBLAS on one thread in our processes, set before numpy loads (a user's setting wins):
 # its idle workers spin after each call, and on a 2-core machine that is a core taken from the
 # front-end (docs/RESULTS.md, "A core lost to OpenBLAS"); the per-frame path avoids BLAS anyway
-# (geometry.compose), this covers the rest (readers, the back-end's numpy).
+# (geometry.compose), this covers the rest (readers, kiss-icp's own numpy, the back-end's).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from sim_sensor.source import register as _register_sim_source  # noqa: E402 - after the signals are held
