@@ -1,5 +1,5 @@
 """`scfusion speed odometry`: simulated rooms mapped with their true poses and with poses estimated
-from the depth (`--odometry kiss-icp`): the trajectory error and both maps' accuracy (the benchmark
+from the depth (`--odometry depth-icp` or kiss-icp): the trajectory error and both maps' accuracy (the benchmark
 itself: scfusion_ti/bench/odometry.py)."""
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from rich.table import Table
 
 from runners.options import PATH_CHOICES, ConfigFile, Every, SetOverrides, check_path_option
 from scfusion_ti.bench.odometry import (
+    DEFAULT_METHOD,
     DEFAULT_SEEDS,
     DEFAULT_SIM_FRAMES,
     TARGET_PRECISION_GAP,
@@ -33,6 +34,7 @@ from scfusion_ti.cli_support import reader_options, resolve_config
 from scfusion_ti.config import Config, OdometryConfig
 from scfusion_ti.errors import UserError
 from scfusion_ti.limits import check_trajectory_frames
+from scfusion_ti.sensor.odometry import METHODS
 from scfusion_ti.text import printable
 
 TABLE_WIDTH = 160
@@ -42,8 +44,8 @@ def _cell(value: Optional[float], digits: int = 3) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
-def _table(results: list[RoomResult]) -> Table:
-    table = Table(title="Odometry (kiss-icp) against true poses, mapping only", title_justify="left")
+def _table(results: list[RoomResult], method: str) -> Table:
+    table = Table(title=f"Odometry ({method}) against true poses, mapping only", title_justify="left")
     for name in ("room", "frames", "path\nm", "ATE RMSE\nm", "ATE max\nm", "final\nm", "rot mean\n°",
                  "surface prec\ntrue poses", "surface prec\nodometry", "gap", "geo IoU\ntrue", "geo IoU\nodometry",
                  "odometry\nms/frame"):
@@ -65,8 +67,8 @@ def _table(results: list[RoomResult]) -> Table:
     return table
 
 
-def _recording_table(result: RecordingResult) -> Table:
-    table = Table(title="Odometry (kiss-icp) against the recording's own poses, mapping only", title_justify="left")
+def _recording_table(result: RecordingResult, method: str) -> Table:
+    table = Table(title=f"Odometry ({method}) against the recording's own poses, mapping only", title_justify="left")
     for name in ("recording", "frames\nposes / odo", "path\nm", "ATE RMSE\nm", "ATE max\nm", "final\nm",
                  "rot mean\n°", "surface prec\nvs pose map", "occupied\nIoU", "odometry\nms/frame"):
         table.add_column(name, justify="right", no_wrap=True)
@@ -93,17 +95,18 @@ def odometry(
         DEFAULT_SIM_FRAMES, "--sim-frames", help="Each room's recording: this many frames of its walk at 30 Hz."
     ),
     path: str = typer.Option("walk", "--path", help="The scan path: " + PATH_CHOICES),
+    method: str = typer.Option(DEFAULT_METHOD, "--method", help="The odometry: " + ", ".join(METHODS) + "."),
     every: int = Every,
     source: Optional[str] = typer.Option(
         None, "--source", help="A recording of yours with poses (anything `scfusion run` reads) instead of the "
-        "simulated rooms: kiss-icp against its own poses, its map against the recorded-pose map.",
+        "simulated rooms: the odometry against its own poses, its map against the recorded-pose map.",
     ),
     frames: Optional[int] = typer.Option(None, "--frames", help="With --source: its first N frames."),
     json_path: Optional[Path] = typer.Option(None, "--json", help="Also write the results as JSON here."),
     config_file: Optional[Path] = ConfigFile,
     overrides: Optional[list[str]] = SetOverrides,
 ) -> None:
-    """Map simulated rooms with their true poses and with poses from --odometry kiss-icp (mapping
+    """Map simulated rooms with their true poses and with poses from --odometry METHOD (mapping
     only, rate 0) and print per room: the absolute trajectory error (after aligning the first frame),
     and both maps' surface precision and geometric IoU against the room's ground truth (as speed
     drift scores them). The odometry's settings: --set odometry.KEY=VALUE.
@@ -112,7 +115,7 @@ def odometry(
 
       scfusion speed odometry --seed 0 --seed 1 --seed 2 --sim-frames 150
 
-      scfusion speed odometry --set odometry.voxel_size=0.1 --json runs/odometry.json
+      scfusion speed odometry --method kiss-icp --set odometry.voxel_size=0.1 --json runs/odometry.json
 
       scfusion speed odometry --source path/to/redwood_scene
     """
@@ -123,7 +126,7 @@ def odometry(
     if source is not None:
         if seed:
             raise UserError("--source and --seed: give one (a recording of yours, or simulated rooms)")
-        _on_recording(source, every, frames, json_path, resolve_config(config_file, overrides))
+        _on_recording(source, every, frames, json_path, resolve_config(config_file, overrides), method)
         return
     if frames is not None:
         raise UserError("--frames is for --source (simulated rooms: --sim-frames)")
@@ -134,16 +137,17 @@ def odometry(
     check_path_option(path)
     config = resolve_config(config_file, overrides)
     scheme = {} if path == "walk" else {"path": path}
-    bench = OdometryBench(seeds, sim_frames, config, every=every, report=_progress, **scheme)
+    bench = OdometryBench(seeds, sim_frames, config, every=every, report=_progress, method=method, **scheme)
     console = _console()
     settings = bench.config.odometry
+    detail = (f"kiss-icp voxel {settings.voxel_size:g} m, pixel stride {settings.pixel_stride}" if method == "kiss-icp"
+              else method)
     console.print(f"speed odometry: rooms {', '.join(f'sim:{value}' for value in bench.seeds)}, {sim_frames} frames "
-                  f"of the {path} each (every {every}), mapping only at --rate 0; kiss-icp voxel "
-                  f"{settings.voxel_size:g} m, pixel stride {settings.pixel_stride}; {os.cpu_count()} CPUs")
+                  f"of the {path} each (every {every}), mapping only at --rate 0; {detail}; {os.cpu_count()} CPUs")
     start = time.perf_counter()
     results = bench.run()
     wall_s = time.perf_counter() - start
-    console.print(_table(results))
+    console.print(_table(results, method))
     gap = summary(results)["surface_precision_gap_max"]
     verdict = "-" if gap is None else ("met" if gap <= TARGET_PRECISION_GAP else "not met")
     console.print(f"ATE: position error of the estimated trajectory after aligning its first frame with the true "
@@ -167,15 +171,16 @@ def _run_facts(settings: OdometryConfig, wall_s: float) -> dict:
             "machine": machine_description(), "date": time.strftime("%Y-%m-%d %H:%M %Z"), "wall_s": wall_s}
 
 
-def _on_recording(source: str, every: int, frames: Optional[int], json_path: Optional[Path], config: Config) -> None:
+def _on_recording(source: str, every: int, frames: Optional[int], json_path: Optional[Path], config: Config,
+                  method: str) -> None:
     if frames is not None and frames < 1:
         raise UserError(f"--frames must be at least 1 (got {frames})")
     console = _console()
     start = time.perf_counter()
-    result = compare_on_recording(source, config, reader_options(None, every, frames, None, None))
+    result = compare_on_recording(source, config, reader_options(None, every, frames, None, None), method)
     wall_s = time.perf_counter() - start
-    console.print(_recording_table(result))
-    console.print("ATE: position error of kiss-icp's trajectory after aligning its first frame with the recorded one; "
+    console.print(_recording_table(result, method))
+    console.print(f"ATE: position error of {method}'s trajectory after aligning its first frame with the recorded one; "
                   "surface precision: share of the odometry map's surface voxels within 1 voxel of the recorded-pose "
                   f"map's occupied voxels. {wall_s:.0f} s in all.")
     if json_path is not None:

@@ -63,9 +63,9 @@ FormatName = typer.Option(
 
 # --- poses from the depth, rosbag topics (run, inspect) ------------------------------------------
 Odometry = typer.Option(
-    None, "--odometry", help="Estimate the camera poses from the depth frames: kiss-icp (the odometry extra), "
-    "for recordings without poses; the recorded poses, if any, then only place the first frame "
-    "(odometry.method; none: the recording's poses)."
+    None, "--odometry", help="Estimate the camera poses from the depth frames: depth-icp (projective "
+    "point-to-plane ICP) or kiss-icp (the odometry extra), for recordings without poses; the recorded "
+    "poses, if any, then only place the first frame (odometry.method; none: the recording's poses)."
 )
 DepthTopic = typer.Option(None, "--depth-topic", help="rosbag: the depth image topic (16UC1 or 32FC1; default: "
                           "detected).")

@@ -176,7 +176,7 @@ def run(
 
       scfusion run ../shared/data/redwood_livingroom_5frames --no-completion --colour rgb
 
-      scfusion run depth_only_scan --odometry kiss-icp
+      scfusion run depth_only_scan --odometry depth-icp
 
       scfusion run recording.bag --depth-topic /camera/depth/image_raw --pose-topic tf
     """

@@ -57,7 +57,7 @@ def reader_options(
     )
 
 
-ODOMETRY_CHOICES = ("none", "kiss-icp")
+ODOMETRY_CHOICES = ("none", "depth-icp", "kiss-icp")
 
 
 def odometry_overrides(name: Optional[str]) -> list[str]:

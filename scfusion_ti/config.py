@@ -379,20 +379,22 @@ class StreamConfig(_Section):
 
 class OdometryConfig(_Section):
     """Poses estimated from the depth frames themselves (scfusion_ti/sensor/odometry.py), for recordings
-    without poses: `scfusion run --odometry kiss-icp` sets `method`. KISS-ICP (the odometry extra)
-    registers each frame's point cloud, back-projected from its depth, to a local voxel map. The
-    first frame's pose is the recording's where it has one (the map then lies in the recording's
-    world), else the identity (the world is the first camera's frame)."""
+    without poses: `scfusion run --odometry depth-icp` sets `method`. depth-icp (sensor/depth_icp.py)
+    aligns each depth image to a keyframe's by projective point-to-plane ICP; KISS-ICP (the odometry
+    extra) registers each frame's point cloud, back-projected from its depth, to a local voxel map
+    (the settings below other than min_depth and max_depth are KISS-ICP's). The first frame's pose
+    is the recording's where it has one (the map then lies in the recording's world), else the
+    identity (the world is the first camera's frame)."""
 
-    method: Literal["none", "kiss-icp"] = Field(
-        "none", description="none: the recording's poses; kiss-icp: estimate them (the recorded poses, if any, "
-        "are not used beyond the first frame's)",
+    method: Literal["none", "depth-icp", "kiss-icp"] = Field(
+        "none", description="none: the recording's poses; depth-icp (projective point-to-plane ICP against "
+        "keyframes) or kiss-icp: estimate them (the recorded poses, if any, are not used beyond the first frame's)",
     )
     voxel_size: float = Field(
         0.08, gt=0.005, le=1.0, description="KISS-ICP's local map voxel, m (its source points are 1.5 times "
         "coarser, its map points half)",
     )
-    pixel_stride: int = Field(3, ge=1, le=16, description="back-project every k-th pixel of each row and column")
+    pixel_stride: int = Field(3, ge=1, le=16, description="KISS-ICP back-projects every k-th pixel of each row and column")
     min_depth: float = Field(0.1, ge=0, description="nearer depth is not registered (m)")
     max_depth: float = Field(6.0, gt=0, le=100, description="farther depth is not registered (m)")
     initial_threshold: float = Field(

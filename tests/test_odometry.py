@@ -76,7 +76,7 @@ def test_absolute_trajectory_error_aligns_the_first_frame() -> None:
 
 
 def test_a_depth_only_folder_needs_odometry_and_runs_with_it(depth_only: Path, recorded: Path) -> None:
-    with pytest.raises(UserError, match=r"no poses recorded \(no pose/ folder\); pass --odometry kiss-icp"):
+    with pytest.raises(UserError, match=r"no poses recorded \(no pose/ folder\); pass --odometry depth-icp"):
         open_source(depth_only, ReaderOptions())
     reader = odometry_stage(open_source(depth_only, ReaderOptions(poses=False)), KISS)
     assert isinstance(reader, OdometryReader) and len(reader) == FRAMES
@@ -117,7 +117,7 @@ def test_without_kiss_icp_the_error_names_the_extra(depth_only: Path, monkeypatc
 
 
 @pytest.mark.parametrize(("override", "says"), [
-    ("odometry.method=orb", "config: odometry.method: Input should be 'none' or 'kiss-icp' (got 'orb')"),
+    ("odometry.method=orb", "config: odometry.method: Input should be 'none', 'depth-icp' or 'kiss-icp' (got 'orb')"),
     ("odometry.voxel_size=0", "config: odometry.voxel_size: Input should be greater than 0.005 (got 0)"),
     ("odometry.min_depth=7", "config: odometry: min_depth (7) must be below max_depth (6)"),
     ("odometry.pixel_stride=0", "config: odometry.pixel_stride: Input should be greater than or equal to 1 (got 0)"),
@@ -134,14 +134,20 @@ def _scfusion(*args: str) -> subprocess.CompletedProcess:
                           timeout=600)
 
 
-def test_scfusion_run_with_odometry(depth_only: Path, tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    done = _scfusion("run", str(depth_only), "--odometry", "kiss-icp", "--no-completion", "--frames", "8",
+def _run_with_odometry(method: str, depth_only: Path, out: Path) -> None:
+    """`scfusion run` on the first 8 depth-only frames with `--odometry method`: it integrates them all
+    and says and records the method."""
+    done = _scfusion("run", str(depth_only), "--odometry", method, "--no-completion", "--frames", "8",
                      "--no-progress", "--out", str(out))
     assert done.returncode == 0, done.stderr
-    assert "poses estimated by kiss-icp" in done.stdout
+    assert f"poses estimated by {method}" in done.stdout
     assert json.loads((out / "timings.json").read_text())["frames"]["integrated"] == 8
-    assert yaml.safe_load((out / "config.yaml").read_text())["odometry"]["method"] == "kiss-icp"
+    assert yaml.safe_load((out / "config.yaml").read_text())["odometry"]["method"] == method
+
+
+def test_scfusion_run_with_odometry(depth_only: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    _run_with_odometry("kiss-icp", depth_only, out)
     # The estimated trajectory is in the run folder, in TUM's format: one rigid pose per frame read,
     # the first the identity (a depth-only folder: the world is the first camera's frame), read back
     # by our TUM pose parser.
@@ -154,7 +160,7 @@ def test_scfusion_run_with_odometry(depth_only: Path, tmp_path: Path) -> None:
     for pose in poses:
         np.testing.assert_allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-5)
     for args, says in [
-        (("run", str(depth_only), "--no-completion", "--out", str(tmp_path / "a")), "pass --odometry kiss-icp"),
+        (("run", str(depth_only), "--no-completion", "--out", str(tmp_path / "a")), "pass --odometry depth-icp"),
         (("run", str(depth_only), "--odometry", "orb", "--out", str(tmp_path / "b")), "--odometry: unknown method 'orb'"),
         (("run", str(depth_only), "--odometry", "kiss-icp", "--resume", str(out), "--out", str(tmp_path / "c")),
          "--resume cannot continue a run with odometry"),
@@ -162,6 +168,18 @@ def test_scfusion_run_with_odometry(depth_only: Path, tmp_path: Path) -> None:
         refused = _scfusion(*args)
         lines = refused.stderr.strip().splitlines()
         assert refused.returncode == 2 and says in lines[-1], refused.stderr
+
+
+def test_scfusion_run_with_depth_icp(depth_only: Path, recorded: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    _run_with_odometry("depth-icp", depth_only, out)
+    rows = [line.split() for line in (out / "trajectory.txt").read_text().splitlines() if not line.startswith("#")]
+    estimated = {index: pose_from_tum([float(value) for value in row[1:]]) for index, row in enumerate(rows)}
+    truth = open_source(recorded, ReaderOptions(frames=8)).recorded_poses()
+    first = truth[min(truth)]
+    # The world is the first camera's frame: the true poses brought there, the trajectories agree to millimetres.
+    relative = {index: np.linalg.inv(first) @ pose for index, pose in enumerate(truth[key] for key in sorted(truth))}
+    assert absolute_trajectory_error(estimated, relative).max_m < 0.01
 
 
 @pytest.mark.parametrize("seed", range(6))

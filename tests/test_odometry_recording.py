@@ -1,7 +1,7 @@
-"""`scfusion speed odometry --source`: kiss-icp against a recording's own poses (issue 30, item 4).
+"""`scfusion speed odometry --source`: an odometry against a recording's own poses (issue 30, item 4).
 The map comparison (`map_agreement`) against hand-made grids; the whole comparison on a simulated
-walk exported with its true poses (where kiss-icp is known to hold: ATE of centimetres) and on the
-shared Redwood sample."""
+walk exported with its true poses (where kiss-icp is known to hold to centimetres, depth-icp to
+millimetres) and on the shared Redwood sample."""
 
 from __future__ import annotations
 
@@ -49,10 +49,11 @@ def test_map_agreement_refuses_maps_of_different_grids() -> None:
         map_agreement(wall_map(5), wall_map(5, turned))
 
 
-def test_a_walk_against_its_own_poses(taichi_cpu, recorded: Path) -> None:  # noqa: F811
-    result = compare_on_recording(str(recorded), load_config(None, []), ReaderOptions())
+@pytest.mark.parametrize(("method", "ate_m"), [("depth-icp", 0.01), ("kiss-icp", 0.05)])
+def test_a_walk_against_its_own_poses(taichi_cpu, recorded: Path, method: str, ate_m: float) -> None:  # noqa: F811
+    result = compare_on_recording(str(recorded), load_config(None, []), ReaderOptions(), method)
     assert result.frames_recorded_poses == result.frames_odometry == FRAMES
-    assert result.trajectory.frames == FRAMES and result.trajectory.rmse_m < 0.05
+    assert result.trajectory.frames == FRAMES and result.trajectory.rmse_m < ate_m
     assert result.agreement.surface_precision.surface_voxels > 1000
     assert result.agreement.surface_precision.precision > 0.9 and result.agreement.occupied_iou > 0.5
 
@@ -71,6 +72,7 @@ def test_the_command_on_the_redwood_sample(taichi_cpu, redwood_sample: Path, tmp
     (["--source", "x", "--seed", "1"], "--source and --seed: give one"),
     (["--frames", "3"], "--frames is for --source"),
     (["--source", "nowhere/scan"], "nowhere/scan"),
+    (["--method", "orb"], "--method: unknown odometry method 'orb' (known: kiss-icp, depth-icp)"),
 ])
 def test_bad_recording_options_are_one_line_errors(args: list[str], says: str) -> None:
     done = subprocess.run([sys.executable, "-m", "runners.cli", "speed", "odometry", *args], cwd=REPO_ROOT,

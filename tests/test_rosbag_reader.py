@@ -230,7 +230,7 @@ def test_topics_are_chosen_by_flag_or_detected(tmp_path, sequence):
 
 def test_a_bag_without_poses_needs_odometry(tmp_path, sequence):
     bag = write_bag(tmp_path / "ros1.bag", sequence, pose_kind="none")
-    with pytest.raises(UserError, match=r"no poses recorded .*; pass --odometry kiss-icp to estimate the poses"):
+    with pytest.raises(UserError, match=r"no poses recorded .*; pass --odometry depth-icp to estimate the poses"):
         open_source(bag, ReaderOptions())
     frames = _frames(bag, poses=False)
     assert len(frames) == FRAMES and all(np.isnan(frame.pose).all() for frame in frames)  # frame.NO_POSE

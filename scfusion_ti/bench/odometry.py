@@ -1,8 +1,8 @@
 """Odometry against true poses, behind `scfusion speed odometry`: what mapping a depth-only
-recording with `--odometry kiss-icp` costs, on simulated rooms whose true poses and ground truth
+recording with `--odometry depth-icp` (or kiss-icp) costs, on simulated rooms whose true poses and ground truth
 are known. Each room (`sim:SEED`, a walk of `sim_frames` frames) is mapped twice at rate 0, mapping
 only: with its recorded (true) poses, and with poses estimated by the odometry stage
-(scfusion_ti/sensor/odometry.py, the config's `odometry` section, method kiss-icp), whose trajectory
+(scfusion_ti/sensor/odometry.py, the config's `odometry` section, the method asked for), whose trajectory
 starts at the recording's first pose. Per room:
 
 - absolute trajectory error (scfusion_ti/evaluation/trajectory.py): RMSE, largest and final
@@ -36,13 +36,23 @@ from scfusion_ti.errors import UserError
 from scfusion_ti.evaluation.scene import MapPrediction, VoxelGrid, load_ground_truth, map_prediction_from_arrays
 from scfusion_ti.evaluation.trajectory import TrajectoryError, absolute_trajectory_error
 from scfusion_ti.sensor.base import ReaderOptions
-from scfusion_ti.sensor.odometry import OdometryReader, import_kiss_icp
+from scfusion_ti.sensor.odometry import METHODS, OdometryReader, import_kiss_icp
 from scfusion_ti.sensor.registry import open_source
 from sim_sensor.source import register
 
 DEFAULT_SEEDS = (0, 1, 2)
 DEFAULT_SIM_FRAMES = 150  # 5 s of a 30 Hz walk
 TARGET_PRECISION_GAP = 0.03  # issue 30: surface precision within this of the true-pose run
+DEFAULT_METHOD = "depth-icp"
+
+
+def _odometry_config(config: Config, method: str) -> Config:
+    """`config` mapping only, with odometry `method` (a UserError for an unknown one or a missing package)."""
+    if method not in METHODS:
+        raise UserError(f"--method: unknown odometry method {method!r} (known: {', '.join(METHODS)})")
+    if method == "kiss-icp":
+        import_kiss_icp()
+    return replace(config, pipeline={"completion": False}, odometry={"method": method})
 
 
 @dataclass(frozen=True)
@@ -85,18 +95,18 @@ def mean_of(values: Sequence[float | None]) -> float | None:
 
 class OdometryBench:
     """Maps each `sim:SEED` room twice (true poses, odometry) with `config` made mapping-only and
-    its odometry method kiss-icp (its other odometry settings kept), and scores both.
+    its odometry `method` (its other odometry settings kept), and scores both.
     scheme_options: the sim: recording (path, sensor, ...); `report(result)` is told of each room."""
 
     def __init__(self, seeds: Sequence[int], sim_frames: int, config: Config, every: int = 1,
-                 report: Callable[[RoomResult], None] = lambda result: None, **scheme_options: object) -> None:
+                 report: Callable[[RoomResult], None] = lambda result: None, method: str = DEFAULT_METHOD,
+                 **scheme_options: object) -> None:
         if not seeds:
             raise UserError("speed odometry: no rooms (give at least one --seed)")
-        import_kiss_icp()  # a missing package fails before any room is rendered
         self.seeds = list(dict.fromkeys(seeds))
         self.sim_frames = sim_frames
         self.every = every
-        self.config = replace(config, pipeline={"completion": False}, odometry={"method": "kiss-icp"})
+        self.config = _odometry_config(config, method)  # a missing package fails before any room is rendered
         self.report = report
         self.scheme_options = scheme_options
 
@@ -196,11 +206,11 @@ class RecordingResult:
                 "occupied_iou_vs_recorded_poses": self.agreement.occupied_iou, "odometry_ms_per_frame": self.odometry_ms}
 
 
-def compare_on_recording(source: str, config: Config, options: ReaderOptions) -> RecordingResult:
+def compare_on_recording(source: str, config: Config, options: ReaderOptions,
+                         method: str = DEFAULT_METHOD) -> RecordingResult:
     """Map `source` (any recording `scfusion run` reads, with poses) with its recorded poses and with
-    kiss-icp's, mapping only (`config` made so, its other odometry settings kept), and compare."""
-    import_kiss_icp()
-    config = replace(config, pipeline={"completion": False}, odometry={"method": "kiss-icp"})
+    the odometry `method`'s, mapping only (`config` made so, its other odometry settings kept), and compare."""
+    config = _odometry_config(config, method)
     recorded = open_source(source, dataclasses.replace(options, poses=True))
     reference_poses = recorded.recorded_poses()
     if not reference_poses:

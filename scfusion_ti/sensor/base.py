@@ -42,7 +42,7 @@ log = logging.getLogger("scfusion")
 IN_SUMMARY = {"in_summary": True}
 
 # What a reader that needs poses says of a recording that has none.
-ODOMETRY_HINT = "pass --odometry kiss-icp to estimate the poses from the depth"
+ODOMETRY_HINT = "pass --odometry depth-icp to estimate the poses from the depth"
 
 SIZE_VOTES = 5  # depth images whose size decides the sequence's image size
 # A principal point more than this share of the image from its centre: intrinsics for another size.

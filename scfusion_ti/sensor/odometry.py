@@ -1,9 +1,11 @@
 """The odometry stage: poses estimated from the depth frames themselves, for recordings without
-poses (`scfusion run --odometry kiss-icp`, the config's `odometry` section). It sits between reading
-and mapping: `OdometryReader` wraps a reader opened with `ReaderOptions(poses=False)` (which yields
-every frame, its pose `frame.NO_POSE`, and opens recordings without poses) and yields the same frames
-with `pose` (camera-to-world) estimated. The readers never import KISS-ICP; this module imports it only
-when an `OdometryReader` is made.
+poses (`scfusion run --odometry depth-icp` or `kiss-icp`, the config's `odometry` section). It sits
+between reading and mapping: `OdometryReader` wraps a reader opened with `ReaderOptions(poses=False)`
+(which yields every frame, its pose `frame.NO_POSE`, and opens recordings without poses) and yields
+the same frames with `pose` (camera-to-world) estimated by one of two methods: depth-icp
+(sensor/depth_icp.py: projective point-to-plane ICP against keyframes, numpy and OpenCV) or
+KISS-ICP. The readers never import KISS-ICP; this module imports it only when an `OdometryReader`
+with method kiss-icp is made.
 
 KISS-ICP (Vizzo et al., RA-L 2023; the `kiss-icp` package, the odometry extra) registers each
 frame's point cloud to a local voxel map of the frames before it and returns the camera's pose in
@@ -34,6 +36,7 @@ import numpy as np
 from scfusion_ti.config import OdometryConfig
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import auto_up_axis, compose, world_to_map_for_up
+from scfusion_ti.sensor.depth_icp import MIN_POINTS, DepthIcpOdometry
 from scfusion_ti.sensor.frame import Frame
 
 if TYPE_CHECKING:
@@ -41,9 +44,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("scfusion")
 
-METHODS = ("kiss-icp",)
+METHODS = ("kiss-icp", "depth-icp")
 INSTALL_HINT = "pip install -c constraints.txt -e '.[odometry]' (make setup installs it)"
-MIN_POINTS = 100  # a frame with fewer valid depth pixels keeps the previous pose instead of registering
 
 
 def import_kiss_icp() -> tuple[Any, Any]:
@@ -106,6 +108,13 @@ class KissIcpOdometry:
         return np.array(self._icp.last_pose, np.float64)
 
 
+def make_odometry(settings: OdometryConfig) -> KissIcpOdometry | DepthIcpOdometry:
+    """A fresh odometry of `settings.method` for one pass over a sequence."""
+    if settings.method == "depth-icp":
+        return DepthIcpOdometry(settings)
+    return KissIcpOdometry(settings)
+
+
 class OdometryReader:
     """`reader`'s frames with poses from the odometry of `settings` (settings.method must not be
     none). `reader` is opened with ReaderOptions(poses=False). Everything else a reader has
@@ -118,11 +127,12 @@ class OdometryReader:
             raise UserError(f"odometry.method: unknown method {settings.method!r} (known: {', '.join(METHODS)})")
         if reader.options.poses:
             raise ValueError("OdometryReader wraps a reader opened with ReaderOptions(poses=False)")
-        import_kiss_icp()  # a missing package fails here, before any frame is read
+        if settings.method == "kiss-icp":
+            import_kiss_icp()  # a missing package fails here, before any frame is read
         self.reader = reader
         self.settings = settings
         self.trajectory: list[tuple[int, float, np.ndarray]] = []
-        self.odometry: KissIcpOdometry | None = None  # the last pass's
+        self.odometry: KissIcpOdometry | DepthIcpOdometry | None = None  # the last pass's
         self._anchor: np.ndarray | None = None
         self._anchored_on_recording = False
         self._up_axis: str | None = None
@@ -179,7 +189,7 @@ class OdometryReader:
     def __iter__(self) -> Iterator[Frame]:
         """The wrapped reader's frames, each with its estimated camera-to-world pose; a fresh
         odometry on each pass."""
-        odometry = self.odometry = KissIcpOdometry(self.settings)
+        odometry = self.odometry = make_odometry(self.settings)
         self.trajectory = []
         anchor = self.anchor
         for frame in self.reader:
@@ -187,14 +197,18 @@ class OdometryReader:
             self.trajectory.append((frame.index, frame.timestamp, pose))
             yield replace(frame, pose=pose)
         if odometry.coasted:
-            log.warning("odometry: %d of %d frames had fewer than %d valid depth pixels and kept the previous pose",
-                        odometry.coasted, odometry.coasted + odometry.registered, MIN_POINTS)
+            kept = "the constant-velocity guess" if self.settings.method == "depth-icp" else "the previous pose"
+            log.warning("odometry: %d of %d frames had fewer than %d valid depth pixels (or unusable intrinsics) "
+                        "and kept %s", odometry.coasted, odometry.coasted + odometry.registered, MIN_POINTS, kept)
 
     def describe(self) -> str:
         """One line for the run's report: the method and where its world is."""
         world = ("starting at the recording's first pose" if self.anchored_on_recording
                  else f"in the first camera's frame, up {self.up_axis}")
         settings = self.settings
+        if settings.method == "depth-icp":
+            return (f"poses estimated by depth-icp (projective point-to-plane ICP against keyframes, depth "
+                    f"{settings.min_depth:g}-{settings.max_depth:g} m), {world}")
         return (f"poses estimated by {settings.method} (voxel {settings.voxel_size:g} m, pixel stride "
                 f"{settings.pixel_stride}, depth {settings.min_depth:g}-{settings.max_depth:g} m), {world}")
 

@@ -1,0 +1,195 @@
+"""`--odometry depth-icp`: the camera's motion from its depth images alone, by projective
+point-to-plane ICP against a keyframe (KinectFusion's tracker, Newcombe et al. 2011, with a keyframe
+instead of a model raycast: the sensor layer never sees the map). numpy and OpenCV only.
+
+Each frame's depth is smoothed (a bilateral filter: edges kept, Kinect noise on planes reduced) and
+back-projected on a coarse and a finer pixel grid (`STRIDES`). Against the keyframe's vertex and
+normal maps on the same grids, Gauss-Newton steps minimise the distance of the frame's points to the
+keyframe's tangent planes; a point is associated with the keyframe pixel it projects into
+(projective association, no nearest-neighbour search) and weighted by a Cauchy kernel. The first
+guess is the previous motion repeated (constant velocity), and a weak prior holds the pose to it
+along directions the view leaves unconstrained (`align`). The keyframe is renewed when the camera
+has moved `KEYFRAME_DISTANCE` or turned `KEYFRAME_ANGLE_DEG` from it: short enough for a large
+overlap, long enough that per-frame noise does not add up frame after frame.
+
+Why not only KISS-ICP: its point-to-point registration to a sparse local map leaves a depth camera's
+sideways slide along planar walls weakly constrained (docs/RESULTS.md, "Poses from depth"); the
+dense image grid's planes pin it down.
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from scfusion_ti.config import OdometryConfig
+from scfusion_ti.geometry import intrinsics_problem
+
+STRIDES = (8, 4)  # pixel grids, coarse to fine: 80 x 60 and 160 x 120 points at 640 x 480
+ITERATIONS = (10, 6)  # Gauss-Newton steps on each grid
+MAX_PLANE_DISTANCE = 0.1  # m: a point farther than this from its keyframe plane is not associated
+CAUCHY_SCALE = 0.01  # m: residuals beyond about this count less and less
+NORMAL_JUMP = 0.05  # m per pixel of the grid: a larger step between neighbours is a depth edge, no normal
+KEYFRAME_DISTANCE = 0.1  # m
+KEYFRAME_ANGLE_DEG = 10.0
+MOTION_PRIOR = 1e-3  # per correspondence, on the deviation from the guess (radians and metres): see align
+MIN_CORRESPONDENCES = 50  # fewer: this grid level stops (the pose so far is kept)
+CONVERGED_STEP = 1e-6  # the update's norm (radians and metres) below which a level stops
+BILATERAL = (5, 0.03, 4.5)  # diameter (pixels), sigma of depth (m), sigma of space (pixels)
+# A frame with fewer valid depth pixels (or unusable intrinsics) is not registered, by either method
+# (KISS-ICP's keeps the previous pose, ours the constant-velocity guess).
+MIN_POINTS = 100
+
+
+def usable_depth(depth: np.ndarray, min_depth: float, max_depth: float) -> np.ndarray:
+    """float32 depth in metres with every value outside [min_depth, max_depth] (NaN, inf, holes) 0."""
+    depth = np.asarray(depth, np.float32)
+    with np.errstate(invalid="ignore"):
+        usable = np.isfinite(depth) & (depth > 0) & (depth >= min_depth) & (depth <= max_depth)
+    return np.where(usable, depth, np.float32(0.0))
+
+
+def vertex_map(depth: np.ndarray, intrinsics: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """(h, w, 3) points in the camera's OpenCV axes of every `stride`-th pixel, and where depth is valid."""
+    sampled = depth[::stride, ::stride].astype(np.float64)
+    rows, columns = np.mgrid[0 : sampled.shape[0], 0 : sampled.shape[1]].astype(np.float64) * stride
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    points = np.stack([(columns - cx) / fx * sampled, (rows - cy) / fy * sampled, sampled], axis=-1)
+    return points, sampled > 0
+
+
+def normal_map(points: np.ndarray, valid: np.ndarray, jump: float) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (facing the camera) from central differences of the vertex map, and where they
+    exist: the pixel and its four neighbours valid, no neighbour step longer than `jump`."""
+    normals = np.zeros_like(points)
+    usable = np.zeros(valid.shape, bool)
+    across = points[1:-1, 2:] - points[1:-1, :-2]
+    down = points[2:, 1:-1] - points[:-2, 1:-1]
+    cross = np.cross(across, down)
+    length = np.linalg.norm(cross, axis=-1)
+    inner = (valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1]
+             & (length > 0) & (np.linalg.norm(across, axis=-1) < jump) & (np.linalg.norm(down, axis=-1) < jump))
+    normals[1:-1, 1:-1] = cross / np.maximum(length, 1e-12)[..., None]
+    away = np.einsum("ijk,ijk->ij", normals, points) > 0
+    normals[away] *= -1.0
+    usable[1:-1, 1:-1] = inner
+    return normals, usable
+
+
+def se3_exp(update: np.ndarray) -> np.ndarray:
+    """The 4x4 transform of a small motion (rotation vector, translation), rotation by Rodrigues."""
+    rotation, _ = cv2.Rodrigues(np.asarray(update[:3], np.float64).reshape(3, 1))
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = update[3:]
+    return transform
+
+
+def rotation_angle_deg(transform: np.ndarray) -> float:
+    cosine = (np.trace(transform[:3, :3]) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+
+
+class _Keyframe:
+    """A keyframe's vertex and normal maps on each grid of STRIDES."""
+
+    def __init__(self, depth: np.ndarray, intrinsics: np.ndarray) -> None:
+        self.levels = {}
+        for stride in STRIDES:
+            points, valid = vertex_map(depth, intrinsics, stride)
+            normals, usable = normal_map(points, valid, NORMAL_JUMP * stride)
+            self.levels[stride] = (points, normals, usable)
+
+
+def align(keyframe: _Keyframe, depth: np.ndarray, intrinsics: np.ndarray, guess: np.ndarray) -> np.ndarray:
+    """The frame's camera-to-keyframe-camera transform, refined from `guess`.
+
+    The motion prior: each step minimises the plane distances plus MOTION_PRIOR x (correspondences)
+    x |deviation from the guess|^2 (the deviation summed over the steps, to first order). Where the
+    view pins the motion down the prior is negligible; where it does not (a wall and the floor: no
+    constraint along their line), the pose stays with the constant-velocity guess there instead of
+    sliding wherever noise pushes it."""
+    transform = guess.copy()
+    deviation = np.zeros(6)
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    for stride, iterations in zip(STRIDES, ITERATIONS):
+        key_points, key_normals, key_usable = keyframe.levels[stride]
+        height, width = key_usable.shape
+        points, valid = vertex_map(depth, intrinsics, stride)
+        points = points[valid]
+        for _ in range(iterations):
+            moved = points @ transform[:3, :3].T + transform[:3, 3]
+            z = moved[:, 2]
+            ahead = z > 1e-6
+            moved, z = moved[ahead], z[ahead]
+            column = np.rint((fx * moved[:, 0] / z + cx) / stride).astype(np.int64)
+            row = np.rint((fy * moved[:, 1] / z + cy) / stride).astype(np.int64)
+            inside = (column >= 0) & (column < width) & (row >= 0) & (row < height)
+            moved, column, row = moved[inside], column[inside], row[inside]
+            associated = key_usable[row, column]
+            moved, column, row = moved[associated], column[associated], row[associated]
+            normals = key_normals[row, column]
+            residual = np.einsum("ij,ij->i", normals, moved - key_points[row, column])
+            close = np.abs(residual) < MAX_PLANE_DISTANCE
+            moved, normals, residual = moved[close], normals[close], residual[close]
+            if len(residual) < MIN_CORRESPONDENCES:
+                break
+            jacobian = np.concatenate([np.cross(moved, normals), normals], axis=1)
+            weighted = jacobian * (1.0 / (1.0 + (residual / CAUCHY_SCALE) ** 2))[:, None]
+            prior = MOTION_PRIOR * len(residual)
+            hessian = weighted.T @ jacobian + prior * np.eye(6)
+            try:
+                update = -np.linalg.solve(hessian, weighted.T @ residual + prior * deviation)
+            except np.linalg.LinAlgError:
+                break
+            if not np.all(np.isfinite(update)):  # e.g. intrinsics that put points at infinity: keep the pose so far
+                break
+            deviation += update
+            transform = se3_exp(update) @ transform
+            if np.linalg.norm(update) < CONVERGED_STEP:
+                break
+    return transform
+
+
+class DepthIcpOdometry:
+    """One pass over a sequence: `register(depth, intrinsics)` returns the frame's camera-to-first-
+    camera pose (the identity for the first frame registered); the same interface as KissIcpOdometry."""
+
+    def __init__(self, settings: OdometryConfig) -> None:
+        self.settings = settings
+        self.registered = 0
+        self.seconds = 0.0  # spent registering
+        self.coasted = 0  # frames with too few valid depth pixels or unusable intrinsics: the guess kept
+        self._keyframe: _Keyframe | None = None
+        self._keyframe_pose = np.eye(4)
+        self._pose = np.eye(4)
+        self._motion = np.eye(4)  # the last frame-to-frame motion, the next guess
+
+    def register(self, depth: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+        start = time.perf_counter()
+        settings = self.settings
+        intrinsics = np.asarray(intrinsics, np.float64)
+        depth = usable_depth(depth, settings.min_depth, settings.max_depth)
+        if intrinsics_problem(intrinsics) is not None or np.count_nonzero(depth) < MIN_POINTS:
+            self.coasted += 1
+            self._pose = self._pose @ self._motion
+            return self._pose.copy()
+        smoothed = cv2.bilateralFilter(depth, *BILATERAL)
+        if self._keyframe is None:
+            self._keyframe = _Keyframe(smoothed, intrinsics)
+        else:
+            guess = np.linalg.inv(self._keyframe_pose) @ self._pose @ self._motion
+            pose = self._keyframe_pose @ align(self._keyframe, smoothed, intrinsics, guess)
+            if not np.all(np.isfinite(pose)):
+                pose = self._pose @ self._motion
+            self._motion = np.linalg.inv(self._pose) @ pose
+            self._pose = pose
+            from_keyframe = np.linalg.inv(self._keyframe_pose) @ pose
+            if (np.linalg.norm(from_keyframe[:3, 3]) > KEYFRAME_DISTANCE
+                    or rotation_angle_deg(from_keyframe) > KEYFRAME_ANGLE_DEG):
+                self._keyframe, self._keyframe_pose = _Keyframe(smoothed, intrinsics), pose.copy()
+        self.registered += 1
+        self.seconds += time.perf_counter() - start
+        return self._pose.copy()
