@@ -1,9 +1,9 @@
 """Odometry against true poses, behind `scfusion speed odometry`: what mapping a depth-only
-recording with `--odometry depth-icp` (or kiss-icp) costs, on simulated rooms whose true poses and ground truth
-are known. Each room (`sim:SEED`, a walk of `sim_frames` frames) is mapped twice at rate 0, mapping
-only: with its recorded (true) poses, and with poses estimated by the odometry stage
-(scfusion_ti/sensor/odometry.py, the config's `odometry` section, the method asked for), whose trajectory
-starts at the recording's first pose. Per room:
+recording with `--odometry depth-icp` (or kiss-icp) costs, on simulated rooms whose true poses and
+ground truth are known. Each room (`sim:SEED`, a walk of `sim_frames` frames) is mapped twice at
+rate 0, mapping only: with its recorded (true) poses, and with poses estimated by the odometry stage
+(scfusion_ti/sensor/odometry.py, the config's `odometry` section, the method asked for), whose
+trajectory starts at the recording's first pose. Per room:
 
 - absolute trajectory error (scfusion_ti/evaluation/trajectory.py): RMSE, largest and final
   position error of the estimated trajectory after the first-frame alignment, and its mean rotation
