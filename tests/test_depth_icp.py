@@ -17,6 +17,7 @@ from scfusion_ti.sensor.depth_icp import (
     normal_map,
     rotation_angle_deg,
     se3_exp,
+    solve_symmetric,
     usable_depth,
     vertex_map,
 )
@@ -97,6 +98,16 @@ def test_vertex_and_normal_maps_of_a_tilted_plane() -> None:
     expected = np.array([0.5, 0.0, -1.0]) / np.linalg.norm([0.5, 0.0, -1.0])  # facing the camera (negative z)
     assert usable[1:-1, 1:-1].all() and not usable[0].any()
     np.testing.assert_allclose(normals[usable], np.broadcast_to(expected, normals[usable].shape), atol=1e-4)
+
+
+def test_solve_symmetric_against_a_hand_computation() -> None:
+    matrix = np.diag([2.0, 4.0, 1.0, 1.0, 8.0, 5.0])
+    matrix[0, 1] = matrix[1, 0] = 1.0
+    vector = np.array([3.0, 5.0, 1.0, 2.0, 8.0, 10.0])
+    # The 2 x 2 block [[2, 1], [1, 4]] x = (3, 5): x = (1, 1); the rest divides by the diagonal.
+    np.testing.assert_allclose(solve_symmetric(matrix, vector), [1.0, 1.0, 1.0, 2.0, 1.0, 2.0], atol=1e-12)
+    with pytest.raises(np.linalg.LinAlgError):
+        solve_symmetric(-np.eye(6), vector)
 
 
 def test_se3_exp_is_rodrigues() -> None:

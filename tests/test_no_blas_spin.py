@@ -4,7 +4,8 @@ OpenBLAS's worker threads, once a call wakes them (np.linalg.inv of a 3x3 does),
 before they sleep again; called once per frame, that kept one of the 2-core VM's cores busy for
 the whole run (docs/RESULTS.md, "A core lost to OpenBLAS"). A fresh interpreter records the
 threads numpy started, integrates frames of an analytic room for a while (depth integrator, voxel
-projection, frustum covering) and reads those threads' CPU time from /proc; a control loop that
+projection, frustum covering, and depth-icp's odometry, which runs beside them in the reading thread)
+and reads those threads' CPU time from /proc; a control loop that
 calls np.linalg.inv per frame shows the same measurement catching the spin.
 """
 
@@ -50,8 +51,13 @@ depths = [room.render_depth(pose, intrinsics, 160, 120).astype(np.float32) for p
 occupancy_map = OccupancyMap.around_camera(config.map, poses[0], world_to_map_for_up("z"))
 integrator = DepthIntegrator(config.input, config.sensor_model)
 
+from scfusion_ti.config import OdometryConfig
+from scfusion_ti.sensor.depth_icp import DepthIcpOdometry
+odometry = DepthIcpOdometry(OdometryConfig(method="depth-icp"))
+
 def frame(number, control):
     pose = poses[number % len(poses)]
+    odometry.register(depths[number % len(poses)], intrinsics)  # --odometry depth-icp, in the reading thread
     integrator.integrate(occupancy_map, depths[number % len(poses)], intrinsics, pose)
     frustum_corners(occupancy_map, pose, intrinsics, 160, 120, 0.3, 3.0)
     if control:

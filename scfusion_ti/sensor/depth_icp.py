@@ -15,6 +15,10 @@ overlap, long enough that per-frame noise does not add up frame after frame.
 Why not only KISS-ICP: its point-to-point registration to a sparse local map leaves a depth camera's
 sideways slide along planar walls weakly constrained (docs/RESULTS.md, "Poses from depth"); the
 dense image grid's planes pin it down.
+
+It runs in the reading thread beside the front-end: products go through einsum and the geometry
+module's closed forms, not BLAS, whose worker threads would otherwise spin on the front-end's core
+(docs/DESIGN.md: no BLAS per frame; tests/test_no_blas_spin.py).
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import cv2
 import numpy as np
 
 from scfusion_ti.config import OdometryConfig
-from scfusion_ti.geometry import intrinsics_problem
+from scfusion_ti.geometry import affine_inverse, compose, intrinsics_problem
 
 STRIDES = (8, 4)  # pixel grids, coarse to fine: 80 x 60 and 160 x 120 points at 640 x 480
 ITERATIONS = (10, 6)  # Gauss-Newton steps on each grid
@@ -87,6 +91,15 @@ def se3_exp(update: np.ndarray) -> np.ndarray:
     return transform
 
 
+def solve_symmetric(matrix: np.ndarray, vector: np.ndarray) -> np.ndarray:
+    """x with matrix x = vector, for a small symmetric positive-definite matrix, through its
+    eigen-decomposition: np.linalg.solve's LAPACK call wakes OpenBLAS's threads, eigh's does not."""
+    values, vectors = np.linalg.eigh(matrix)
+    if values[0] <= 0.0:
+        raise np.linalg.LinAlgError("matrix is not positive definite")
+    return compose(vectors, compose(vectors.T, vector) / values)
+
+
 def rotation_angle_deg(transform: np.ndarray) -> float:
     cosine = (np.trace(transform[:3, :3]) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
@@ -120,7 +133,7 @@ def align(keyframe: _Keyframe, depth: np.ndarray, intrinsics: np.ndarray, guess:
         points, valid = vertex_map(depth, intrinsics, stride)
         points = points[valid]
         for _ in range(iterations):
-            moved = points @ transform[:3, :3].T + transform[:3, 3]
+            moved = np.einsum("ij,nj->ni", transform[:3, :3], points) + transform[:3, 3]
             z = moved[:, 2]
             ahead = z > 1e-6
             moved, z = moved[ahead], z[ahead]
@@ -139,15 +152,15 @@ def align(keyframe: _Keyframe, depth: np.ndarray, intrinsics: np.ndarray, guess:
             jacobian = np.concatenate([np.cross(moved, normals), normals], axis=1)
             weighted = jacobian * (1.0 / (1.0 + (residual / CAUCHY_SCALE) ** 2))[:, None]
             prior = MOTION_PRIOR * len(residual)
-            hessian = weighted.T @ jacobian + prior * np.eye(6)
+            hessian = np.einsum("ni,nj->ij", weighted, jacobian) + prior * np.eye(6)
             try:
-                update = -np.linalg.solve(hessian, weighted.T @ residual + prior * deviation)
+                update = -solve_symmetric(hessian, np.einsum("ni,n->i", weighted, residual) + prior * deviation)
             except np.linalg.LinAlgError:
                 break
             if not np.all(np.isfinite(update)):  # e.g. intrinsics that put points at infinity: keep the pose so far
                 break
             deviation += update
-            transform = se3_exp(update) @ transform
+            transform = compose(se3_exp(update), transform)
             if np.linalg.norm(update) < CONVERGED_STEP:
                 break
     return transform
@@ -174,19 +187,19 @@ class DepthIcpOdometry:
         depth = usable_depth(depth, settings.min_depth, settings.max_depth)
         if intrinsics_problem(intrinsics) is not None or np.count_nonzero(depth) < MIN_POINTS:
             self.coasted += 1
-            self._pose = self._pose @ self._motion
+            self._pose = compose(self._pose, self._motion)
             return self._pose.copy()
         smoothed = cv2.bilateralFilter(depth, *BILATERAL)
         if self._keyframe is None:
             self._keyframe = _Keyframe(smoothed, intrinsics)
         else:
-            guess = np.linalg.inv(self._keyframe_pose) @ self._pose @ self._motion
-            pose = self._keyframe_pose @ align(self._keyframe, smoothed, intrinsics, guess)
+            guess = compose(affine_inverse(self._keyframe_pose), self._pose, self._motion)
+            pose = compose(self._keyframe_pose, align(self._keyframe, smoothed, intrinsics, guess))
             if not np.all(np.isfinite(pose)):
-                pose = self._pose @ self._motion
-            self._motion = np.linalg.inv(self._pose) @ pose
+                pose = compose(self._pose, self._motion)
+            self._motion = compose(affine_inverse(self._pose), pose)
             self._pose = pose
-            from_keyframe = np.linalg.inv(self._keyframe_pose) @ pose
+            from_keyframe = compose(affine_inverse(self._keyframe_pose), pose)
             if (np.linalg.norm(from_keyframe[:3, 3]) > KEYFRAME_DISTANCE
                     or rotation_angle_deg(from_keyframe) > KEYFRAME_ANGLE_DEG):
                 self._keyframe, self._keyframe_pose = _Keyframe(smoothed, intrinsics), pose.copy()
