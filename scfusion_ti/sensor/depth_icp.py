@@ -106,14 +106,37 @@ def rotation_angle_deg(transform: np.ndarray) -> float:
 
 
 class _Keyframe:
-    """A keyframe's vertex and normal maps on each grid of STRIDES."""
+    """A keyframe's vertex and normal maps on each grid of STRIDES, flat (row after row), with
+    each grid's (height, width)."""
 
     def __init__(self, depth: np.ndarray, intrinsics: np.ndarray) -> None:
         self.levels = {}
         for stride in STRIDES:
             points, valid = vertex_map(depth, intrinsics, stride)
             normals, usable = normal_map(points, valid, NORMAL_JUMP * stride)
-            self.levels[stride] = (points, normals, usable)
+            self.levels[stride] = (points.reshape(-1, 3), normals.reshape(-1, 3), usable.reshape(-1), usable.shape)
+
+
+def _associate(keyframe: _Keyframe, stride: int, moved: np.ndarray, intrinsics: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The frame's points (in the keyframe camera's axes) that project into a keyframe pixel with a
+    normal and lie within MAX_PLANE_DISTANCE of its plane: (points, the planes' normals, distances)."""
+    key_points, key_normals, key_usable, (height, width) = keyframe.levels[stride]
+    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
+    z = moved[:, 2]
+    ahead = z > 1e-6
+    inverse_z = 1.0 / np.where(ahead, z, 1.0)
+    column = np.rint((fx * moved[:, 0] * inverse_z + cx) / stride).astype(np.int64)
+    row = np.rint((fy * moved[:, 1] * inverse_z + cy) / stride).astype(np.int64)
+    pixel = row * width + column
+    associated = ahead & (column >= 0) & (column < width) & (row >= 0) & (row < height)
+    associated[associated] = key_usable[pixel[associated]]
+    chosen = np.flatnonzero(associated)
+    moved, pixel = moved[chosen], pixel[chosen]
+    normals = key_normals[pixel]
+    residual = np.einsum("ij,ij->i", normals, moved - key_points[pixel])
+    close = np.flatnonzero(np.abs(residual) < MAX_PLANE_DISTANCE)
+    return moved[close], normals[close], residual[close]
 
 
 def align(keyframe: _Keyframe, depth: np.ndarray, intrinsics: np.ndarray, guess: np.ndarray) -> np.ndarray:
@@ -126,27 +149,12 @@ def align(keyframe: _Keyframe, depth: np.ndarray, intrinsics: np.ndarray, guess:
     sliding wherever noise pushes it."""
     transform = guess.copy()
     deviation = np.zeros(6)
-    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
     for stride, iterations in zip(STRIDES, ITERATIONS):
-        key_points, key_normals, key_usable = keyframe.levels[stride]
-        height, width = key_usable.shape
         points, valid = vertex_map(depth, intrinsics, stride)
         points = points[valid]
         for _ in range(iterations):
             moved = np.einsum("ij,nj->ni", transform[:3, :3], points) + transform[:3, 3]
-            z = moved[:, 2]
-            ahead = z > 1e-6
-            moved, z = moved[ahead], z[ahead]
-            column = np.rint((fx * moved[:, 0] / z + cx) / stride).astype(np.int64)
-            row = np.rint((fy * moved[:, 1] / z + cy) / stride).astype(np.int64)
-            inside = (column >= 0) & (column < width) & (row >= 0) & (row < height)
-            moved, column, row = moved[inside], column[inside], row[inside]
-            associated = key_usable[row, column]
-            moved, column, row = moved[associated], column[associated], row[associated]
-            normals = key_normals[row, column]
-            residual = np.einsum("ij,ij->i", normals, moved - key_points[row, column])
-            close = np.abs(residual) < MAX_PLANE_DISTANCE
-            moved, normals, residual = moved[close], normals[close], residual[close]
+            moved, normals, residual = _associate(keyframe, stride, moved, intrinsics)
             if len(residual) < MIN_CORRESPONDENCES:
                 break
             jacobian = np.concatenate([np.cross(moved, normals), normals], axis=1)
