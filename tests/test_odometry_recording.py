@@ -72,7 +72,7 @@ def test_the_command_on_the_redwood_sample(taichi_cpu, redwood_sample: Path, tmp
     (["--source", "x", "--seed", "1"], "--source and --seed: give one"),
     (["--frames", "3"], "--frames is for --source"),
     (["--source", "nowhere/scan"], "nowhere/scan"),
-    (["--method", "orb"], "--method: unknown odometry method 'orb' (known: kiss-icp, depth-icp)"),
+    (["--method", "orb"], "--method: unknown odometry method 'orb' (known: depth-icp, kiss-icp)"),
 ])
 def test_bad_recording_options_are_one_line_errors(args: list[str], says: str) -> None:
     done = subprocess.run([sys.executable, "-m", "runners.cli", "speed", "odometry", *args], cwd=REPO_ROOT,

@@ -44,7 +44,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("scfusion")
 
-METHODS = ("kiss-icp", "depth-icp")
+METHODS = ("depth-icp", "kiss-icp")
 INSTALL_HINT = "pip install -c constraints.txt -e '.[odometry]' (make setup installs it)"
 
 
