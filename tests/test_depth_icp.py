@@ -94,10 +94,19 @@ def test_vertex_and_normal_maps_of_a_tilted_plane() -> None:
     points, valid = vertex_map(depth, INTRINSICS, 4)
     assert valid.all() and points.shape == (HEIGHT // 4, WIDTH // 4, 3)
     np.testing.assert_allclose(points[..., 2], 2.0 + 0.5 * points[..., 0], atol=1e-5)
-    normals, usable = normal_map(points, valid, 0.5)
     expected = np.array([0.5, 0.0, -1.0]) / np.linalg.norm([0.5, 0.0, -1.0])  # facing the camera (negative z)
-    assert usable[1:-1, 1:-1].all() and not usable[0].any()
-    np.testing.assert_allclose(normals[usable], np.broadcast_to(expected, normals[usable].shape), atol=1e-4)
+    for offset in (1, 2):
+        normals, usable = normal_map(points, valid, 0.5, offset)
+        assert usable[offset:-offset, offset:-offset].all()
+        assert not usable[:offset].any() and not usable[:, -offset:].any()
+        np.testing.assert_allclose(normals[usable], np.broadcast_to(expected, normals[usable].shape), atol=1e-4)
+    # A depth edge: no normal where a difference spans it.
+    stepped = depth.copy()
+    stepped[:, WIDTH // 2 :] += 1.0
+    points, valid = vertex_map(stepped, INTRINSICS, 4)
+    _, usable = normal_map(points, valid, 0.05 * 4, 2)
+    edge = WIDTH // 8  # the grid column where the step starts
+    assert not usable[5, edge - 2 : edge + 2].any() and usable[5, edge - 4] and usable[5, edge + 3]
 
 
 def test_solve_symmetric_against_a_hand_computation() -> None:

@@ -36,12 +36,13 @@ ITERATIONS = (10, 6)  # Gauss-Newton steps on each grid
 MAX_PLANE_DISTANCE = 0.1  # m: a point farther than this from its keyframe plane is not associated
 CAUCHY_SCALE = 0.01  # m: residuals beyond about this count less and less
 NORMAL_JUMP = 0.05  # m per pixel of the grid: a larger step between neighbours is a depth edge, no normal
+NORMAL_OFFSET = 2  # grid cells each way of a normal's differences: a wider base averages the depth noise
 KEYFRAME_DISTANCE = 0.1  # m
 KEYFRAME_ANGLE_DEG = 10.0
 MOTION_PRIOR = 1e-3  # per correspondence, on the deviation from the guess (radians and metres): see align
 MIN_CORRESPONDENCES = 50  # fewer: this grid level stops (the pose so far is kept)
 CONVERGED_STEP = 1e-6  # the update's norm (radians and metres) below which a level stops
-BILATERAL = (5, 0.03, 4.5)  # diameter (pixels), sigma of depth (m), sigma of space (pixels)
+BILATERAL = (9, 0.03, 8.0)  # diameter (pixels), sigma of depth (m), sigma of space (pixels)
 # A frame with fewer valid depth pixels (or unusable intrinsics) is not registered, by either method
 # (KISS-ICP's keeps the previous pose, ours the constant-velocity guess).
 MIN_POINTS = 100
@@ -64,21 +65,25 @@ def vertex_map(depth: np.ndarray, intrinsics: np.ndarray, stride: int) -> tuple[
     return points, sampled > 0
 
 
-def normal_map(points: np.ndarray, valid: np.ndarray, jump: float) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals (facing the camera) from central differences of the vertex map, and where they
-    exist: the pixel and its four neighbours valid, no neighbour step longer than `jump`."""
+def normal_map(points: np.ndarray, valid: np.ndarray, jump: float, offset: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals (facing the camera) from central differences of the vertex map over `offset` grid
+    cells each way, and where they exist: the pixel and its four neighbours at that offset valid, no
+    difference longer than `jump` x offset (a depth edge). The outermost `offset` rows and columns have
+    none."""
+    o = offset
     normals = np.zeros_like(points)
     usable = np.zeros(valid.shape, bool)
-    across = points[1:-1, 2:] - points[1:-1, :-2]
-    down = points[2:, 1:-1] - points[:-2, 1:-1]
+    across = points[o:-o, 2 * o :] - points[o:-o, : -2 * o]
+    down = points[2 * o :, o:-o] - points[: -2 * o, o:-o]
     cross = np.cross(across, down)
     length = np.linalg.norm(cross, axis=-1)
-    inner = (valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1]
-             & (length > 0) & (np.linalg.norm(across, axis=-1) < jump) & (np.linalg.norm(down, axis=-1) < jump))
-    normals[1:-1, 1:-1] = cross / np.maximum(length, 1e-12)[..., None]
+    inner = (valid[o:-o, o:-o] & valid[o:-o, 2 * o :] & valid[o:-o, : -2 * o] & valid[2 * o :, o:-o]
+             & valid[: -2 * o, o:-o] & (length > 0) & (np.linalg.norm(across, axis=-1) < jump * o)
+             & (np.linalg.norm(down, axis=-1) < jump * o))
+    normals[o:-o, o:-o] = cross / np.maximum(length, 1e-12)[..., None]
     away = np.einsum("ijk,ijk->ij", normals, points) > 0
     normals[away] *= -1.0
-    usable[1:-1, 1:-1] = inner
+    usable[o:-o, o:-o] = inner
     return normals, usable
 
 
@@ -113,7 +118,7 @@ class _Keyframe:
         self.levels = {}
         for stride in STRIDES:
             points, valid = vertex_map(depth, intrinsics, stride)
-            normals, usable = normal_map(points, valid, NORMAL_JUMP * stride)
+            normals, usable = normal_map(points, valid, NORMAL_JUMP * stride, NORMAL_OFFSET)
             self.levels[stride] = (points.reshape(-1, 3), normals.reshape(-1, 3), usable.reshape(-1), usable.shape)
 
 
