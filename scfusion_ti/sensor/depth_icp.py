@@ -32,7 +32,7 @@ from scfusion_ti.config import OdometryConfig
 from scfusion_ti.geometry import affine_inverse, compose, intrinsics_problem
 
 STRIDES = (8, 4)  # pixel grids, coarse to fine: 80 x 60 and 160 x 120 points at 640 x 480
-ITERATIONS = (10, 6)  # Gauss-Newton steps on each grid
+ITERATIONS = (6, 4)  # Gauss-Newton steps on each grid (chosen on validation rooms: docs/RESULTS.md)
 MAX_PLANE_DISTANCE = 0.1  # m: a point farther than this from its keyframe plane is not associated
 CAUCHY_SCALE = 0.01  # m: residuals beyond about this count less and less
 NORMAL_JUMP = 0.05  # m per pixel of the grid: a larger step between neighbours is a depth edge, no normal
