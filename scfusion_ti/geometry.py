@@ -165,6 +165,14 @@ def intrinsics_problem(intrinsics: np.ndarray) -> str | None:
     return None
 
 
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    """The angle of a 3x3 rotation, degrees (atan2: accurate for small angles, unlike arccos)."""
+    sine = 0.5 * math.sqrt(float((rotation[2, 1] - rotation[1, 2]) ** 2 + (rotation[0, 2] - rotation[2, 0]) ** 2
+                                 + (rotation[1, 0] - rotation[0, 1]) ** 2))
+    cosine = 0.5 * (float(np.trace(rotation)) - 1.0)
+    return math.degrees(math.atan2(sine, cosine))
+
+
 def camera_rays(intrinsics: np.ndarray, width: int, height: int) -> np.ndarray:
     """(H, W, 3) camera-frame ray directions with z = 1 through pixel centres (u + 0, v + 0)."""
     fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]

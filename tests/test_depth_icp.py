@@ -9,13 +9,12 @@ import pytest
 
 from scfusion_ti.config import OdometryConfig
 from scfusion_ti.evaluation.trajectory import absolute_trajectory_error
-from scfusion_ti.geometry import intrinsics_matrix
+from scfusion_ti.geometry import intrinsics_matrix, rotation_angle_deg
 from scfusion_ti.sensor.depth_icp import (
     KEYFRAME_ANGLE_DEG,
     KEYFRAME_DISTANCE,
     DepthIcpOdometry,
     normal_map,
-    rotation_angle_deg,
     se3_exp,
     solve_symmetric,
     usable_depth,
@@ -63,7 +62,7 @@ def test_keyframes_follow_the_distance_and_angle_limits(orbit) -> None:
     # 3 degrees a frame: a new keyframe every 4 frames (over 10 degrees), never a longer run.
     assert len(starts) >= 3 and all(b - a <= 4 for a, b in zip(starts, starts[1:])), starts
     relative = np.linalg.inv(poses[starts[0]]) @ poses[starts[1]]
-    assert rotation_angle_deg(relative) > KEYFRAME_ANGLE_DEG or np.linalg.norm(relative[:3, 3]) > KEYFRAME_DISTANCE
+    assert rotation_angle_deg(relative[:3, :3]) > KEYFRAME_ANGLE_DEG or np.linalg.norm(relative[:3, 3]) > KEYFRAME_DISTANCE
 
 
 def test_a_frame_without_depth_keeps_the_constant_velocity_guess(orbit) -> None:
@@ -123,7 +122,7 @@ def test_se3_exp_is_rodrigues() -> None:
     transform = se3_exp(np.array([0.0, 0.0, np.pi / 2, 1.0, 2.0, 3.0]))
     np.testing.assert_allclose(transform[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
     np.testing.assert_allclose(transform[:3, 3], [1.0, 2.0, 3.0])
-    assert rotation_angle_deg(transform) == pytest.approx(90.0)
+    assert rotation_angle_deg(transform[:3, :3]) == pytest.approx(90.0)
 
 
 def test_the_odometry_stage_follows_a_simulated_walk() -> None:

@@ -10,11 +10,12 @@ this is the error a map made from it sees.)
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
+
+from scfusion_ti.geometry import rotation_angle_deg
 
 
 @dataclass(frozen=True)
@@ -32,12 +33,6 @@ class TrajectoryError:
         return {"frames": self.frames, "ate_rmse_m": self.rmse_m, "ate_mean_m": self.mean_m,
                 "ate_max_m": self.max_m, "final_m": self.final_m, "rotation_mean_deg": self.mean_deg,
                 "rotation_max_deg": self.max_deg, "path_m": self.path_m}
-
-
-def rotation_angle_deg(rotation: np.ndarray) -> float:
-    """The angle of a 3x3 rotation matrix, degrees."""
-    cosine = (float(np.trace(rotation)) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, cosine))))
 
 
 def absolute_trajectory_error(estimated: Mapping[int, np.ndarray],

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from scfusion_ti.config import OdometryConfig
-from scfusion_ti.geometry import affine_inverse, compose, intrinsics_problem
+from scfusion_ti.geometry import affine_inverse, compose, intrinsics_problem, rotation_angle_deg
 
 STRIDES = (8, 4)  # pixel grids, coarse to fine: 80 x 60 and 160 x 120 points at 640 x 480
 ITERATIONS = (6, 4)  # Gauss-Newton steps on each grid (chosen on validation rooms: docs/RESULTS.md)
@@ -103,11 +103,6 @@ def solve_symmetric(matrix: np.ndarray, vector: np.ndarray) -> np.ndarray:
     if values[0] <= 0.0:
         raise np.linalg.LinAlgError("matrix is not positive definite")
     return compose(vectors, compose(vectors.T, vector) / values)
-
-
-def rotation_angle_deg(transform: np.ndarray) -> float:
-    cosine = (np.trace(transform[:3, :3]) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
 
 
 class _Keyframe:
@@ -214,7 +209,7 @@ class DepthIcpOdometry:
             self._pose = pose
             from_keyframe = compose(affine_inverse(self._keyframe_pose), pose)
             if (np.linalg.norm(from_keyframe[:3, 3]) > KEYFRAME_DISTANCE
-                    or rotation_angle_deg(from_keyframe) > KEYFRAME_ANGLE_DEG):
+                    or rotation_angle_deg(from_keyframe[:3, :3]) > KEYFRAME_ANGLE_DEG):
                 self._keyframe, self._keyframe_pose = _Keyframe(smoothed, intrinsics), pose.copy()
         self.registered += 1
         self.seconds += time.perf_counter() - start

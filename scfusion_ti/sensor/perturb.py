@@ -36,6 +36,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from scfusion_ti.config import StreamConfig
+from scfusion_ti.geometry import rotation_angle_deg
 from scfusion_ti.sensor.frame import Frame
 from scfusion_ti.sensor.playback import SensorPlayback
 
@@ -59,14 +60,6 @@ def rotation_from_vector(vector: np.ndarray) -> np.ndarray:
     x, y, z = vector / angle
     skew = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     return np.eye(3) + math.sin(angle) * skew + (1.0 - math.cos(angle)) * (skew @ skew)
-
-
-def rotation_angle_deg(rotation: np.ndarray) -> float:
-    """The angle of a 3x3 rotation, degrees (atan2: accurate for small angles, unlike arccos)."""
-    sine = 0.5 * math.sqrt(float((rotation[2, 1] - rotation[1, 2]) ** 2 + (rotation[0, 2] - rotation[2, 0]) ** 2
-                                 + (rotation[1, 0] - rotation[0, 1]) ** 2))
-    cosine = 0.5 * (float(np.trace(rotation)) - 1.0)
-    return math.degrees(math.atan2(sine, cosine))
 
 
 @dataclass(frozen=True, slots=True)
