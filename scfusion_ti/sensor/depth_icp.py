@@ -165,7 +165,7 @@ def align(keyframe: _Keyframe, depth: np.ndarray, intrinsics: np.ndarray, guess:
                 update = -solve_symmetric(hessian, np.einsum("ni,n->i", weighted, residual) + prior * deviation)
             except np.linalg.LinAlgError:
                 break
-            if not np.all(np.isfinite(update)):  # e.g. intrinsics that put points at infinity: keep the pose so far
+            if not np.all(np.isfinite(update)):  # whatever the input, the pose stays finite: keep it so far
                 break
             deviation += update
             transform = compose(se3_exp(update), transform)
@@ -202,12 +202,10 @@ class DepthIcpOdometry:
             self._keyframe = _Keyframe(smoothed, intrinsics)
         else:
             guess = compose(affine_inverse(self._keyframe_pose), self._pose, self._motion)
-            pose = compose(self._keyframe_pose, align(self._keyframe, smoothed, intrinsics, guess))
-            if not np.all(np.isfinite(pose)):
-                pose = compose(self._pose, self._motion)
+            from_keyframe = align(self._keyframe, smoothed, intrinsics, guess)
+            pose = compose(self._keyframe_pose, from_keyframe)
             self._motion = compose(affine_inverse(self._pose), pose)
             self._pose = pose
-            from_keyframe = compose(affine_inverse(self._keyframe_pose), pose)
             if (np.linalg.norm(from_keyframe[:3, 3]) > KEYFRAME_DISTANCE
                     or rotation_angle_deg(from_keyframe[:3, :3]) > KEYFRAME_ANGLE_DEG):
                 self._keyframe, self._keyframe_pose = _Keyframe(smoothed, intrinsics), pose.copy()
