@@ -36,7 +36,7 @@ import numpy as np
 from scfusion_ti.config import OdometryConfig
 from scfusion_ti.errors import UserError
 from scfusion_ti.geometry import auto_up_axis, compose, world_to_map_for_up
-from scfusion_ti.sensor.depth_icp import MIN_POINTS, DepthIcpOdometry
+from scfusion_ti.sensor.depth_icp import MIN_POINTS, DepthIcpOdometry, usable_depth, vertex_map
 from scfusion_ti.sensor.frame import Frame
 
 if TYPE_CHECKING:
@@ -64,15 +64,9 @@ def depth_points(depth: np.ndarray, intrinsics: np.ndarray, stride: int = 1, min
                  max_depth: float = np.inf) -> np.ndarray:
     """(N, 3) float64 points in the camera's OpenCV axes (x right, y down, z forward) of every
     `stride`-th pixel of each row and column whose depth (metres along the optical axis) is within
-    [min_depth, max_depth]; holes (0) never count."""
-    sampled = depth[::stride, ::stride]
-    valid = (sampled > 0) & (sampled >= min_depth) & (sampled <= max_depth)
-    rows, columns = np.nonzero(valid)
-    z = sampled[rows, columns].astype(np.float64)
-    u = columns.astype(np.float64) * stride
-    v = rows.astype(np.float64) * stride
-    fx, fy, cx, cy = intrinsics[0, 0], intrinsics[1, 1], intrinsics[0, 2], intrinsics[1, 2]
-    return np.ascontiguousarray(np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=1))
+    [min_depth, max_depth]; holes (0) never count. depth-icp's back-projection, its valid pixels only."""
+    points, valid = vertex_map(usable_depth(depth, min_depth, max_depth), intrinsics, stride)
+    return np.ascontiguousarray(points[valid])
 
 
 class KissIcpOdometry:
