@@ -45,8 +45,9 @@ def train(
         None, "--augment/--no-augment", help="Horizontal flips and x/z swap (default: on)."
     ),
     init: Optional[Path] = typer.Option(
-        None, "--init", help="Start the generator from this checkpoint's weights (same width), e.g. the shipped "
-        "scfusion_ti/weights/completion.pt; a resumed run keeps its own weights.",
+        None, "--init", help="Start the generator from this checkpoint's weights, e.g. the shipped "
+        "scfusion_ti/weights/completion.pt; a narrower unet3d / plan2d checkpoint is widened to --width "
+        "(the same function, more channels); a resumed run keeps its own weights.",
     ),
     balance: Optional[float] = typer.Option(
         None, "--balance",

@@ -142,6 +142,25 @@ def test_user_mistakes_are_one_line_errors(data16: Path, tmp_path: Path) -> None
     assert done.stderr.strip().count("\n") == 0 and "not a readable checkpoint" in done.stderr
 
 
+def test_init_widens_a_narrower_light_checkpoint(data16: Path, tmp_path: Path) -> None:
+    from scfusion_ti.completion.train import _Run
+
+    first = tmp_path / "narrow"
+    _ok("train", data16, "--out", first, "--steps", "1", "--arch", "unet3d", *TINY)
+    narrow = load_checkpoint(first / "last.pt").network
+    (tmp_path / "wide").mkdir()
+    run = _Run(data16, tmp_path / "wide", {"arch": "unet3d", "width": 0.5, "crop": 16, "init": str(first / "last.pt")},
+               {}, False)
+    wide = run.trainer.generator.eval()
+    assert wide.width == 0.5 and wide.stem[0].out_channels == 2 * narrow.stem[0].out_channels
+    x = torch.rand(1, 2, 16, 16, 16, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        assert torch.allclose(wide.logits(x), narrow.logits(x), atol=1e-4)
+    result = _invoke("train", data16, "--steps", "1", "--out", tmp_path / "n", "--init", first / "last.pt",
+                     "--arch", "unet3d", "--width", "0.125", *TINY[2:])
+    assert isinstance(result.exception, UserError) and "only a light arch's narrower checkpoint" in str(result.exception)
+
+
 def test_a_run_from_before_balanced_sampling_resumes_uniform(tmp_path: Path) -> None:
     from scfusion_ti.completion.train import TrainOptions, _resumed_options
 
@@ -167,7 +186,9 @@ def test_init_starts_the_generator_from_a_checkpoint(data16: Path, tmp_path: Pat
         assert isinstance(result.exception, UserError), result.output
         return str(result.exception)
 
-    assert "width 0.25, 0.5 was asked for" in error("--out", tmp_path / "w", "--init", first / "last.pt", "--width", "0.5")
+    # The paper's arch cannot be widened (light.widen handles the light archs' layers only).
+    assert "width 0.25, --width 0.5 was asked for" in error("--out", tmp_path / "w", "--init", first / "last.pt",
+                                                           "--width", "0.5")
     assert "--init checkpoint not found" in error("--out", tmp_path / "m", "--init", tmp_path / "none.pt")
     assert "cannot start a 'base' run" in error("--out", tmp_path / "b", "--init", first / "last.pt", "--width", "0.25",
                                                "--variant", "base")

@@ -21,6 +21,7 @@ from scfusion_ti.completion.light import (
     depth_to_space3d,
     fold_batch_norms,
     space_to_depth3d,
+    widen,
 )
 from scfusion_ti.completion.network import ARCHS, build_network
 from scfusion_ti.completion.predictor import Completer, load_completer
@@ -200,6 +201,44 @@ def test_light_network_memorises_two_submaps(arch: str, one_thread: None) -> Non
     confusion = sum(confusion_matrix(target[i], completer.complete(inputs[i]).labels) for i in range(2))
     assert last.nll < 0.2 * first.nll
     assert mean_iou(confusion) >= 0.9, f"{arch}: mean IoU {mean_iou(confusion):.3f}"
+
+
+@pytest.mark.parametrize("arch", sorted(LIGHT_ARCHS))
+def test_a_widened_network_computes_what_the_narrow_one_computes(arch: str, one_thread: None) -> None:
+    narrow = small(arch)
+    _randomise_norms(narrow)
+    wide = widen(narrow, 0.8, seed=3)
+    assert wide.width == 0.8 and sum(p.numel() for p in wide.parameters()) > 2 * sum(
+        p.numel() for p in narrow.parameters())
+    x = torch.from_numpy(np.stack([blocky_submaps(1, 16, seed=s).network_input(0) for s in (5, 6)]))
+    for train_mode in (False, True):  # running statistics, and the batch's own statistics
+        narrow.train(train_mode)
+        wide.train(train_mode)
+        with torch.no_grad():
+            assert torch.allclose(wide.logits(x), narrow.logits(x), atol=1e-4), f"train mode {train_mode}"
+
+
+def test_the_copies_of_a_widened_channel_part_in_training(one_thread: None) -> None:
+    # Each copy's incoming weights start equal to its original's; only unequal shares in the layers
+    # that read them make their gradients differ (Adam's step ignores a common scale).
+    wide = widen(small("plan2d"), 0.8, seed=3)
+    stem = wide.stem[0].weight  # out channels 24 -> 38 at width 0.5 -> 0.8
+    old = 24
+    copies = [(j, i) for j in range(old, stem.shape[0]) for i in range(old) if torch.equal(stem[j], stem[i])]
+    assert len(copies) == stem.shape[0] - old  # every new channel is a copy of one old channel
+    optimiser = torch.optim.Adam(wide.parameters(), lr=1e-3)
+    x = torch.from_numpy(np.stack([blocky_submaps(1, 16, seed=s).network_input(0) for s in (5, 6)]))
+    target = torch.from_numpy(np.stack([blocky_submaps(1, 16, seed=s).target[0] for s in (5, 6)]).astype(np.int64))
+    for _ in range(3):  # Adam's first step is lr * sign(gradient): equal for many copies whatever the shares
+        optimiser.zero_grad()
+        torch.nn.functional.cross_entropy(wide.logits(x), target).backward()
+        optimiser.step()
+    assert all(not torch.allclose(stem[j], stem[i], atol=1e-6) for j, i in copies)
+
+
+def test_widen_refuses_to_narrow() -> None:
+    with pytest.raises(ValueError, match="widen makes networks wider"):
+        widen(small("unet3d"), 0.25)
 
 
 def test_a_loaded_light_checkpoint_runs_folded_and_labels_as_the_trained_network(tmp_path: Path,

@@ -253,4 +253,67 @@ def fold_batch_norms(network: nn.Module) -> nn.Module:
     return network
 
 
+def _channel_map(old: int, new: int, generator: torch.Generator) -> torch.Tensor:
+    """Net2WiderNet's mapping of a layer's `new` channels to its `old` ones: the old ones first,
+    then copies of old channels drawn at random (each at most once while there are enough)."""
+    extra = new - old
+    if extra <= old:
+        copies = torch.randperm(old, generator=generator)[:extra]
+    else:
+        copies = torch.randint(old, (extra,), generator=generator)
+    return torch.cat((torch.arange(old), copies))
+
+
+def _split_fractions(shape: torch.Size, in_axis: int, in_map: torch.Tensor, old_in: int, noise: float,
+                     generator: torch.Generator) -> torch.Tensor:
+    """Per weight element, the share of the old weight a copy of its input channel takes: random
+    around 1 / copies, summing to 1 over the copies of each input channel (so the widened layer
+    computes the same). Random per element: with equal shares the copies would get the same
+    gradients (Adam's step is scale-free) and stay copies."""
+    shares = 1.0 + noise * torch.randn(shape, generator=generator)
+    shares = shares.clamp_min(0.1)
+    totals = torch.zeros(shape[:in_axis] + (old_in,) + shape[in_axis + 1:]).index_add_(in_axis, in_map, shares)
+    return shares / totals.index_select(in_axis, in_map)
+
+
+def widen(source: _LightNet, width: float, noise: float = 0.1, seed: int = 0) -> _LightNet:
+    """A wider network of source's arch that computes what `source` computes (up to float rounding,
+    in eval and in train mode): every layer's channels are the old ones and random copies of them
+    (Net2WiderNet, Chen et al. 2016), each consumer splitting an input's weight among its copies.
+    For growing a trained network into a larger one that trains on from there."""
+    if width < source.width:
+        raise ValueError(f"widen makes networks wider: width {width:g} < {source.width:g}")
+    target = type(source)(width, source.num_classes, **source.arch_options)
+    generator = torch.Generator().manual_seed(seed)
+    maps: dict[tuple[int, int], torch.Tensor] = {}
+
+    def channel_map(old: int, new: int) -> torch.Tensor:
+        if old == new:
+            return torch.arange(old)
+        if (old, new) not in maps:  # one map per channel count: a level's tensors stay copies of one another
+            maps[(old, new)] = _channel_map(old, new, generator)
+        return maps[(old, new)]
+
+    old_modules = dict(source.named_modules())
+    with torch.no_grad():
+        for name, new in target.named_modules():
+            old = old_modules[name]
+            if isinstance(new, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose2d, nn.ConvTranspose3d)):
+                transposed = isinstance(new, (nn.ConvTranspose2d, nn.ConvTranspose3d))
+                in_axis, out_axis = (0, 1) if transposed else (1, 0)
+                in_map = channel_map(old.in_channels, new.in_channels)
+                out_map = channel_map(old.out_channels, new.out_channels)
+                weight = old.weight.index_select(out_axis, out_map).index_select(in_axis, in_map)
+                new.weight.copy_(weight * _split_fractions(weight.shape, in_axis, in_map, old.in_channels,
+                                                           noise, generator))
+                if new.bias is not None:
+                    new.bias.copy_(old.bias.index_select(0, out_map))
+            elif isinstance(new, (nn.BatchNorm2d, nn.BatchNorm3d)):
+                out_map = channel_map(old.num_features, new.num_features)
+                for key in ("weight", "bias", "running_mean", "running_var"):
+                    getattr(new, key).copy_(getattr(old, key).index_select(0, out_map))
+                new.num_batches_tracked.copy_(old.num_batches_tracked)
+    return target
+
+
 LIGHT_ARCHS: dict[str, type[_LightNet]] = {UNet3DLite.arch: UNet3DLite, PlanUNet2D.arch: PlanUNet2D}

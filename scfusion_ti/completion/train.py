@@ -37,6 +37,7 @@ from scfusion_ti.completion.crops import CropSampler
 from scfusion_ti.completion.curve import plot_training_curve
 from scfusion_ti.completion.discriminator import MIN_SIDE
 from scfusion_ti.completion.evaluate import split_confusions
+from scfusion_ti.completion.light import LIGHT_ARCHS, widen
 from scfusion_ti.completion.losses import GAN_WEIGHT
 from scfusion_ti.completion.network import ARCHS, DEFAULT_WIDTHS, PAPER_ARCH, VARIANTS, check_arch
 from scfusion_ti.completion.predictor import Completer
@@ -207,15 +208,23 @@ class _Run:
         return {"height": height}
 
     def _start_from(self, path: Path) -> None:
-        """The generator's weights from checkpoint `path` (same width; `full` trains a `gated`
-        generator, so it may start from one); optimiser and discriminator start fresh."""
+        """The generator's weights from checkpoint `path` (`full` trains a `gated` generator, so it
+        may start from one); optimiser and discriminator start fresh. A light arch's checkpoint of a
+        smaller width is widened first (light.widen: the same function, more channels)."""
         if not path.is_file():
             raise UserError(f"{path}: --init checkpoint not found")
         generator_variant = "gated" if self.options.variant == "full" else self.options.variant
-        loaded = load_checkpoint(path, width=self.options.width, arch=self.options.arch)
+        loaded = load_checkpoint(path, arch=self.options.arch)
+        network, width = loaded.network, self.options.width
+        if abs(loaded.info.width - width) > 1e-9:
+            if self.options.arch not in LIGHT_ARCHS or loaded.info.width > width:
+                raise UserError(f"{path}: the checkpoint has width {loaded.info.width:g}, --width {width:g} was asked "
+                                f"for (only a light arch's narrower checkpoint can be widened)")
+            network = widen(network, width, seed=self.options.seed)
+            log.info("generator widened from width %g to %g", loaded.info.width, width)
         if loaded.info.variant not in (self.options.variant, generator_variant):
             raise UserError(f"{path}: a '{loaded.info.variant}' network cannot start a '{self.options.variant}' run")
-        self.trainer.generator.load_state_dict(loaded.network.state_dict())
+        self.trainer.generator.load_state_dict(network.state_dict())
         log.info("generator starts from %s (step %d, data %s)", path, loaded.info.step, loaded.info.data_sha256[:12])
 
     def _stored_training(self, resume: bool) -> dict[str, Any] | None:
