@@ -43,7 +43,7 @@ def completion(
     ),
     sweep: bool = typer.Option(False, "--sweep", help="The width table over the default sweep of widths."),
     arch: Optional[list[str]] = typer.Option(
-        None, "--arch", help="Architecture to time against the paper's (repeatable): the arch table."
+        None, "--arch", help="Architecture to time against the paper's, ARCH or ARCH:WIDTH (repeatable): the arch table."
     ),
     archs: bool = typer.Option(False, "--archs", help="The arch table over every CPU-sized architecture."),
     threads: int = typer.Option(2, "--threads", help="torch intra-op threads (and every engine's)."),
@@ -62,7 +62,8 @@ def completion(
     Examples: scfusion speed completion --threads 2;
     scfusion speed completion --engine onnxruntime --engine openvino;
     scfusion speed completion --threads 2 --width 0.4 --width 0.375;
-    scfusion speed completion --threads 2 --archs
+    scfusion speed completion --threads 2 --archs;
+    scfusion speed completion --threads 2 --arch plan2d --arch plan2d:1.4
     """
     check_settings(threads, repeats, warmup, size)
     check_threads(threads, "--threads", zero_means=None)
@@ -85,7 +86,7 @@ def completion(
 
 def _arch_table(names: list[str], size: int, threads: int, threads_in_effect: int, torch_version: str,
                 repeats: int, warmup: int) -> None:
-    typer.echo(f"completion architectures, gated, default widths, batch norms folded, {size}^3 sub-map, "
+    typer.echo(f"completion architectures, gated, default widths unless given, batch norms folded, {size}^3 sub-map, "
                f"torch {torch_version}, {threads_in_effect} thread(s) of {os.cpu_count()} CPUs, "
                f"median of {repeats} round-robin rounds after {warmup} warm-up")
     rows = time_archs(names, sample_submap(size), repeats, warmup)
@@ -96,7 +97,7 @@ def _arch_table(names: list[str], size: int, threads: int, threads_in_effect: in
         speedup = rows[0].timing.median_ms / row.timing.median_ms
         verdict = ("met" if speedup >= TARGET_SPEEDUP and row.timing.median_ms <= TARGET_MS else "missed") \
             if judged else "not judged at this size / thread count"
-        typer.echo(f"{row.arch}: {speedup:.2f} x faster than {rows[0].arch} in this run, {row.timing.median_ms:.0f} ms "
+        typer.echo(f"{row.arch} {row.width:g}: {speedup:.2f} x faster than {rows[0].arch} in this run, {row.timing.median_ms:.0f} ms "
                    f"per box; target >= {TARGET_SPEEDUP:g} x and <= {TARGET_MS:g} ms per 64^3 box on 2 threads: "
                    f"{verdict}")
 

@@ -280,3 +280,21 @@ def test_bench_completion_prints_the_arch_table_with_counted_flops() -> None:
     assert result.output.count("not judged at this size") == len(ARCHS) - 1
     with pytest.raises(UserError, match="unknown arch 'bogus'"):
         archs_to_time(["bogus"])
+    for bad in ("plan2d:wide", "plan2d:0", "plan2d:9"):
+        with pytest.raises(UserError, match="the width must be a number"):
+            archs_to_time([bad])
+
+
+def test_bench_completion_times_an_arch_at_a_given_width() -> None:
+    from typer.testing import CliRunner
+
+    from runners.cli import app
+
+    result = CliRunner().invoke(app, ["speed", "completion", "--arch", "plan2d", "--arch", "plan2d:1.4", "--size", "16",
+                                      "--repeats", "1", "--warmup", "0", "--threads", "1"])
+    assert result.exit_code == 0, f"{result.output}\n{result.exception!r}"
+    rows = [line.split("|")[1:-1] for line in result.output.splitlines() if line.startswith("| plan2d")]
+    assert [(r[1].strip(), int(r[3].replace(",", ""))) for r in rows] == [
+        (str(w), sum(p.numel() for p in fold_batch_norms(build_network("plan2d", "gated", float(w), height=16).eval())
+                     .parameters()))
+        for w in (1, 1.4)]

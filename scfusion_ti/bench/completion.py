@@ -16,6 +16,7 @@ like with like on a busy machine; the plain module forward (fast path off) can b
 
 from __future__ import annotations
 
+import math
 import statistics
 import time
 from dataclasses import dataclass
@@ -253,29 +254,47 @@ class ArchTiming:
     timing: ForwardTiming
 
 
+def parse_arch_spec(spec: str) -> tuple[str, Optional[float]]:
+    """`ARCH` or `ARCH:WIDTH` -> (arch, width or None for the arch's default); a UserError otherwise."""
+    from scfusion_ti.completion.network import ARCHS
+
+    name, _, width_text = spec.partition(":")
+    if name not in ARCHS:
+        raise UserError(f"speed completion: unknown arch '{name}' (one of {', '.join(ARCHS)})")
+    if not width_text:
+        return name, None
+    try:
+        width = float(width_text)
+    except ValueError:
+        width = math.nan
+    if not (0 < width <= 4):
+        raise UserError(f"speed completion: --arch {spec}: the width must be a number in (0, 4]")
+    return name, width
+
+
 def archs_to_time(names: Optional[list[str]]) -> list[str]:
-    """The paper's arch (the reference) first, then the archs named (default: every CPU-sized one);
-    a UserError for a name that is not an arch."""
+    """The paper's arch (the reference) first, then the archs named, each `ARCH` or `ARCH:WIDTH`
+    (default: every CPU-sized one at its default width); a UserError for a spec that is not one."""
     from scfusion_ti.completion.network import ARCHS, PAPER_ARCH
 
-    unknown = [n for n in names or [] if n not in ARCHS]
-    if unknown:
-        raise UserError(f"speed completion: unknown arch '{unknown[0]}' (one of {', '.join(ARCHS)})")
+    for name in names or []:
+        parse_arch_spec(name)
     wanted = names or [a for a in ARCHS if a != PAPER_ARCH]
     return [PAPER_ARCH] + [n for n in dict.fromkeys(wanted) if n != PAPER_ARCH]
 
 
-def inference_network(arch: str, size: int) -> "CompletionNet":
-    """A freshly initialised `arch` network at its default width for boxes of side `size`, in the
-    form the product runs it (batch norms folded)."""
+def inference_network(spec: str, size: int) -> "CompletionNet":
+    """A freshly initialised network of `spec` (`ARCH`: its default width, or `ARCH:WIDTH`) for boxes
+    of side `size`, in the form the product runs it (batch norms folded)."""
     import torch
 
     from scfusion_ti.completion.light import fold_batch_norms
     from scfusion_ti.completion.network import PAPER_ARCH, build_network
 
+    arch, width = parse_arch_spec(spec)
     torch.manual_seed(0)
     options = {"height": size} if arch == "plan2d" else {}
-    network = build_network(arch, "gated", None, **options).eval()
+    network = build_network(arch, "gated", width, **options).eval()
     return network if arch == PAPER_ARCH else fold_batch_norms(network)
 
 
@@ -300,7 +319,7 @@ def time_archs(names: list[str], submap: np.ndarray, repeats: int, warmup: int) 
     networks = [inference_network(name, submap.shape[2]) for name in names]
     gflops = [forward_gflop(network, submap) for network in networks]
     timings = time_round_robin([Completer(network) for network in networks], submap, repeats, warmup)
-    return [ArchTiming(name, network.width, gflop, count_parameters(network), timing)
+    return [ArchTiming(parse_arch_spec(name)[0], network.width, gflop, count_parameters(network), timing)
             for name, network, gflop, timing in zip(names, networks, gflops, timings)]
 
 
