@@ -17,7 +17,7 @@ def train(
     data: Path = typer.Argument(..., help="Training data folder (manifest.json + shards)."),
     out: Path = typer.Option(..., "--out", help="Run folder: last.pt, best.pt, train_log.csv, training_curve.png."),
     arch: Optional[str] = typer.Option(
-        None, "--arch", help="scfusion (the paper's encoder) | unet3d | plan2d (default: network.arch, else scfusion)."
+        None, "--arch", help="scfusion (the paper's encoder) | unet3d | plan2d (default: network.arch, else plan2d, the shipped network's)."
     ),
     variant: Optional[str] = typer.Option(None, "--variant", help="base | gated | full (default: network.variant, else gated)."),
     width: Optional[float] = typer.Option(

@@ -18,7 +18,8 @@ from scfusion_ti.completion.checkpoint import load_checkpoint
 from scfusion_ti.completion.synthetic import write_synthetic_dataset
 from scfusion_ti.errors import UserError
 
-TINY = ["--width", "0.25", "--crop", "16", "--batch-size", "2", "--accumulation", "2", "--threads", "1"]
+# The paper's arch (its variants and discriminator are what most of these tests exercise); the default is plan2d.
+TINY = ["--width", "0.25", "--crop", "16", "--batch-size", "2", "--accumulation", "2", "--threads", "1", "--arch", "scfusion"]
 
 
 pytestmark = pytest.mark.usefixtures("restore_torch_threads")
@@ -103,7 +104,7 @@ def test_full_variant_trains_its_discriminator(tmp_path: Path) -> None:
     data = tmp_path / "data32"
     write_synthetic_dataset(data, {"train": 2, "val": 1, "test": 1}, size=32, seed=2)
     run = tmp_path / "full"
-    _ok("train", data, "--out", run, "--variant", "full", "--width", "0.125", "--crop", "24", "--steps", "2",
+    _ok("train", data, "--out", run, "--arch", "scfusion", "--variant", "full", "--width", "0.125", "--crop", "24", "--steps", "2",
         "--batch-size", "1", "--accumulation", "2", "--threads", "1")
     rows = _rows(run)
     assert all(r["gan_generator"] and r["gan_discriminator"] for r in rows)
@@ -120,7 +121,7 @@ def test_user_mistakes_are_one_line_errors(data16: Path, tmp_path: Path) -> None
 
     run = tmp_path / "run"
     assert "nothing to resume" in error("train", data16, "--out", run, "--steps", "1", "--resume")
-    assert "needs at least 24" in error("train", data16, "--out", run, "--variant", "full", "--crop", "16",
+    assert "needs at least 24" in error("train", data16, "--out", run, "--arch", "scfusion", "--variant", "full", "--crop", "16",
                                         "--steps", "1")
     assert "give a budget" in error("train", data16, "--out", run, "--variant", "gated")
     assert "data folder not found" in error("train", tmp_path / "absent", "--out", run, "--steps", "1")
@@ -146,7 +147,7 @@ def test_init_widens_a_narrower_light_checkpoint(data16: Path, tmp_path: Path) -
     from scfusion_ti.completion.train import _Run
 
     first = tmp_path / "narrow"
-    _ok("train", data16, "--out", first, "--steps", "1", "--arch", "unet3d", *TINY)
+    _ok("train", data16, "--out", first, "--steps", "1", *TINY, "--arch", "unet3d")
     narrow = load_checkpoint(first / "last.pt").network
     (tmp_path / "wide").mkdir()
     run = _Run(data16, tmp_path / "wide", {"arch": "unet3d", "width": 0.5, "crop": 16, "init": str(first / "last.pt")},
@@ -157,7 +158,7 @@ def test_init_widens_a_narrower_light_checkpoint(data16: Path, tmp_path: Path) -
     with torch.no_grad():
         assert torch.allclose(wide.logits(x), narrow.logits(x), atol=1e-4)
     result = _invoke("train", data16, "--steps", "1", "--out", tmp_path / "n", "--init", first / "last.pt",
-                     "--arch", "unet3d", "--width", "0.125", *TINY[2:])
+                     "--width", "0.125", *TINY[2:], "--arch", "unet3d")
     assert isinstance(result.exception, UserError) and "only a light arch's narrower checkpoint" in str(result.exception)
 
 
@@ -176,13 +177,14 @@ def test_init_starts_the_generator_from_a_checkpoint(data16: Path, tmp_path: Pat
     _ok("train", data16, "--out", first, "--steps", "2", *TINY)
     start = load_checkpoint(first / "last.pt").network.state_dict()
     (tmp_path / "second").mkdir()
-    run = _Run(data16, tmp_path / "second", {"width": 0.25, "crop": 16, "init": str(first / "last.pt")}, {}, False)
+    run = _Run(data16, tmp_path / "second", {"arch": "scfusion", "width": 0.25, "crop": 16, "init": str(first / "last.pt")},
+               {}, False)
     for name, tensor in run.trainer.generator.state_dict().items():
         assert torch.equal(tensor, start[name]), name
     assert run.trainer.generator_optimiser.state_dict()["state"] == {}  # the optimiser starts fresh
 
     def error(*args: object) -> str:
-        result = _invoke("train", data16, "--steps", "1", "--crop", "16", *args)
+        result = _invoke("train", data16, "--steps", "1", "--crop", "16", "--arch", "scfusion", *args)
         assert isinstance(result.exception, UserError), result.output
         return str(result.exception)
 

@@ -43,7 +43,9 @@ STEPS, POISONED = 5, 2  # POISONED: a step whose gradients one rank makes infini
 LR, BETAS = OPTIMISER_PRESETS["authors"]
 FULL_SIDE, FULL_MICRO_BATCHES = 24, 2  # the discriminator needs 24^3; one micro-batch per rank
 # Four micro-batches over two ranks: each accumulates two before the sum.
-CLI = ["--variant", "gated", "--width", "0.125", "--crop", "16", "--batch-size", "1", "--accumulation", "4",
+# The paper's arch: its instance norms keep no running statistics. A batch-norm arch (plan2d, the default) trains the
+# same weights on two ranks, but rank 0's running statistics see only its own micro-batches (docs/TRAINING.md).
+CLI = ["--arch", "scfusion", "--variant", "gated", "--width", "0.125", "--crop", "16", "--batch-size", "1", "--accumulation", "4",
        "--optimiser", "authors", "--precision", "fp32", "--val-every", "0", "--threads", "1"]
 TOL = 1e-4
 

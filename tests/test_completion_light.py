@@ -170,7 +170,8 @@ def test_checkpoints_without_an_arch_are_the_papers(tmp_path: Path) -> None:
 
 
 def test_train_options_resolve_the_arch_width_and_schedule() -> None:
-    assert TrainOptions().width == 0.375
+    assert TrainOptions().arch == "plan2d" and TrainOptions().width == 1.0  # the shipped network's arch
+    assert TrainOptions(arch="scfusion").width == 0.375
     assert TrainOptions(arch="unet3d").width == 1.0
     with pytest.raises(UserError, match="--arch"):
         TrainOptions(arch="unet3d", variant="full")

@@ -54,7 +54,7 @@ LOG_COLUMNS = ("step", "wall_s", "loss", "nll", "gan_generator", "gan_discrimina
 
 @dataclass(frozen=True)
 class TrainOptions:
-    arch: str = PAPER_ARCH
+    arch: str = "plan2d"  # the shipped network's arch (make train-network); scfusion: the paper's encoder
     variant: str = "gated"  # the shipped weights' (docs/RESULTS.md: the GAN did not help here)
     width: float | None = None  # None: the arch's default (network.DEFAULT_WIDTHS)
     crop: int = 32  # in x and z
