@@ -143,6 +143,12 @@ def test_user_mistakes_are_one_line_errors(data16: Path, tmp_path: Path) -> None
     assert done.stderr.strip().count("\n") == 0 and "not a readable checkpoint" in done.stderr
 
 
+def test_train_defaults_to_the_shipped_networks_arch(data16: Path, tmp_path: Path) -> None:
+    _ok("train", data16, "--out", tmp_path / "default", "--steps", "1", *TINY[:-2])  # TINY less its --arch
+    info = load_checkpoint(tmp_path / "default" / "last.pt").info
+    assert (info.arch, info.width, info.arch_options) == ("plan2d", 0.25, {"height": 16})
+
+
 def test_init_widens_a_narrower_light_checkpoint(data16: Path, tmp_path: Path) -> None:
     from scfusion_ti.completion.train import _Run
 
