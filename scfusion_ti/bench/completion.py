@@ -319,8 +319,8 @@ def time_archs(names: list[str], submap: np.ndarray, repeats: int, warmup: int) 
     networks = [inference_network(name, submap.shape[2]) for name in names]
     gflops = [forward_gflop(network, submap) for network in networks]
     timings = time_round_robin([Completer(network) for network in networks], submap, repeats, warmup)
-    return [ArchTiming(parse_arch_spec(name)[0], network.width, gflop, count_parameters(network), timing)
-            for name, network, gflop, timing in zip(names, networks, gflops, timings)]
+    return [ArchTiming(network.arch, network.width, gflop, count_parameters(network), timing)
+            for network, gflop, timing in zip(networks, gflops, timings)]
 
 
 def arch_table(rows: list[ArchTiming]) -> list[str]:
