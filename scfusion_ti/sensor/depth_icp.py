@@ -105,14 +105,22 @@ def solve_symmetric(matrix: np.ndarray, vector: np.ndarray) -> np.ndarray:
     return compose(vectors, compose(vectors.T, vector) / values)
 
 
+Grids = dict[int, tuple[np.ndarray, np.ndarray]]  # stride -> vertex_map's (points, valid)
+
+
+def vertex_maps(depth: np.ndarray, intrinsics: np.ndarray) -> Grids:
+    """The frame's vertex maps on each grid of STRIDES: computed once per frame, for its alignment
+    and, when it becomes the keyframe, for its normals."""
+    return {stride: vertex_map(depth, intrinsics, stride) for stride in STRIDES}
+
+
 class _Keyframe:
     """A keyframe's vertex and normal maps on each grid of STRIDES, flat (row after row), with
     each grid's (height, width)."""
 
-    def __init__(self, depth: np.ndarray, intrinsics: np.ndarray) -> None:
+    def __init__(self, grids: Grids) -> None:
         self.levels = {}
-        for stride in STRIDES:
-            points, valid = vertex_map(depth, intrinsics, stride)
+        for stride, (points, valid) in grids.items():
             normals, usable = normal_map(points, valid, NORMAL_JUMP * stride, NORMAL_OFFSET)
             self.levels[stride] = (points.reshape(-1, 3), normals.reshape(-1, 3), usable.reshape(-1), usable.shape)
 
@@ -139,7 +147,7 @@ def _associate(keyframe: _Keyframe, stride: int, moved: np.ndarray, intrinsics: 
     return moved[close], normals[close], residual[close]
 
 
-def align(keyframe: _Keyframe, depth: np.ndarray, intrinsics: np.ndarray, guess: np.ndarray) -> np.ndarray:
+def align(keyframe: _Keyframe, grids: Grids, intrinsics: np.ndarray, guess: np.ndarray) -> np.ndarray:
     """The frame's camera-to-keyframe-camera transform, refined from `guess`.
 
     The motion prior: each step minimises the plane distances plus MOTION_PRIOR x (correspondences)
@@ -150,7 +158,7 @@ def align(keyframe: _Keyframe, depth: np.ndarray, intrinsics: np.ndarray, guess:
     transform = guess.copy()
     deviation = np.zeros(6)
     for stride, iterations in zip(STRIDES, ITERATIONS):
-        points, valid = vertex_map(depth, intrinsics, stride)
+        points, valid = grids[stride]
         points = points[valid]
         for _ in range(iterations):
             moved = np.einsum("ij,nj->ni", transform[:3, :3], points) + transform[:3, 3]
@@ -197,18 +205,18 @@ class DepthIcpOdometry:
             self.coasted += 1
             self._pose = compose(self._pose, self._motion)
             return self._pose.copy()
-        smoothed = cv2.bilateralFilter(depth, *BILATERAL)
+        grids = vertex_maps(cv2.bilateralFilter(depth, *BILATERAL), intrinsics)
         if self._keyframe is None:
-            self._keyframe = _Keyframe(smoothed, intrinsics)
+            self._keyframe = _Keyframe(grids)
         else:
             guess = compose(affine_inverse(self._keyframe_pose), self._pose, self._motion)
-            from_keyframe = align(self._keyframe, smoothed, intrinsics, guess)
+            from_keyframe = align(self._keyframe, grids, intrinsics, guess)
             pose = compose(self._keyframe_pose, from_keyframe)
             self._motion = compose(affine_inverse(self._pose), pose)
             self._pose = pose
             if (np.linalg.norm(from_keyframe[:3, 3]) > KEYFRAME_DISTANCE
                     or rotation_angle_deg(from_keyframe[:3, :3]) > KEYFRAME_ANGLE_DEG):
-                self._keyframe, self._keyframe_pose = _Keyframe(smoothed, intrinsics), pose.copy()
+                self._keyframe, self._keyframe_pose = _Keyframe(grids), pose.copy()
         self.registered += 1
         self.seconds += time.perf_counter() - start
         return self._pose.copy()
