@@ -177,6 +177,14 @@ class FusionConfig(_Section):
     completion_probability: float = Field(0.51, gt=0.5, lt=1, description="p of a predicted-occupied voxel")
     completion_weight: float = Field(1.0, gt=0, description="depth weight given to a completed unknown voxel")
     label_weight_max: float = Field(10.0, gt=0, description="W_max")
+    border_voxels: int = Field(
+        16, ge=0, description="ours: a prediction's label confidence ramps down over this many voxels towards the "
+        "box's four side faces (x and z), where the network saw less context; chosen on validation rooms "
+        "900..909 (docs/RESULTS.md); 0: off, the paper's uniform confidence",
+    )
+    border_weight: float = Field(
+        0.02, gt=0, le=1, description="the confidence factor at a side face, when border_voxels > 0"
+    )
 
 
 class CRFConfig(_Section):

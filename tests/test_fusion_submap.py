@@ -30,7 +30,9 @@ FRAME = 42
 
 @pytest.fixture(scope="module")
 def config() -> Config:
-    return load_config(overrides=["map.extent=[1.6, 1.6, 1.6]", "map.below_camera=0.8", f"submap.size={SIZE}"])
+    # The paper's rules, uniform confidence; the border ramp (ours) has its own test at the end.
+    return load_config(overrides=["map.extent=[1.6, 1.6, 1.6]", "map.below_camera=0.8", f"submap.size={SIZE}",
+                                  "fusion.border_voxels=0"])
 
 
 @pytest.fixture(scope="module")
@@ -325,3 +327,24 @@ def test_fusion_never_changes_occupancy_observed_by_depth(
     # Nothing outside the box changes at all.
     outside = ~in_box(anchor, occupancy_map.shape)
     assert_unchanged(before, after, tuple(before), where=outside)
+
+
+def test_border_voxels_scale_the_label_confidence_towards_the_side_faces(occupancy_map, config):
+    """fusion.border_voxels=4, border_weight=0.25: a uniform prediction (label 5, c = 0.8) into unknown
+    voxels leaves W = 0.8 * f, with f by hand from each voxel's distance d to the nearer x or z face of
+    the box (0 at the face): 0.25 + 0.75 * min(d / 4, 1), the lesser of x and z; y (up) plays no part.
+    Occupancy and depth weight are completed as without it."""
+    settings = config.fusion.model_copy(update={"border_voxels": 4, "border_weight": 0.25})
+    uniform_map(occupancy_map, 0.0, 0)
+    labels, confidence = prediction(5, 0.8)
+    anchor = np.array([8, 8, 8])
+    counts = fuse_submap(occupancy_map, anchor, labels, confidence, FRAME, settings, config.sensor_model)
+    after, _ = read_dense(occupancy_map)
+    assert counts.completed == counts.labelled == SIZE**3
+    for i, j, k in [(0, 0, 0), (0, 7, 9), (1, 3, 8), (2, 15, 2), (3, 5, 12), (4, 4, 4), (8, 0, 8), (15, 9, 6), (9, 2, 14)]:
+        d = min(i, SIZE - 1 - i, k, SIZE - 1 - k)
+        expected = 0.8 * (0.25 + 0.75 * min(d / 4, 1.0))
+        voxel = (8 + i, 8 + j, 8 + k)
+        assert after["label_weight"][voxel] == pytest.approx(expected, abs=1e-6), (i, j, k)
+        assert after["label"][voxel] == 5 and after["depth_weight"][voxel] == 1
+        assert after["log_odds"][voxel] == pytest.approx(COMPLETION_LOG_ODDS, abs=1e-6)

@@ -6,7 +6,8 @@ Mode `gated` (the paper's state-gated rules), per voxel of the box, with the map
 - predicted empty (label 0), or empty in the map: nothing fused (map-empty ones are `discarded`);
 - unknown or occupied: the label fused with the prediction's confidence c against the voxel's
   label and weight W (same label W += c; different and W >= c, W -= c, label kept, ties keep;
-  different and W < c, label = l, W = c - W; W clamped to fusion.label_weight_max);
+  different and W < c, label = l, W = c - W; W clamped to fusion.label_weight_max); with
+  fusion.border_voxels > 0 (ours), c is first scaled down towards the box's side faces (`border_factors`);
 - unknown: also occupancy at p = fusion.completion_probability (L += log2(p / (1 - p))) and depth
   weight fusion.completion_weight, so the voxel becomes occupied but not observed by depth (w < 2).
   Depth-observed voxels (w >= 2) never change occupancy or depth weight.
@@ -23,6 +24,7 @@ so the box would stay due.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -50,6 +52,19 @@ class FusionCounts:
     completed: int
     discarded: int
     blocks_allocated: int
+
+
+@functools.lru_cache(maxsize=4)
+def border_factors(size: int, border_voxels: int, border_weight: float) -> np.ndarray:
+    """(size, 1, size) float32 label-confidence factors of a box (fusion.border_voxels): 1 at least
+    border_voxels voxels inside from the four side faces, falling linearly to border_weight at a face
+    (the lesser of the x and z ramps). The top and bottom faces keep 1: a box spans the floor to the
+    ceiling, so its vertical context is whole. Read-only: shared by every fusion."""
+    distance = np.minimum(np.arange(size), np.arange(size)[::-1])  # voxels to the nearer face, 0 at it
+    ramp = border_weight + (1.0 - border_weight) * np.minimum(distance / border_voxels, 1.0)
+    factors = np.minimum(ramp[:, None], ramp[None, :]).astype(np.float32)[:, None, :]
+    factors.flags.writeable = False
+    return factors
 
 
 def fuse_submap(
@@ -88,6 +103,8 @@ def fuse_submap(
         assert confidence is not None, "gated fusion needs the prediction's confidence"
         confidence = np.ascontiguousarray(confidence)
         assert confidence.shape == labels.shape and confidence.dtype == np.float32, "confidence: float32, labels' shape"
+        if settings.border_voxels > 0:
+            confidence = confidence * border_factors(labels.shape[0], settings.border_voxels, settings.border_weight)
         p = settings.completion_probability
         weight = settings.completion_weight
         assert float(weight).is_integer() and 0 < weight < sensor_model.observed_weight, (
