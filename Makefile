@@ -39,22 +39,25 @@ lint: $(STAMP)
 
 # The CPU-sized network's recipe in one sitting (docs/RESULTS.md, "A network sized for
 # this CPU"): sub-maps of 1,500 rooms into data/ (about 20 min on 2 cores; an interrupted run resumes
-# from data/submaps_v3/room_cache), then 5,000 steps of plan2d on one thread (40-50 min quiet) and a
-# second cosine of 10,000 steps from its last weights at half the rate (about 75 min quiet), and a third
-# stage of 4,000 steps on 48 x 48 crops from the second's chosen weights (about 40 min quiet);
+# from data/submaps_v3/room_cache), then 5,000 steps of plan2d (29 min), a second cosine of 10,000 steps
+# from its last weights at half the rate (63 min) and a third stage of 4,000 steps on 48 x 48 crops from
+# the second's chosen weights (26 min): 118 min of training on 2 threads on the quiet 2-core VM
+# (2026-12-25), 138 with the data. Two threads need the machine to themselves (a step takes up to 10x
+# longer while another job runs); beside other work use NET_THREADS=1 (about 160 min of training).
 # `make train-network` again continues an interrupted training (--resume).
 NET_DATA ?= data/submaps_v3
 NET_RUN  ?= data/train/plan2d
 NET_FT   ?= data/train/plan2d_ft
 NET_C48  ?= data/train/plan2d_c48
+NET_THREADS ?= 2
 train-network: $(STAMP)
 	$(BIN)/scfusion gen-data --rooms 1500 --first-seed 1000 --out $(NET_DATA) --workers 2 --submaps-per-room 8 --no-progress
 	$(BIN)/scfusion train $(NET_DATA) --out $(NET_RUN) --arch plan2d --steps 5000 --cosine-steps 5000 --lr 2e-3 \
-	  --val-every 500 --val-limit 64 --threads 1 $(if $(wildcard $(NET_RUN)/last.pt),--resume)
+	  --val-every 500 --val-limit 64 --threads $(NET_THREADS) $(if $(wildcard $(NET_RUN)/last.pt),--resume)
 	$(BIN)/scfusion train $(NET_DATA) --out $(NET_FT) --arch plan2d --init $(NET_RUN)/last.pt --steps 10000 \
-	  --cosine-steps 10000 --lr 1e-3 --val-every 500 --val-limit 64 --threads 1 $(if $(wildcard $(NET_FT)/last.pt),--resume)
+	  --cosine-steps 10000 --lr 1e-3 --val-every 500 --val-limit 64 --threads $(NET_THREADS) $(if $(wildcard $(NET_FT)/last.pt),--resume)
 	$(BIN)/scfusion train $(NET_DATA) --out $(NET_C48) --arch plan2d --init $(NET_FT)/best.pt --steps 4000 \
-	  --cosine-steps 4000 --lr 5e-4 --crop 48 --batch-size 4 --accumulation 2 --val-every 500 --val-limit 128 --threads 1 \
+	  --cosine-steps 4000 --lr 5e-4 --crop 48 --batch-size 4 --accumulation 2 --val-every 500 --val-limit 128 --threads $(NET_THREADS) \
 	  $(if $(wildcard $(NET_C48)/last.pt),--resume)
 
 clean:
